@@ -1,0 +1,126 @@
+"""The `phasematch` command line: one subcommand per job.
+
+Each part of the product registers its own subcommands through a
+`register(subparsers)` function; heavy imports happen inside the handlers so
+`phasematch --help` stays fast and the server never imports torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+# Modules that contribute subcommands, in the order they appear in --help.
+COMMAND_MODULES = [
+    "phasematch.database_builder.commands",
+    "phasematch.exporter.commands",
+    "phasematch.server.commands",
+    "phasematch.clients.commands",
+]
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from phasematch.motion import CharacterData, read_bvh
+
+    path = Path(args.path)
+    if path.is_dir():
+        data = CharacterData.load(path.name, path, on_error="skip")
+    else:
+        motion = read_bvh(path)
+        data = CharacterData.from_motions(path.stem, [motion])
+    skel, info = data.skeleton, data.info
+    report = {
+        "path": str(path),
+        "clips": [{"name": c.name, "frames": c.motion.n_frames, "fps": c.motion.fps,
+                   "duration_s": round(c.motion.duration, 3)} for c in data.clips],
+        "total_frames": sum(c.motion.n_frames for c in data.clips),
+        "fps": data.fps,
+        "joints": [{"name": n, "parent": skel.names[p] if p >= 0 else None,
+                    "channels": list(skel.channels[j])}
+                   for j, (n, p) in enumerate(zip(skel.names, skel.parents))],
+        "units": data.units(),
+        "bvh_root": skel.names[0],
+        "root": skel.names[info.root],
+        "pairs": [[skel.names[a], skel.names[b]] for a, b in info.pairs],
+        "feet": [skel.names[f] for f in info.feet],
+        "errors": [str(e) for e in data.errors],
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"{path}: {len(report['clips'])} clip(s), {report['total_frames']} frames at {data.fps:g} fps, "
+          f"units: {report['units']}")
+    for c in report["clips"]:
+        print(f"  {c['name']:<48} {c['frames']:>7} frames  {c['duration_s']:>8.2f} s")
+    print(f"joints ({skel.n_joints}):")
+    for j in report["joints"]:
+        print(f"  {j['name']:<20} parent {str(j['parent']):<20} {' '.join(j['channels'])}")
+    print(f"root (character frame): {report['root']} (file ROOT: {report['bvh_root']})")
+    print("left/right pairs: " + ", ".join(f"{a}/{b}" for a, b in report["pairs"]))
+    print("feet: " + ", ".join(report["feet"]))
+    for e in report["errors"]:
+        print(f"skipped: {e}", file=sys.stderr)
+    return 0
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from phasematch.motion.synthetic import write_dataset
+
+    files = write_dataset(args.out_dir, args.character, clips=args.clips, seed=args.seed)
+    print(f"wrote {len(files)} {args.character} clip(s) with ground truth to {args.out_dir}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="phasematch",
+        description="Cross-morphology motion matching on a learned phase manifold (WalkTheDog).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("inspect", help="describe a BVH file or a folder of them",
+                       description="Clips, frames, fps, joints, channels, units, and the detected "
+                       "root, left/right pairs and feet.")
+    p.add_argument("path", help="a .bvh file or a folder of .bvh files")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=_inspect)
+
+    p = sub.add_parser("synth", help="write synthetic biped/quadruped gait clips with ground truth",
+                       description="Procedural gaits (biped idle/walk/run, quadruped "
+                       "idle/walk/trot/gallop) as BVH, each with a .truth.json of per-frame "
+                       "gait label, frequency (Hz) and phase (cycles).")
+    p.add_argument("out_dir")
+    p.add_argument("--character", choices=["biped", "quadruped"], default="biped")
+    p.add_argument("--clips", type=int, default=6, help="number of clips (default 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_synth)
+
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name is None or not name.startswith(exc.name):
+                raise  # a missing dependency inside an existing module
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from phasematch.motion import BVHError, SkeletonError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (BVHError, SkeletonError, FileNotFoundError) as exc:
+        print(f"phasematch {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""Per-frame features of a clip: the character frame, local velocities and positions.
+
+Everything here works from global joint positions, so the server can compute the
+same features from a posted window of positions as the builder does from BVH.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from phasematch.motion.skeleton import SkeletonInfo
+
+
+@dataclass
+class ClipFeatures:
+    fps: float
+    root_position: np.ndarray  # (F, 3) root projected on the ground
+    facing: np.ndarray  # (F, 3) unit facing direction on the ground
+    velocities: np.ndarray  # (F, J, 3) joint velocities in the character frame, units/s
+    local_positions: np.ndarray  # (F, J, 3) joint positions in the character frame
+    root_speed: np.ndarray  # (F,) ground speed of the root, units/s
+    turning_rate: np.ndarray  # (F,) facing angular velocity, rad/s
+    foot_heights: np.ndarray  # (F, n_feet) height above the ground plane
+    foot_speeds: np.ndarray  # (F, n_feet) global foot speed, units/s
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.velocities.shape[0])
+
+
+def _horizontal_axes(up_axis: int) -> tuple[int, int]:
+    return tuple(a for a in range(3) if a != up_axis)  # type: ignore[return-value]
+
+
+def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 with edge padding (keeps the length)."""
+    if sigma_frames <= 0 or x.shape[0] < 2:
+        return x
+    radius = int(np.ceil(3 * sigma_frames))
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
+    kernel /= kernel.sum()
+    padded = np.concatenate([np.repeat(x[:1], radius, 0), x, np.repeat(x[-1:], radius, 0)], 0)
+    flat = padded.reshape(padded.shape[0], -1)
+    out = np.empty((x.shape[0], flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.convolve(flat[:, c], kernel, mode="valid")
+    return out.reshape(x.shape)
+
+
+def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
+                      *, fps: float, smooth_seconds: float = 0.05) -> np.ndarray:
+    """Facing on the ground from the across vector of the limb roots (hips, shoulders).
+
+    Uses the first paired joint of each limb chain (upper legs, shoulders), so it
+    works for bipeds and quadrupeds alike: forward = across x up, across = left - right.
+    """
+    paired = {j for p in info.pairs for j in p}
+    limb_roots = [(a, b) for a, b in info.pairs if int(parents[a]) not in paired]
+    if not limb_roots:
+        limb_roots = info.pairs
+    across = np.zeros(positions.shape[:1] + (3,))
+    for a, b in limb_roots:
+        across += positions[:, a] - positions[:, b]
+    across[:, info.up_axis] = 0.0
+    across = smooth(across, smooth_seconds * fps)
+    up = np.zeros(3)
+    up[info.up_axis] = 1.0
+    forward = np.cross(across, up)
+    norm = np.linalg.norm(forward, axis=-1, keepdims=True)
+    fallback = np.zeros(3)
+    fallback[_horizontal_axes(info.up_axis)[1]] = 1.0
+    return np.where(norm > 1e-9, forward / np.maximum(norm, 1e-12), fallback)
+
+
+def to_character_frame(vectors: np.ndarray, facing: np.ndarray, up_axis: int) -> np.ndarray:
+    """Express global vectors (F, J, 3) in the per-frame character frame (F, 3 facing).
+
+    Output axes keep the file's convention: the up axis stays, the facing direction
+    maps onto the second horizontal axis (Z for a Y-up file) and the character's left
+    onto the first (X).
+    """
+    up = np.zeros(3)
+    up[up_axis] = 1.0
+    side = np.cross(up, facing)  # (F, 3), the character's left for a right-handed frame
+    h0, h1 = _horizontal_axes(up_axis)
+    out = np.empty_like(vectors)
+    out[..., h0] = np.einsum("fjc,fc->fj", vectors, side)
+    out[..., up_axis] = vectors[..., up_axis]
+    out[..., h1] = np.einsum("fjc,fc->fj", vectors, facing)
+    return out
+
+
+def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
+                     fps: float) -> ClipFeatures:
+    """Features from global joint positions (F, J, 3) of one clip at `fps`."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.shape[0] < 2:
+        raise ValueError("need at least two frames to compute velocities")
+    up = info.up_axis
+    root = positions[:, info.root].copy()
+    root[:, up] = 0.0
+    facing = facing_directions(positions, info, parents, fps=fps)
+    velocity = np.gradient(positions, axis=0) * fps  # (F, J, 3)
+    local_vel = to_character_frame(velocity, facing, up)
+    local_pos = to_character_frame(positions - root[:, None, :], facing, up)
+    root_vel = np.gradient(root, axis=0) * fps
+    h0, h1 = _horizontal_axes(up)
+    angle = np.unwrap(np.arctan2(facing[:, h0], facing[:, h1]))
+    feet = np.asarray(info.feet, dtype=int)
+    return ClipFeatures(
+        fps=float(fps),
+        root_position=root,
+        facing=facing,
+        velocities=local_vel.astype(np.float32),
+        local_positions=local_pos.astype(np.float32),
+        root_speed=np.linalg.norm(root_vel, axis=-1),
+        turning_rate=np.gradient(angle) * fps,
+        foot_heights=positions[:, feet, up],
+        foot_speeds=np.linalg.norm(velocity[:, feet], axis=-1),
+    )
+
+
+@dataclass
+class Normalizer:
+    """Per-channel mean and std of a dataset; std floored so static channels stay finite."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, arrays: list[np.ndarray], *, rel_floor: float = 1e-2) -> Normalizer:
+        """Fit on a list of (F, ...) arrays; channels are the trailing axes, flattened."""
+        flat = np.concatenate([a.reshape(a.shape[0], -1) for a in arrays], 0).astype(np.float64)
+        mean = flat.mean(0)
+        std = flat.std(0)
+        # A channel that never moves (a static root joint) would divide by ~0.
+        floor = max(rel_floor * float(np.median(std)), 1e-8)
+        return cls(mean.astype(np.float32), np.maximum(std, floor).astype(np.float32))
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        shape = x.shape
+        flat = x.reshape(shape[0], -1)
+        return ((flat - self.mean) / self.std).astype(np.float32).reshape(shape)
+
+    def invert(self, x: np.ndarray) -> np.ndarray:
+        shape = x.shape
+        return (x.reshape(shape[0], -1) * self.std + self.mean).reshape(shape)
+
+    def to_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalizer:
+        return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
+
+    def save(self, path: str | os.PathLike) -> None:
+        np.savez(Path(path), mean=self.mean, std=self.std)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Normalizer:
+        with np.load(Path(path), allow_pickle=False) as data:
+            return cls(data["mean"], data["std"])

@@ -1,0 +1,41 @@
+"""Shared fixtures: paths to the real data beside the repo, synthetic datasets per session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def shared_dir(name: str) -> Path:
+    """A folder of ../shared/data, or skip the test where it is absent (a user's clone)."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"{path} is absent: real motion capture lives beside the repo only in CI")
+    return path
+
+
+@pytest.fixture(scope="session")
+def dog_dir() -> Path:
+    return shared_dir("dog")
+
+
+@pytest.fixture(scope="session")
+def human_dir() -> Path:
+    return shared_dir("human")
+
+
+@pytest.fixture(scope="session")
+def synth_dirs(tmp_path_factory) -> dict[str, Path]:
+    """Synthetic biped and quadruped clips with ground truth, written once per session."""
+    from phasematch.motion.synthetic import write_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    dirs = {}
+    for character in ("biped", "quadruped"):
+        dirs[character] = root / character
+        write_dataset(dirs[character], character, clips=6, seed=7)
+    return dirs
