@@ -1,0 +1,1 @@
+"""BVH folders -> trained VQ-PAE -> embedded frames -> phase windows and index -> bundle."""

@@ -1,0 +1,71 @@
+"""Subcommands of the database builder: train (build, verify and reindex join later)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def character_arg(text: str) -> tuple[str, str]:
+    """NAME=DIR, as in --character dog=../shared/data/dog."""
+    name, sep, folder = text.partition("=")
+    if not sep or not name or not folder:
+        raise argparse.ArgumentTypeError(f"expected NAME=DIR, got {text!r}")
+    return name, folder
+
+
+def _characters(pairs: list[tuple[str, str]]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for name, folder in pairs:
+        if name in out:
+            raise SystemExit(f"character {name!r} given twice")
+        out[name] = folder
+    return out
+
+
+def add_training_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--character", action="append", type=character_arg, required=True,
+                   metavar="NAME=DIR", help="a character and its folder of BVH clips (repeat)")
+    p.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    p.add_argument("--steps-per-epoch", type=int, default=None,
+                   help="steps per epoch (default: one pass over the largest character)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+                   help="stop after this many minutes, with a checkpoint")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--no-mirror", action="store_true", help="do not add mirrored clips")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def training_config(args: argparse.Namespace, out: str):
+    from phasematch.database_builder.train import TrainConfig
+
+    return TrainConfig(
+        characters=_characters(args.character), out=out, epochs=args.epochs,
+        steps_per_epoch=args.steps_per_epoch, time_budget_min=args.time_budget,
+        device=args.device, seed=args.seed, threads=args.threads, mirror=not args.no_mirror,
+        resume=getattr(args, "resume", False), progress=not args.quiet)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from phasematch.database_builder.train import TrainingError, train
+
+    try:
+        train(training_config(args, args.out))
+    except TrainingError as exc:
+        print(f"phasematch train: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "train", help="train the VQ-PAE on several characters together",
+        description="Train one VQ-PAE for all characters (one batch of each per step, one shared "
+        "codebook). Writes a checkpoint every epoch and a JSON log beside it (CKPT.log.json). "
+        "Ctrl-C stops cleanly with a usable checkpoint.")
+    add_training_args(p)
+    p.add_argument("--out", default="runs/model.pt", metavar="CKPT", help="checkpoint path")
+    p.add_argument("--resume", action="store_true", help="continue from --out")
+    p.set_defaults(func=_train)

@@ -1,0 +1,132 @@
+"""Training and embedding data of one character: normalised arrays over all its frames.
+
+Clips are concatenated into parallel arrays (velocities, poses) with a clip table
+(starts, lengths), like a motion-matching database. Windows are gathered from
+them by index arithmetic, so a batch is one fancy-indexing operation.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from phasematch.motion import BVHError, CharacterData, Normalizer, Skeleton, SkeletonInfo
+
+
+def window_frames(fps: float, window_seconds: float = 1.0) -> int:
+    """T = round(fps * seconds) + 1: 61 frames at 60 fps, 31 at 30 fps (centred on a pivot)."""
+    return int(round(fps * window_seconds)) + 1
+
+
+@dataclass
+class CharacterArrays:
+    name: str
+    fps: float
+    skeleton: Skeleton
+    info: SkeletonInfo
+    velocities: np.ndarray  # (N, C) normalised local joint velocities, float32
+    poses: np.ndarray  # (N, D) normalised local joint positions, float32
+    clip_names: list[str]
+    clip_starts: np.ndarray  # (n_clips,)
+    clip_lengths: np.ndarray  # (n_clips,)
+    mirrored: np.ndarray  # (n_clips,) bool
+    labels: list[dict[str, str]]
+    velocity_norm: Normalizer
+    pose_norm: Normalizer
+    window: int  # T
+    root_speed: np.ndarray = field(repr=False, default=None)  # (N,) units/s, for evaluation
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.velocities.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.velocities.shape[1])
+
+    @property
+    def pose_size(self) -> int:
+        return int(self.poses.shape[1])
+
+    def frame_clip(self) -> np.ndarray:
+        """(N,) the clip index of every frame."""
+        return np.repeat(np.arange(len(self.clip_starts)), self.clip_lengths)
+
+    def interior_pivots(self, clips: np.ndarray | None = None) -> np.ndarray:
+        """Global indices of pivots whose whole window lies inside their clip."""
+        half = self.window // 2
+        clips = np.arange(len(self.clip_starts)) if clips is None else clips
+        parts = [np.arange(self.clip_starts[c] + half, self.clip_starts[c] + self.clip_lengths[c] - half)
+                 for c in clips]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    def windows(self, pivots: np.ndarray, *, frame_clip: np.ndarray | None = None) -> np.ndarray:
+        """(B, C, T) windows centred on global frame indices; frames past a clip edge repeat it."""
+        half = self.window // 2
+        frame_clip = self.frame_clip() if frame_clip is None else frame_clip
+        c = frame_clip[pivots]
+        start, length = self.clip_starts[c], self.clip_lengths[c]
+        local = pivots - start
+        offsets = np.arange(-half, half + 1)
+        idx = start[:, None] + np.clip(local[:, None] + offsets[None, :], 0, length[:, None] - 1)
+        return np.ascontiguousarray(self.velocities[idx].transpose(0, 2, 1))  # (B, C, T)
+
+
+def split_clips(names: list[str], mirrored: np.ndarray, val_fraction: float,
+                seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validation split by source clip (a clip and its mirror stay on one side)."""
+    sources = sorted({n.removesuffix("_mirror") for n in names})
+    rng = np.random.default_rng(seed)
+    n_val = int(round(val_fraction * len(sources)))
+    if len(sources) >= 2:
+        n_val = min(max(n_val, 1), len(sources) - 1) if val_fraction > 0 else 0
+    else:
+        n_val = 0
+    val_sources = set(rng.permutation(sources)[:n_val].tolist())
+    is_val = np.array([n.removesuffix("_mirror") in val_sources for n in names])
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def character_arrays(data: CharacterData, *, window_seconds: float = 1.0,
+                     velocity_norm: Normalizer | None = None, pose_norm: Normalizer | None = None,
+                     fit_clips: np.ndarray | None = None) -> CharacterArrays:
+    """Concatenate a character's clips; fit normalisation on `fit_clips` unless given."""
+    T = window_frames(data.fps, window_seconds)
+    vel = [c.features.velocities.reshape(c.features.n_frames, -1) for c in data.clips]
+    pos = [c.features.local_positions.reshape(c.features.n_frames, -1) for c in data.clips]
+    fit = np.arange(len(data.clips)) if fit_clips is None else fit_clips
+    velocity_norm = velocity_norm or Normalizer.fit([vel[i] for i in fit])
+    pose_norm = pose_norm or Normalizer.fit([pos[i] for i in fit])
+    lengths = np.array([len(v) for v in vel], dtype=np.int64)
+    return CharacterArrays(
+        name=data.name,
+        fps=data.fps,
+        skeleton=data.skeleton,
+        info=data.info,
+        velocities=velocity_norm.apply(np.concatenate(vel)),
+        poses=pose_norm.apply(np.concatenate(pos)),
+        clip_names=[c.name for c in data.clips],
+        clip_starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+        clip_lengths=lengths,
+        mirrored=np.array([c.mirrored for c in data.clips]),
+        labels=[c.labels for c in data.clips],
+        velocity_norm=velocity_norm,
+        pose_norm=pose_norm,
+        window=T,
+        root_speed=np.concatenate([c.features.root_speed for c in data.clips]),
+    )
+
+
+def load_character(name: str, folder: str | os.PathLike, *, mirror: bool = True,
+                   window_seconds: float = 1.0, on_error: str = "raise") -> CharacterData:
+    """Read a character's folder and check that it can make training windows."""
+    data = CharacterData.load(name, folder, mirror=mirror, on_error=on_error)
+    T = window_frames(data.fps, window_seconds)
+    long_enough = [c for c in data.clips if c.features.n_frames >= T]
+    if not long_enough:
+        longest = max(c.features.n_frames for c in data.clips)
+        raise BVHError(folder, None, f"no clip is at least one window long ({T} frames at "
+                       f"{data.fps:g} fps; the longest has {longest})")
+    return data

@@ -1,0 +1,291 @@
+"""Multi-character VQ-PAE training: one flat loop (setup, batch, eval, checkpoint).
+
+All characters train together: each step draws one batch per character, averages
+their losses and takes one optimiser step, so they share the codebook.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character, split_clips
+from phasematch.model import CharacterSpec, VQPAE, VQPAEConfig
+
+CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (NaN loss, bad data); the last good checkpoint is kept."""
+
+
+@dataclass
+class TrainConfig:
+    characters: dict[str, str]  # name -> folder of BVH clips
+    out: str = "runs/model.pt"
+    epochs: int = 10
+    steps_per_epoch: int | None = None  # default: one pass over the largest character
+    time_budget_min: float | None = None
+    device: str = "cpu"
+    seed: int = 0
+    val_fraction: float = 0.1
+    mirror: bool = True
+    threads: int | None = None
+    eval_windows: int = 2048  # windows per character for the epoch metrics
+    resume: bool = False
+    progress: bool = True
+    model: VQPAEConfig = field(default_factory=VQPAEConfig)
+
+
+@dataclass
+class Prepared:
+    arrays: dict[str, CharacterArrays]
+    train_pivots: dict[str, np.ndarray]
+    val_pivots: dict[str, np.ndarray]
+    train_clips: dict[str, list[str]]
+    val_clips: dict[str, list[str]]
+
+
+def prepare(cfg: TrainConfig, *, log=print) -> Prepared:
+    arrays, train_p, val_p, train_c, val_c = {}, {}, {}, {}, {}
+    for name, folder in cfg.characters.items():
+        data = load_character(name, folder, mirror=cfg.mirror, window_seconds=cfg.model.window_seconds)
+        for err in data.errors:
+            log(f"skipped {err}")
+        tr, va = split_clips([c.name for c in data.clips], np.array([c.mirrored for c in data.clips]),
+                             cfg.val_fraction, cfg.seed)
+        arr = character_arrays(data, window_seconds=cfg.model.window_seconds, fit_clips=tr)
+        arrays[name] = arr
+        train_p[name] = arr.interior_pivots(tr)
+        val_p[name] = arr.interior_pivots(va)
+        if len(train_p[name]) == 0:
+            raise TrainingError(f"{name}: no training window of {arr.window} frames in {folder}")
+        train_c[name] = [arr.clip_names[i] for i in tr]
+        val_c[name] = [arr.clip_names[i] for i in va]
+        log(f"{name}: {len(data.clips)} clips ({'with' if cfg.mirror else 'without'} mirrors), "
+            f"{arr.n_frames} frames at {arr.fps:g} fps, window {arr.window} frames, "
+            f"{arr.n_channels} channels; {len(train_p[name])} train / {len(val_p[name])} val windows")
+    return Prepared(arrays, train_p, val_p, train_c, val_c)
+
+
+def character_specs(arrays: dict[str, CharacterArrays]) -> list[CharacterSpec]:
+    return [CharacterSpec(a.name, a.n_channels, a.fps, a.pose_size) for a in arrays.values()]
+
+
+def _batch(arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
+           device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.from_numpy(arr.windows(pivots, frame_clip=frame_clip)).to(device)  # (B, C, T)
+    pose = torch.from_numpy(arr.poses[pivots]).to(device)  # (B, D)
+    return x, pose
+
+
+@torch.no_grad()
+def evaluate(model: VQPAE, arr: CharacterArrays, pivots: np.ndarray, device: torch.device,
+             batch: int = 512) -> dict[str, float]:
+    """Reconstruction error, VQ loss, codebook use and perplexity over the given windows."""
+    model.eval()
+    frame_clip = arr.frame_clip()
+    recon, vq, mean_base, n = 0.0, 0.0, 0.0, 0
+    codes, freqs = [], []
+    for i in range(0, len(pivots), batch):
+        x, pose = _batch(arr, pivots[i:i + batch], frame_clip, device)
+        out = model(x, arr.name, pose)
+        b = x.shape[0]
+        recon += float(out.recon_loss) * b
+        vq += float(out.vq_loss) * b
+        # Baseline: predict every window by its own per-channel mean over time.
+        mean_base += float(((x - x.mean(dim=2, keepdim=True)) ** 2).mean()) * b
+        n += b
+        codes.append(out.code.cpu().numpy())
+        freqs.append(out.frequency.cpu().numpy())
+    model.train()
+    if n == 0:
+        return {}
+    codes = np.concatenate(codes)
+    counts = np.bincount(codes, minlength=model.config.codebook_size)
+    p = counts[counts > 0] / counts.sum()
+    return {
+        "recon": recon / n,
+        "vq": vq / n,
+        "mean_baseline": mean_base / n,
+        "codes_used": int((counts > 0).sum()),
+        "perplexity": float(np.exp(-(p * np.log(p)).sum())),
+        "frequency_median": float(np.median(np.concatenate(freqs))),
+        "codes": sorted(int(c) for c in np.flatnonzero(counts)),
+    }
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """Atomic: a kill mid-write leaves the previous checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a damaged file
+        raise TrainingError(f"{path}: not a readable checkpoint ({exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise TrainingError(f"{path}: checkpoint format {found!r}, expected {CHECKPOINT_FORMAT!r}")
+    return ckpt
+
+
+def _checkpoint_payload(model, optimizer, cfg, prep, step, epoch, history, rng) -> dict:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        **model.checkpoint_dict(),
+        "optimizer": optimizer.state_dict(),
+        "train_config": {k: v for k, v in asdict(cfg).items() if k != "model"},
+        "step": step,
+        "epoch": epoch,
+        "metrics": history,
+        "rng": rng.bit_generator.state,
+        "character_data": {
+            name: {
+                "fps": a.fps,
+                "window": a.window,
+                "skeleton": a.skeleton.to_dict(),
+                "skeleton_info": a.info.to_dict(a.skeleton),
+                "velocity_norm": a.velocity_norm.to_dict(),
+                "pose_norm": a.pose_norm.to_dict(),
+                "train_clips": prep.train_clips[name],
+                "val_clips": prep.val_clips[name],
+            }
+            for name, a in prep.arrays.items()
+        },
+    }
+
+
+def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> dict:
+    """Train and return the final checkpoint dict (also written to cfg.out every epoch)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda asked for, but torch sees no CUDA device")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    prep = prepared or prepare(cfg, log=log)
+    out = Path(cfg.out)
+    log_path = out.with_suffix(".log.json")
+    model = VQPAE(cfg.model, character_specs(prep.arrays)).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.learning_rate)
+    step, epoch, history = 0, 0, []
+    if cfg.resume and out.exists():
+        ckpt = load_checkpoint(out)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, epoch, history = ckpt["step"], ckpt["epoch"], ckpt["metrics"]
+        rng.bit_generator.state = ckpt["rng"]
+        log(f"resumed from {out} at epoch {epoch}, step {step}")
+    B = cfg.model.batch_size
+    names = list(prep.arrays)
+    frame_clips = {n: prep.arrays[n].frame_clip() for n in names}
+    steps_per_epoch = cfg.steps_per_epoch or max(
+        math.ceil(len(p) / B) for p in prep.train_pivots.values())
+    eval_sets = {n: {
+        "train": rng.choice(prep.train_pivots[n], min(cfg.eval_windows, len(prep.train_pivots[n])), replace=False),
+        "val": rng.choice(prep.val_pivots[n], min(cfg.eval_windows, len(prep.val_pivots[n])), replace=False)
+        if len(prep.val_pivots[n]) else np.zeros(0, dtype=np.int64),
+    } for n in names}
+    started = time.monotonic()
+    budget_s = cfg.time_budget_min * 60 if cfg.time_budget_min else None
+    stop_reason = None
+
+    # Ctrl-C finishes the current step, then writes a usable checkpoint.
+    interrupted = {"flag": False}
+    previous_handler = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        interrupted["flag"] = True
+
+    signal.signal(signal.SIGINT, on_sigint)
+
+    def checkpoint() -> dict:
+        payload = _checkpoint_payload(model, optimizer, cfg, prep, step, epoch, history, rng)
+        save_checkpoint(out, payload)
+        log_path.write_text(json.dumps(history, indent=1))
+        return payload
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the build extra brings tqdm; work without it anyway
+        tqdm = None
+    payload = None
+    model.train()
+    try:
+        while epoch < cfg.epochs and stop_reason is None:
+            bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
+                       disable=not cfg.progress, leave=False, mininterval=0.5) if tqdm else None
+            running = {n: 0.0 for n in names}
+            for i in range(steps_per_epoch):
+                losses = []
+                for n in names:
+                    pivots = rng.choice(prep.train_pivots[n], B)
+                    x, pose = _batch(prep.arrays[n], pivots, frame_clips[n], device)
+                    out_n = model(x, n, pose)
+                    if not torch.isfinite(out_n.loss):
+                        raise TrainingError(
+                            f"non-finite loss ({out_n.loss.item()}) for {n} at epoch {epoch + 1}, "
+                            f"step {step}, batch of pivots {pivots[:8].tolist()}...; "
+                            f"the last good checkpoint is {out}")
+                    losses.append(out_n.loss)
+                    recon = out_n.recon_loss.item()
+                    running[n] = 0.98 * running[n] + 0.02 * recon if i else recon
+                loss = torch.stack(losses).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                if step % cfg.model.reinit_every == 0:
+                    model.reinit_unused_codes()
+                if bar:
+                    bar.update(1)
+                    bar.set_postfix({f"{n}_recon": f"{running[n]:.3f}" for n in names})
+                if interrupted["flag"]:
+                    stop_reason = "interrupted"
+                    break
+                if budget_s and time.monotonic() - started >= budget_s:
+                    stop_reason = "time budget"
+                    break
+            if bar:
+                bar.close()
+            epoch += 1
+            record = {"epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - started, 1),
+                      "characters": {}}
+            for n in names:
+                tr = evaluate(model, prep.arrays[n], eval_sets[n]["train"], device)
+                va = evaluate(model, prep.arrays[n], eval_sets[n]["val"], device)
+                record["characters"][n] = {"train": tr, "val": va}
+                log(f"epoch {epoch} {n:>10}: recon train {tr['recon']:.4f} val "
+                    f"{va.get('recon', float('nan')):.4f} (mean baseline {va.get('mean_baseline', tr['mean_baseline']):.4f}) "
+                    f"vq {tr['vq']:.4f} codes {tr['codes_used']} perplexity {tr['perplexity']:.2f} "
+                    f"f median {tr['frequency_median']:.2f} Hz")
+            shared = set.intersection(*(set(record["characters"][n]["train"]["codes"]) for n in names))
+            record["shared_codes"] = len(shared)
+            if len(names) > 1:
+                log(f"epoch {epoch}: {len(shared)} codebook entries used by every character")
+            history.append(record)
+            payload = checkpoint()
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+    if stop_reason:
+        log(f"stopped ({stop_reason}) after {step} steps; checkpoint {out}")
+    return payload if payload is not None else checkpoint()

@@ -1,0 +1,262 @@
+"""VQ-PAE: shapes, phase maths and convention, shared codebook, gradients, re-init,
+a tiny overfit, checkpoint round-trip and ONNX export of `encode`."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from phasematch.model import (
+    VQPAE,
+    CharacterSpec,
+    VQPAEConfig,
+    atan2,
+    manifold_curve,
+    phase_from_signal,
+    window_times,
+)
+
+HUMAN = CharacterSpec("human", n_channels=63, fps=60, pose_size=63)  # T = 61
+DOG = CharacterSpec("dog", n_channels=66, fps=30, pose_size=66)  # T = 31
+
+
+def circ_diff(a, b):
+    """Signed circular difference in cycles, in [-0.5, 0.5)."""
+    return (a - b + 0.5) % 1.0 - 0.5
+
+
+@pytest.fixture
+def model():
+    torch.manual_seed(0)
+    return VQPAE(VQPAEConfig(), [HUMAN, DOG])
+
+
+def test_window_frames():
+    assert HUMAN.window_frames() == 61
+    assert DOG.window_frames() == 31
+    t = window_times(61, 60.0)
+    assert t[30] == 0 and t[0].item() == pytest.approx(-0.5) and t[-1].item() == pytest.approx(0.5)
+
+
+def test_forward_shapes_two_characters(model):
+    L = model.config.latent_channels
+    for spec, T in [(HUMAN, 61), (DOG, 31)]:
+        B = 4
+        x = torch.randn(B, spec.n_channels, T)
+        pose = torch.randn(B, spec.pose_size)
+        out = model(x, spec.name, pose)
+        assert out.recon.shape == (B, spec.n_channels, T)
+        assert out.latent.shape == (B, L, T)
+        assert out.signal.shape == (B, T)
+        assert out.phase.shape == (B,) and out.frequency.shape == (B,)
+        assert out.amplitude.shape == (B, L, 2)
+        assert out.raw_amplitude.shape == (B, 2 * L)
+        assert out.code.shape == (B,) and out.code.dtype == torch.int64
+        assert out.manifold.shape == (B, L)
+        assert out.avg_pose.shape == (B, spec.pose_size)
+        for loss in (out.recon_loss, out.vq_loss, out.pose_loss, out.loss):
+            assert loss.shape == () and torch.isfinite(loss)
+        assert ((out.phase >= 0) & (out.phase < 1)).all()
+        assert (out.frequency > model.config.min_frequency).all()
+        # the initial frequency is plausible (~init_frequency), not collapsed
+        assert out.frequency.mean().item() == pytest.approx(model.config.init_frequency, abs=0.3)
+        enc = model.encode(x, spec.name)
+        torch.testing.assert_close(enc.phase, out.phase)
+        torch.testing.assert_close(enc.amplitude, out.amplitude)
+        torch.testing.assert_close(enc.manifold, out.manifold)
+    with pytest.raises(ValueError):
+        model(torch.randn(2, 63, 31), "human")
+    assert model(torch.randn(2, 66, 31), "dog").pose_loss is None
+
+
+def test_atan2_matches_torch():
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(10_000, generator=g) * torch.exp(3 * torch.randn(10_000, generator=g))
+    x = torch.randn(10_000, generator=g) * torch.exp(3 * torch.randn(10_000, generator=g))
+    # axes, diagonals (quadrant boundaries of the |x| >= |y| switch) and the origin
+    edge = torch.tensor(
+        [
+            (0.0, 1.0),
+            (0.0, -1.0),
+            (1.0, 0.0),
+            (-1.0, 0.0),
+            (0.0, 0.0),
+            (1.0, 1.0),
+            (1.0, -1.0),
+            (-1.0, 1.0),
+            (-1.0, -1.0),
+            (1e-30, -1.0),
+            (-1e-30, -1.0),
+            (3.0, 1e-38),
+            (-3.0, 1e-38),
+            (2.5, -2.5),
+        ]
+    )
+    y = torch.cat([y, edge[:, 0]])
+    x = torch.cat([x, edge[:, 1]])
+    torch.testing.assert_close(atan2(y, x), torch.atan2(y, x), atol=1e-6, rtol=0)
+    # finite gradients everywhere, including the origin
+    yg, xg = y.clone().requires_grad_(), x.clone().requires_grad_()
+    atan2(yg, xg).sum().backward()
+    assert torch.isfinite(yg.grad).all() and torch.isfinite(xg.grad).all()
+
+
+@pytest.mark.parametrize("fps", [60.0, 30.0])
+def test_phase_recovers_pure_cosine(fps):
+    """y = b + a cos(2 pi (phi0 + f t)) -> phi0: the phase advances with time."""
+    T = round(fps) + 1
+    t = window_times(T, fps)
+    g = torch.Generator().manual_seed(1)
+    B = 256
+    phi0 = torch.rand(B, generator=g)
+    f = 0.6 + 3.0 * torch.rand(B, generator=g)  # Hz, not whole cycles per window
+    a = 0.1 + 2 * torch.rand(B, 1, generator=g)
+    b = torch.randn(B, 1, generator=g)
+    y = b + a * torch.cos(2 * math.pi * (phi0[:, None] + f[:, None] * t[None, :]))
+    phi = phase_from_signal(y, f, t)
+    assert ((phi >= 0) & (phi < 1)).all()
+    assert circ_diff(phi, phi0).abs().max() < 1e-3
+    # one step later the phase has advanced by f / fps
+    y_next = b + a * torch.cos(2 * math.pi * (phi0[:, None] + f[:, None] * (t[None, :] + 1 / fps)))
+    adv = circ_diff(phase_from_signal(y_next, f, t), phi)
+    torch.testing.assert_close(adv, f / fps, atol=1e-3, rtol=0)
+    # the paper's literal sums: same sign, only approximate
+    literal = phase_from_signal(y, f, t, least_squares=False)
+    assert circ_diff(literal, phi0).abs().mean() < 0.03
+
+
+def test_decoder_and_encoder_share_the_convention():
+    """The decoder's z(t) for phase phi, read back by the phase estimator, gives phi."""
+    t = window_times(61, 60.0)
+    phase = torch.tensor([0.0, 0.1, 0.37, 0.5, 0.8, 0.99])
+    freq = torch.tensor([1.0, 1.3, 2.0, 0.7, 3.1, 1.8])
+    A = torch.zeros(6, 1, 2)
+    A[:, 0, 0], A[:, 0, 1] = 1.0, 0.5
+    z = manifold_curve(A, phase, freq, t)[:, 0]  # (B, T) = cos(.) + 0.5 sin(.)
+    # A0 cos(w) + A1 sin(w) = |A| cos(w - atan2(A1, A0))
+    offset = math.atan2(0.5, 1.0) / (2 * math.pi)
+    got = phase_from_signal(z, freq, t)
+    assert circ_diff(got, phase - offset).abs().max() < 1e-3
+
+
+def test_codebook_is_shared(model):
+    codebooks = [n for n, _ in model.named_parameters() if "codebook" in n]
+    assert codebooks == ["quantizer.codebook"]
+    model.eval()
+    for spec in (HUMAN, DOG):
+        enc = model.encode(torch.randn(3, spec.n_channels, spec.window_frames()), spec.name)
+        assert torch.equal(enc.amplitude.reshape(3, -1), model.codebook[enc.code])
+    assert model.codebook.shape == (32, 20)
+
+
+def test_straight_through_gradient_reaches_encoder(model):
+    out = model(torch.randn(8, 63, 61), "human")
+    model.zero_grad()
+    out.recon_loss.backward()  # recon only: the amplitude MLP is reached only straight-through
+    enc = model.encoders["human"]
+    assert enc.amp_mlp[0].weight.grad.abs().sum() > 0
+    assert enc.conv1.weight.grad.abs().sum() > 0
+    assert enc.freq_mlp[0].weight.grad.abs().sum() > 0
+    assert model.codebook.grad is None or model.codebook.grad.abs().sum() == 0
+    assert model.encoders["dog"].conv1.weight.grad is None
+    # the average-pose network reads P detached: its loss moves only itself
+    model.zero_grad()
+    model(torch.randn(8, 63, 61), "human", torch.randn(8, 63)).pose_loss.backward()
+    assert enc.conv1.weight.grad is None or enc.conv1.weight.grad.abs().sum() == 0
+    assert model.avg_pose["human"][0].weight.grad.abs().sum() > 0
+
+
+def test_reinit_unused_codes(model):
+    assert model.reinit_unused_codes() == 0  # nothing recorded yet
+    model.train()
+    model(torch.randn(16, 63, 61), "human")
+    model(torch.randn(16, 66, 31), "dog")
+    used = model.quantizer.usage > 0
+    assert used.sum() >= 1 and used.sum() < 32
+    before = model.codebook.detach().clone()
+    n = model.reinit_unused_codes(torch.Generator().manual_seed(0))
+    after = model.codebook.detach()
+    assert n == int((~used).sum())
+    assert torch.equal(after[used], before[used])
+    assert not torch.isclose(after[~used], before[~used]).all(dim=1).any()
+    # reset entries are recent raw encoder outputs
+    recent = model.quantizer.recent[:32]
+    d = torch.cdist(after[~used], recent).min(dim=1).values
+    assert (d < 1e-6).all()
+    assert model.quantizer.usage.sum() == 0
+
+
+def test_tiny_overfit_reduces_recon():
+    torch.manual_seed(0)
+    spec = CharacterSpec("walker", n_channels=12, fps=30, pose_size=12)
+    model = VQPAE(VQPAEConfig(), [spec])
+    T = spec.window_frames()
+    t = window_times(T, spec.fps)
+    B = 16
+    freq = 1.0 + 2.0 * torch.rand(B, 1, 1)
+    phase = torch.rand(B, 1, 1)
+    chan_amp = 0.5 + torch.rand(1, spec.n_channels, 1)
+    chan_off = torch.rand(1, spec.n_channels, 1)
+    x = chan_amp * torch.cos(2 * math.pi * (phase + chan_off + freq * t))  # (B, C, T)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for step in range(300):
+        out = model(x, "walker")
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        losses.append(out.recon_loss.item())
+        if step % 50 == 49:
+            model.reinit_unused_codes()
+    assert np.mean(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
+
+
+def test_config_and_checkpoint_round_trip(model, tmp_path):
+    cfg = VQPAEConfig(latent_channels=6, codebook_size=8)
+    assert VQPAEConfig.from_dict(cfg.asdict()) == cfg
+    with pytest.raises(ValueError):
+        VQPAEConfig.from_dict({"latent_chanels": 3})
+    assert CharacterSpec.from_dict(DOG.asdict()) == DOG
+    path = tmp_path / "ckpt.pt"
+    torch.save({**model.checkpoint_dict(), "step": 7}, path)
+    ckpt = torch.load(path, weights_only=True)
+    clone = VQPAE.from_checkpoint_dict(ckpt)
+    model.eval()
+    clone.eval()
+    x = torch.randn(3, 66, 31)
+    a, b = model.encode(x, "dog"), clone.encode(x, "dog")
+    for u, v in zip(a, b, strict=True):
+        torch.testing.assert_close(u, v)
+
+
+def test_onnx_export_of_encode_matches_torch(model, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    onnx = pytest.importorskip("onnx")
+    model.eval()
+    names = ["phase", "frequency", "amplitude", "code", "manifold"]
+    path = tmp_path / "dog.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter is deprecated
+        torch.onnx.export(
+            model.encoder_for("dog"),
+            (torch.randn(2, 66, 31),),
+            str(path),
+            dynamo=False,
+            opset_version=17,
+            input_names=["x"],
+            output_names=names,
+            dynamic_axes={"x": {0: "batch"}, **{n: {0: "batch"} for n in names}},
+        )
+    ops = {node.op_type for node in onnx.load(str(path)).graph.node}
+    assert "MatMul" in ops and not ops & {"DFT", "Atan2", "Loop", "If"}
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = torch.randn(5, 66, 31)  # another batch size than exported with
+    got = dict(zip(names, sess.run(None, {"x": x.numpy()}), strict=True))
+    with torch.no_grad():
+        want = model.encode(x, "dog")._asdict()
+    assert np.abs(circ_diff(got["phase"], want["phase"].numpy())).max() < 1e-4
+    np.testing.assert_array_equal(got["code"], want["code"].numpy())
+    for n in ("frequency", "amplitude", "manifold"):
+        np.testing.assert_allclose(got[n], want[n].numpy(), atol=1e-4, rtol=1e-4)
