@@ -60,8 +60,8 @@ def test_forward_shapes_two_characters(model):
             assert loss.shape == () and torch.isfinite(loss)
         assert ((out.phase >= 0) & (out.phase < 1)).all()
         assert (out.frequency > model.config.min_frequency).all()
-        # the initial frequency is plausible (~init_frequency), not collapsed
-        assert out.frequency.mean().item() == pytest.approx(model.config.init_frequency, abs=0.3)
+        # the initial frequency is the spectrum's centroid: inside the spectrum, not collapsed
+        assert out.frequency.max().item() < spec.fps / 2 + 1
         enc = model.encode(x, spec.name)
         torch.testing.assert_close(enc.phase, out.phase)
         torch.testing.assert_close(enc.amplitude, out.amplitude)

@@ -146,6 +146,8 @@ class PowerSpectrum(nn.Module):
         self.register_buffer("dft_cos", torch.cos(angle).float(), persistent=False)  # (T, F)
         self.register_buffer("dft_sin", torch.sin(angle).float(), persistent=False)  # (T, F)
         self.n_bins = n_frames // 2
+        # bin k holds k / T cycles per frame; times fps gives Hz
+        self.register_buffer("bin_cycles", (k[0] / n_frames).float(), persistent=False)  # (F,)
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         re = y @ self.dft_cos  # (B, F)
@@ -170,10 +172,11 @@ class Encoder(nn.Module):
         nb = self.spectrum.n_bins
         self.freq_mlp = mlp(nb, nb, 1, config.freq_mlp_layers, config.leaky_slope)
         self.min_frequency = config.min_frequency
-        with torch.no_grad():  # start at a plausible gait frequency, not near the floor
+        with torch.no_grad():  # start as the plain spectral centroid (a residual of 0)
             last = self.freq_mlp[-1]
             last.weight.mul_(0.1)
-            last.bias.fill_(_inverse_softplus(config.init_frequency - config.min_frequency))
+            last.bias.zero_()
+        self.fps = spec.fps
         # amplitude branch
         self.amp_mlp = mlp(l, 2 * l, 2 * l, config.amp_mlp_layers, config.leaky_slope)
         self.register_buffer("t", window_times(n_frames, spec.fps), persistent=False)  # (T,)
@@ -184,8 +187,15 @@ class Encoder(nn.Module):
         # of a centred latent would be identically 0 and the amplitude MLP blind.
         latent = F.elu(centre_time(self.conv2(h)))  # (B, L, T)
         y = self.phase_conv(latent)[:, 0, :]  # (B, T)
-        raw_f = self.freq_mlp(self.spectrum(y))[:, 0]  # (B,)
-        freq = self.min_frequency + F.softplus(raw_f)  # (B,) Hz, > min_frequency
+        power = self.spectrum(y)  # (B, F), sums to 1
+        # The MLP corrects the spectrum's centroid rather than inventing a frequency from
+        # nothing: training starts from a sensible estimate and f cannot collapse to 0.
+        peaked = power * power  # (B, F) squared: the centroid follows the peak, not the tail
+        peaked = peaked / (peaked.sum(dim=-1, keepdim=True) + 1e-12)  # (B, F)
+        centroid = (peaked * self.spectrum.bin_cycles).sum(dim=-1) * self.fps  # (B,) Hz
+        raw_f = self.freq_mlp(power)[:, 0]  # (B,)
+        excess = centroid - self.min_frequency + raw_f  # (B,)
+        freq = self.min_frequency + F.softplus(excess, beta=4.0)  # (B,) Hz, > min_frequency
         phase = phase_from_signal(y, freq, self.t, self.least_squares)  # (B,) cycles
         raw_amplitude = self.amp_mlp(latent.mean(dim=-1))  # (B, 2L)
         return {
@@ -213,10 +223,6 @@ class Decoder(nn.Module):
     ) -> torch.Tensor:
         z = manifold_curve(amplitude, phase, freq, self.t)  # (B, L, T)
         return self.conv2(F.elu(self.conv1(z)))  # (B, C, T)
-
-
-def _inverse_softplus(v: float) -> float:
-    return v + math.log(-math.expm1(-v))  # log(exp(v) - 1), stable
 
 
 # -----------------------------------------------------------------------------
@@ -334,7 +340,6 @@ class VQPAEConfig:
     pose_mlp_layers: int = 8  # hidden width = pose_size
     leaky_slope: float = 0.2  # LeakyReLU negative slope in every MLP
     min_frequency: float = 0.5  # Hz, floor of f = min_frequency + softplus(.)
-    init_frequency: float = 1.5  # Hz, initial output of the frequency MLP
     phase_least_squares: bool = True  # normalised equation 1 (see phase_from_signal)
     commitment: float = 0.25  # VQ commitment weight
     pose_weight: float = 1.0  # weight of the average-pose loss in the total
@@ -346,8 +351,8 @@ class VQPAEConfig:
     def __post_init__(self):
         if self.kernel_size % 2 != 1:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
-        if not 0 < self.min_frequency < self.init_frequency:
-            raise ValueError("need 0 < min_frequency < init_frequency")
+        if not self.min_frequency > 0:
+            raise ValueError("min_frequency must be positive")
 
     def asdict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -69,3 +69,91 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/model.pt", metavar="CKPT", help="checkpoint path")
     p.add_argument("--resume", action="store_true", help="continue from --out")
     p.set_defaults(func=_train)
+    register_bundle_commands(sub)
+
+
+def _build(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from phasematch.bundle import BundleError
+    from phasematch.database_builder.build import assemble_bundle
+    from phasematch.database_builder.train import TrainingError, train
+
+    characters = _characters(args.character)
+    out = Path(args.out)
+    try:
+        if args.model:
+            checkpoint = args.model
+        else:
+            checkpoint = str(out.parent / f"{out.name}.model.pt")
+            print(f"training the VQ-PAE into {checkpoint}")
+            train(training_config(args, checkpoint))
+        assemble_bundle(out, characters, checkpoint=checkpoint, progress=not args.quiet,
+                        on_error="skip" if args.skip_bad_files else "raise")
+    except (TrainingError, BundleError, ValueError) as exc:
+        print(f"phasematch build: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from phasematch.bundle import BundleError
+    from phasematch.engine import verify_bundle
+
+    try:
+        report = verify_bundle(args.bundle, sample=args.sample)
+    except BundleError as exc:
+        print(f"phasematch verify: FAILED: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.bundle}: OK (bundle {report['bundle_hash'][:12]}; {report['summary']})")
+    return 0
+
+
+def _reindex(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from phasematch.bundle import BundleError, read_manifest
+    from phasematch.database_builder.build import assemble_bundle
+
+    try:
+        manifest = read_manifest(Path(args.bundle))
+        characters = _characters(args.character)
+        missing = [n for n in manifest["databases"] if n not in characters]
+        if missing:
+            raise BundleError(f"--character {missing[0]}=DIR is needed: reindex rebuilds every "
+                              f"database of the bundle ({', '.join(manifest['databases'])})")
+        assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet)
+    except (BundleError, ValueError) as exc:
+        print(f"phasematch reindex: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register_bundle_commands(sub) -> None:
+    p = sub.add_parser(
+        "build", help="train, export, embed, index and publish a database bundle",
+        description="The whole pipeline: train the VQ-PAE (or reuse --model), export it to ONNX, "
+        "embed every frame of every character, build its matching database and FAISS index, "
+        "write the bundle under a temporary name, verify it and publish it atomically.")
+    add_training_args(p)
+    p.add_argument("--out", required=True, metavar="BUNDLE_DIR")
+    p.add_argument("--model", metavar="CKPT", help="reuse a trained checkpoint (no training)")
+    p.add_argument("--skip-bad-files", action="store_true",
+                   help="leave out BVH files that fail to load (each is reported) instead of stopping")
+    p.set_defaults(func=_build)
+
+    p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")
+    p.add_argument("bundle")
+    p.add_argument("--sample", type=int, default=50, help="searches checked against the oracle")
+    p.set_defaults(func=_verify)
+
+    p = sub.add_parser(
+        "reindex", help="rebuild a bundle's databases from new clip folders, same model",
+        description="Adds or removes clips: embeds the given folders with the bundle's model and "
+        "rebuilds windows and indices, without training.")
+    p.add_argument("bundle")
+    p.add_argument("--character", action="append", type=character_arg, required=True,
+                   metavar="NAME=DIR")
+    p.add_argument("--out", required=True, metavar="NEW_BUNDLE")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_reindex)

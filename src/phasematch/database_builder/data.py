@@ -62,8 +62,12 @@ class CharacterArrays:
                  for c in clips]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
-    def windows(self, pivots: np.ndarray, *, frame_clip: np.ndarray | None = None) -> np.ndarray:
-        """(B, C, T) windows centred on global frame indices; frames past a clip edge repeat it."""
+    def windows(self, pivots: np.ndarray, *, frame_clip: np.ndarray | None = None,
+                source: np.ndarray | None = None) -> np.ndarray:
+        """(B, C, T) windows centred on global frame indices; frames past a clip edge repeat it.
+
+        source: per-frame rows to cut from instead of the normalised velocities (N, C).
+        """
         half = self.window // 2
         frame_clip = self.frame_clip() if frame_clip is None else frame_clip
         c = frame_clip[pivots]
@@ -71,7 +75,8 @@ class CharacterArrays:
         local = pivots - start
         offsets = np.arange(-half, half + 1)
         idx = start[:, None] + np.clip(local[:, None] + offsets[None, :], 0, length[:, None] - 1)
-        return np.ascontiguousarray(self.velocities[idx].transpose(0, 2, 1))  # (B, C, T)
+        rows = self.velocities if source is None else source
+        return np.ascontiguousarray(rows[idx].transpose(0, 2, 1))  # (B, C, T)
 
 
 def split_clips(names: list[str], mirrored: np.ndarray, val_fraction: float,

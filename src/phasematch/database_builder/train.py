@@ -17,8 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character, split_clips
-from phasematch.model import CharacterSpec, VQPAE, VQPAEConfig
+from phasematch.database_builder.data import (
+    CharacterArrays,
+    character_arrays,
+    load_character,
+    split_clips,
+)
+from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig
 
 CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
 

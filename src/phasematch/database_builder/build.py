@@ -1,0 +1,195 @@
+"""`phasematch build`: train (or reuse) a model, export it, embed every frame, index, publish.
+
+Bundle layout (DESIGN section 4):
+
+    BUNDLE/manifest.json                  written last: versions, characters, files + SHA-256
+    BUNDLE/model/...                      the ONNX export (encoders, avgpose, codebook)
+    BUNDLE/databases/<name>/clips.json    clip table: name, first frame, frames, fps, labels
+    BUNDLE/databases/<name>/embedding/    per frame: phase, frequency, amplitude, code, manifold
+    BUNDLE/databases/<name>/motion/       per frame: local rotations and translations (playback)
+    BUNDLE/databases/<name>/matching/     windows, pose descriptors, FAISS indices (matching.json)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from phasematch import __version__
+from phasematch.bundle import (
+    publish,
+    remove_stale_temporaries,
+    save_array,
+    temporary_dir,
+    write_manifest,
+)
+from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
+from phasematch.matching import MatchConfig, WindowConfig, build_database, build_index, index_save
+from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
+
+EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
+
+
+def load_for_model(characters: dict, name: str, folder: str | os.PathLike, *, mirror: bool = True,
+                   on_error: str = "raise") -> CharacterData:
+    """Read a character's folder with the model's skeleton detection (manifest entries)."""
+    meta = characters.get(name)
+    if meta is None:
+        raise ValueError(f"the model has no character {name!r} (it knows {', '.join(characters)})")
+    data = load_character(name, folder, mirror=mirror, on_error=on_error)
+    if data.skeleton.names != meta["skeleton"]["names"]:
+        raise ValueError(f"{folder}: skeleton differs from the one {name!r} was trained on")
+    if abs(data.fps - meta["fps"]) > 1e-6:
+        raise ValueError(f"{folder}: {data.fps:g} fps, the model's {name!r} runs at {meta['fps']:g}")
+    info = SkeletonInfo.from_dict(meta["skeleton_info"])
+    if info != data.info:
+        data = CharacterData.from_motions(name, [c.motion for c in data.clips if not c.mirrored],
+                                          mirror=mirror, info=info)
+    return data
+
+
+def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 1024,
+                    progress: bool = False) -> dict[str, np.ndarray]:
+    """Every frame's centred window through the exported encoder (the server's own graph)."""
+    raw = arr.velocity_norm.invert(arr.velocities).astype(np.float32)  # (N, C) units/s
+    frame_clip = arr.frame_clip()
+    steps = range(0, arr.n_frames, batch)
+    if progress:
+        from tqdm import tqdm
+        steps = tqdm(steps, desc=f"embed {arr.name}", unit="batch", leave=False)
+    parts = [encoder.encode(arr.windows(np.arange(s, min(s + batch, arr.n_frames)),
+                                        frame_clip=frame_clip, source=raw)) for s in steps]
+    return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
+
+
+def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
+                   window_config: WindowConfig, match_config: MatchConfig,
+                   log: Callable[[str], None], progress: bool = False) -> dict:
+    """Embed, window and index one character's clips into root/databases/<name>."""
+    name = data.name
+    out = root / "databases" / name
+    started = time.perf_counter()
+    arr = character_arrays(data, window_seconds=meta["window_seconds"],
+                           velocity_norm=Normalizer.from_dict(meta["velocity_norm"]),
+                           pose_norm=Normalizer.from_dict(meta["pose_norm"]))
+    emb = embed_with_onnx(encoder, arr, progress=progress)
+    t_embed = time.perf_counter() - started
+    for key in EMBEDDING_KEYS:
+        save_array(out / "embedding" / f"{key}.npy", emb[key])
+    # Playback data: what a client needs to pose the target at any database frame.
+    save_array(out / "motion" / "rotations.npy",
+               np.concatenate([c.motion.rotations for c in data.clips]).astype(np.float32))
+    save_array(out / "motion" / "translations.npy",
+               np.concatenate([c.motion.translations for c in data.clips]).astype(np.float32))
+    save_array(out / "motion" / "root_speed.npy", arr.root_speed.astype(np.float32))
+    db = build_database(emb["manifold"], emb["frequency"], arr.poses, arr.clip_starts,
+                        arr.clip_lengths, arr.fps, window_config)
+    index = build_index(db, match_config)
+    index_save(index, out / "matching")
+    clips = [{"name": n, "start": int(s), "frames": int(l), "fps": arr.fps, "mirrored": bool(m),
+              "labels": lab}
+             for n, s, l, m, lab in zip(arr.clip_names, arr.clip_starts, arr.clip_lengths,
+                                        arr.mirrored, arr.labels)]
+    (out / "clips.json").write_text(json.dumps(clips, indent=1))
+    elapsed = time.perf_counter() - started
+    codes = np.bincount(emb["code"])
+    valid = int(db.cycle.valid.sum())
+    log(f"database {name}: {arr.n_frames} frames, {len(clips)} clips, {valid} candidate windows, "
+        f"{int((codes > 0).sum())} codes; embed {t_embed:.1f} s, total {elapsed:.1f} s")
+    return {"frames": arr.n_frames, "clips": len(clips), "candidate_windows": valid,
+            "codes_used": int((codes > 0).sum()), "build_seconds": round(elapsed, 2)}
+
+
+def character_manifest(ckpt: dict, name: str) -> dict:
+    meta = ckpt["character_data"][name]
+    spec = next(c for c in ckpt["characters"] if c["name"] == name)
+    return {"fps": meta["fps"], "window": meta["window"], "n_channels": spec["n_channels"],
+            "window_seconds": ckpt["model_config"]["window_seconds"],
+            "pose_size": spec["pose_size"], "skeleton": meta["skeleton"],
+            "skeleton_info": meta["skeleton_info"], "velocity_norm": meta["velocity_norm"],
+            "pose_norm": meta["pose_norm"], "encoder": f"model/{name}/encoder.onnx",
+            "avgpose": f"model/{name}/avgpose.onnx"}
+
+
+def _versions() -> dict[str, str]:
+    import faiss
+    import onnx
+    import onnxruntime
+
+    return {"phasematch": __version__, "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__, "faiss": faiss.__version__,
+            "numpy": np.__version__}
+
+
+def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
+                    checkpoint: str | os.PathLike | None = None,
+                    source_bundle: str | os.PathLike | None = None,
+                    window_config: WindowConfig = WindowConfig(),
+                    match_config: MatchConfig = MatchConfig(), on_error: str = "raise",
+                    log: Callable[[str], None] = print, progress: bool = False,
+                    verify_sample: int = 50, threads: int = 2) -> dict:
+    """Model + databases into a temporary directory, verify, then publish at `out`.
+
+    The model comes from a training checkpoint (exported to ONNX here) or, for a
+    reindex, from an existing bundle (its ONNX files are reused, no torch needed).
+    """
+    from phasematch.bundle import read_manifest
+    from phasematch.engine import verify_bundle
+    from phasematch.exporter.runtime import LoadedExport
+
+    if (checkpoint is None) == (source_bundle is None):
+        raise ValueError("give exactly one of checkpoint and source_bundle")
+    out = Path(out)
+    remove_stale_temporaries(out)
+    if checkpoint is not None:
+        from phasematch.database_builder.train import load_checkpoint
+
+        ckpt = load_checkpoint(checkpoint)
+        char_meta = {name: character_manifest(ckpt, name) for name in ckpt["character_data"]}
+        history = ckpt.get("metrics") or []
+        training = {"model_config": ckpt["model_config"], "train_config": ckpt["train_config"],
+                    "step": ckpt["step"], "epoch": ckpt["epoch"],
+                    "metrics": history[-1] if history else None}
+    else:
+        old = read_manifest(Path(source_bundle))
+        char_meta, training = old["characters"], old["training"]
+    datas = {name: load_for_model(char_meta, name, folder, on_error=on_error)
+             for name, folder in characters.items()}
+    tmp = temporary_dir(out)
+    try:
+        if checkpoint is not None:
+            from phasematch.exporter.export import export_checkpoint
+
+            export_checkpoint(checkpoint, tmp / "model", log=log)
+        else:
+            shutil.copytree(Path(source_bundle) / "model", tmp / "model")
+        export = LoadedExport(tmp / "model", threads=threads)
+        databases = {name: write_database(tmp, char_meta[name], export.encoder(name), data,
+                                          window_config=window_config, match_config=match_config,
+                                          log=log, progress=progress)
+                     for name, data in datas.items()}
+        manifest = {
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "versions": _versions(),
+            "characters": char_meta,
+            "databases": databases,
+            "training": training,
+            "window_config": asdict(window_config),
+            "match_config": asdict(match_config),
+        }
+        manifest = write_manifest(tmp, manifest)
+        report = verify_bundle(tmp, sample=verify_sample)
+        log(f"verified: {report['summary']}")
+        publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log(f"published {out} (bundle {manifest['bundle_hash'][:12]})")
+    return manifest

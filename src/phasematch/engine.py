@@ -1,0 +1,357 @@
+"""A loaded bundle that embeds pose windows and matches them: the runtime core.
+
+Used by the server, the in-process replay and evaluation; numpy, onnxruntime and
+faiss only (never torch). The server wraps `Engine.match` in HTTP; nothing here
+knows about HTTP.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from phasematch.bundle import BundleError, load_array, read_manifest, verify_files
+from phasematch.matching import (
+    Match,
+    MatchConfig,
+    MatchIndex,
+    Query,
+    cost_terms,
+    index_load,
+    index_search,
+    oracle_search,
+    query_from_embedding,
+    query_from_sequence,
+)
+from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
+
+EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
+
+
+class MatchRequestError(ValueError):
+    """A request the engine cannot answer; `code` is a short machine-readable reason."""
+
+    def __init__(self, code: str, detail: str):
+        super().__init__(detail)
+        self.code = code
+        self.detail = detail
+
+
+@dataclass
+class Embedding:
+    phase: float  # cycles at the window's pivot (centre) frame
+    frequency: float  # Hz
+    amplitude: np.ndarray  # (L, 2)
+    code: int
+    manifold: np.ndarray  # (L,) P at the pivot
+    phase_now: float  # advanced to the window's last frame
+
+
+@dataclass
+class Character:
+    name: str
+    fps: float
+    window: int  # T frames
+    skeleton: Skeleton
+    info: SkeletonInfo
+    encoder: object  # exporter.runtime.OnnxEncoder
+    avgpose: object
+    pose_norm: Normalizer
+
+
+@dataclass
+class Clip:
+    name: str
+    start: int
+    frames: int
+    fps: float
+    mirrored: bool
+    labels: dict
+
+
+@dataclass
+class Database:
+    name: str
+    index: MatchIndex
+    clips: list[Clip]
+    clip_starts: np.ndarray
+    embedding: dict[str, np.ndarray]
+    rotations: np.ndarray  # (F, J, 4) float32, memory-mapped
+    translations: np.ndarray  # (F, J, 3) float32, memory-mapped
+    root_speed: np.ndarray  # (F,)
+
+    @property
+    def fps(self) -> float:
+        return self.index.database.fps
+
+    def locate(self, frame: float) -> tuple[int, float]:
+        """Global database frame -> (clip index, frame within the clip)."""
+        c = int(np.searchsorted(self.clip_starts, int(np.floor(frame)), side="right") - 1)
+        return c, float(frame - self.clip_starts[c])
+
+    def global_frame(self, clip: int, frame: float) -> float:
+        if not 0 <= clip < len(self.clips):
+            raise MatchRequestError("unknown_clip", f"clip index {clip} is outside 0..{len(self.clips) - 1}")
+        if not 0 <= frame < self.clips[clip].frames:
+            raise MatchRequestError("bad_frame", f"frame {frame} is outside clip "
+                                    f"{self.clips[clip].name!r} (0..{self.clips[clip].frames - 1})")
+        return self.clip_starts[clip] + frame
+
+
+@dataclass
+class Result:
+    clip: str
+    clip_index: int
+    frame: float  # first database frame, within the clip
+    frames: np.ndarray  # fractional frames within the clip, one per output frame
+    playback_rate: float
+    cost: dict[str, float]
+    next_frame: float  # within the clip: where the following segment continues
+
+
+@dataclass
+class MatchAnswer:
+    results: list[Result]
+    query: dict
+    scaled: bool
+    pose_used: bool
+    timings: dict = field(default_factory=dict)
+
+
+class Engine:
+    def __init__(self, path: str | Path, *, threads: int = 1, verify_hashes: bool = True):
+        from phasematch.exporter.runtime import LoadedExport
+
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path)
+        verify_files(self.path, self.manifest, hashes=verify_hashes)
+        self.version = self.manifest["bundle_hash"]
+        try:
+            export = LoadedExport(self.path / "model", threads=threads)
+        except Exception as exc:
+            raise BundleError(f"{self.path / 'model'}: {exc}") from None
+        self.match_config = MatchConfig(**self.manifest["match_config"])
+        self.characters: dict[str, Character] = {}
+        for name, meta in self.manifest["characters"].items():
+            try:
+                encoder, avgpose = export.encoder(name), export.avgpose(name)
+            except Exception as exc:
+                raise BundleError(f"{self.path}: cannot load the ONNX files of {name!r} ({exc})") from None
+            skeleton = Skeleton.from_dict(meta["skeleton"])
+            self.characters[name] = Character(
+                name=name, fps=float(meta["fps"]), window=int(meta["window"]), skeleton=skeleton,
+                info=SkeletonInfo.from_dict(meta["skeleton_info"]), encoder=encoder,
+                avgpose=avgpose, pose_norm=Normalizer.from_dict(meta["pose_norm"]))
+        self.databases: dict[str, Database] = {}
+        for name in self.manifest["databases"]:
+            self.databases[name] = self._load_database(name)
+
+    def _load_database(self, name: str) -> Database:
+        root = self.path / "databases" / name
+        try:
+            index = index_load(root / "matching")
+        except (OSError, ValueError, RuntimeError, KeyError) as exc:
+            raise BundleError(f"{root / 'matching'}: cannot load the index ({exc})") from None
+        n = index.database.frequency.shape[0]
+        try:
+            clips_raw = json.loads((root / "clips.json").read_text())
+            clips = [Clip(c["name"], int(c["start"]), int(c["frames"]), float(c["fps"]),
+                          bool(c["mirrored"]), dict(c["labels"])) for c in clips_raw]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise BundleError(f"{root / 'clips.json'}: unreadable clip table ({exc})") from None
+        if sum(c.frames for c in clips) != n:
+            raise BundleError(f"{root}: clip table covers {sum(c.frames for c in clips)} frames, "
+                              f"the index {n}")
+        L = self.manifest["training"]["model_config"]["latent_channels"]
+        shapes = {"phase": (n,), "frequency": (n,), "amplitude": (n, L, 2), "code": (n,),
+                  "manifold": (n, L)}
+        embedding = {k: load_array(root / "embedding" / f"{k}.npy", shape=shapes[k]) for k in EMBEDDING_KEYS}
+        J = self.characters[name].skeleton.n_joints
+        rotations = load_array(root / "motion" / "rotations.npy", dtype=np.float32, shape=(n, J, 4), mmap=True)
+        translations = load_array(root / "motion" / "translations.npy", dtype=np.float32,
+                                  shape=(n, J, 3), mmap=True)
+        root_speed = load_array(root / "motion" / "root_speed.npy", shape=(n,))
+        for key, rows in (("cycle", index.database.cycle.vectors), ("fixed", index.database.fixed.vectors)):
+            if rows.shape[0] != n:
+                raise BundleError(f"{root}: {key} windows have {rows.shape[0]} rows, frames {n}")
+        for mode, mi in index.modes.items():
+            valid = index.database.windows(mi.scaled).valid
+            if mi.ivf.ntotal != int(valid.sum()):
+                raise BundleError(f"{root}: index {mode} has {mi.ivf.ntotal} rows, "
+                                  f"{int(valid.sum())} candidate windows")
+        return Database(name, index, clips, np.array([c.start for c in clips]), embedding,
+                        rotations, translations, root_speed)
+
+    # ------------------------------------------------------------ embedding
+
+    def character(self, name: str) -> Character:
+        try:
+            return self.characters[name]
+        except KeyError:
+            raise MatchRequestError("unknown_character", f"unknown character {name!r}; "
+                                    f"known: {', '.join(self.characters)}") from None
+
+    def database(self, name: str) -> Database:
+        try:
+            return self.databases[name]
+        except KeyError:
+            raise MatchRequestError("unknown_database", f"unknown database {name!r}; "
+                                    f"known: {', '.join(self.databases)}") from None
+
+    def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
+        """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
+        ch = self.character(character)
+        positions = np.asarray(positions, dtype=np.float64)
+        J = ch.skeleton.n_joints
+        if positions.ndim != 3 or positions.shape[1:] != (J, 3):
+            raise MatchRequestError("bad_shape", f"positions must be frames x {J} joints x 3 for "
+                                    f"{character!r}, got {'x'.join(map(str, positions.shape))}")
+        if not np.isfinite(positions).all():
+            raise MatchRequestError("not_finite", "positions contain NaN or infinity")
+        if not (np.isfinite(fps) and 0.5 * ch.fps <= fps <= 4 * ch.fps):
+            raise MatchRequestError("bad_fps", f"fps {fps:g} is unusable for {character!r}; send "
+                                    f"{ch.fps:g} fps (accepted {0.5 * ch.fps:g} to {4 * ch.fps:g})")
+        need = int(np.ceil((ch.window - 1) * fps / ch.fps)) + 1
+        if positions.shape[0] < need:
+            raise MatchRequestError("too_few_frames", f"need at least {need} frames (one second "
+                                    f"at {fps:g} fps), got {positions.shape[0]}")
+        if abs(fps - ch.fps) > 1e-6:
+            positions = resample_positions(positions, fps, ch.fps)
+        # Two extra frames where available make the edge velocities central differences.
+        tail = positions[-min(len(positions), ch.window + 2):]
+        feats = compute_features(tail, ch.info, ch.skeleton.parents, ch.fps)
+        vel = feats.velocities.reshape(len(tail), -1)[-ch.window:]  # (T, C)
+        return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
+
+    def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
+        ch = self.character(character)
+        window = self.velocity_window(character, positions, fps)
+        out = ch.encoder.encode(window[None])
+        phase, freq = float(out["phase"][0]), float(out["frequency"][0])
+        half = ch.window // 2
+        return Embedding(phase=phase, frequency=freq, amplitude=out["amplitude"][0],
+                         code=int(out["code"][0]), manifold=out["manifold"][0],
+                         phase_now=float((phase + freq * half / ch.fps) % 1.0))
+
+    # ------------------------------------------------------------ matching
+
+    def start_pose(self, db: Database, start: tuple[int, float] | None) -> np.ndarray | None:
+        """J of the target frame the client is playing (or will play next)."""
+        if start is None:
+            return None
+        g = db.global_frame(int(start[0]), float(start[1]))
+        return np.asarray(db.index.database.pose[int(round(min(g, db.clip_starts[start[0]]
+                                                           + db.clips[start[0]].frames - 1)))])
+
+    def match_query(self, db: Database, query: Query, start: tuple[int, float] | None,
+                    k: int = 1, exact: bool = False) -> list[Result]:
+        pose = self.start_pose(db, start)
+        if k == 1:
+            found = index_search(db.index, query, pose, exact=exact)
+            matches = [found] if found is not None else []
+        else:
+            matches = top_k(db.index, query, pose, k)
+        return [self._result(db, m) for m in matches]
+
+    def _result(self, db: Database, m: Match) -> Result:
+        clip, local = db.locate(m.frame)
+        start = db.clip_starts[clip]
+        return Result(
+            clip=db.clips[clip].name, clip_index=clip, frame=local,
+            frames=np.asarray(m.frames) - start, playback_rate=float(m.rate),
+            cost={"total": float(m.cost), "phase": float(m.phase_cost), "pose": float(m.pose_cost),
+                  "frequency": float(m.frequency_cost)},
+            next_frame=float(m.frame + len(m.frames) * m.rate - start))
+
+    def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
+              start: tuple[int, float] | None = None, frequency_scaling: bool = True,
+              k: int = 1) -> MatchAnswer:
+        """A window of the source character (last frame = now) -> what the target plays next."""
+        db = self.database(database)
+        emb = self.embed(character, positions, fps)
+        ch = self.character(character)
+        query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
+                                     db.index.database.window_config, scaled=frequency_scaling)
+        results = self.match_query(db, query, start, k)
+        return MatchAnswer(results=results, scaled=frequency_scaling, pose_used=start is not None,
+                           query={"phase": emb.phase_now, "frequency": query.frequency,
+                                  "code": emb.code, "cycle_frames": query.frames})
+
+    def embed_clip_frames(self, character: str, positions: np.ndarray, batch: int = 1024) -> dict:
+        """Centred-window embedding of every frame of a whole clip (offline, Algorithm 1)."""
+        ch = self.character(character)
+        feats = compute_features(positions, ch.info, ch.skeleton.parents, ch.fps)
+        vel = feats.velocities.reshape(len(positions), -1).astype(np.float32)  # (F, C)
+        half = ch.window // 2
+        idx = np.clip(np.arange(len(vel))[:, None] + np.arange(-half, half + 1)[None], 0, len(vel) - 1)
+        parts = []
+        for s in range(0, len(vel), batch):
+            parts.append(ch.encoder.encode(np.ascontiguousarray(vel[idx[s:s + batch]].transpose(0, 2, 1))))
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def offline_query(self, character: str, database: str, emb: dict, frame: int,
+                      scaled: bool = True) -> Query:
+        ch = self.character(character)
+        return query_from_sequence(emb["phase"], emb["frequency"], emb["amplitude"], ch.fps, frame,
+                                   self.database(database).index.database.window_config, scaled=scaled)
+
+
+def top_k(index: MatchIndex, query: Query, pose: np.ndarray | None, k: int) -> list[Match]:
+    """The k best windows by the exact cost (brute force; k > 1 is for inspection)."""
+    from phasematch.matching.cost import _match_make
+
+    db = index.database
+    windows = db.windows(query.scaled)
+    phase, pose_c, freq, eligible = cost_terms(query, pose, windows.vectors, db.pose, db.frequency,
+                                               index.config)
+    cost = phase + pose_c + freq
+    cost[~(eligible & windows.valid)] = np.inf
+    order = np.argsort(cost, kind="stable")[:k]
+    return [_match_make(db, query, int(i), phase[i], pose_c[i], freq[i]) for i in order if np.isfinite(cost[i])]
+
+
+def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:
+    """Linear resampling of positions (F, J, 3) to another rate, ending on the last frame."""
+    duration = (len(positions) - 1) / fps
+    n = int(np.floor(duration * target + 1e-9)) + 1
+    t = duration - np.arange(n)[::-1] / target  # aligned so the last sample is "now"
+    u = t * fps
+    lo = np.clip(np.floor(u).astype(int), 0, len(positions) - 1)
+    hi = np.minimum(lo + 1, len(positions) - 1)
+    w = (u - lo)[:, None, None]
+    return positions[lo] * (1 - w) + positions[hi] * w
+
+
+def verify_bundle(path: str | Path, *, sample: int = 50, seed: int = 0) -> dict:
+    """Full check: checksums, shapes, counts, ONNX files, and searches against the oracle."""
+    engine = Engine(path, verify_hashes=True)
+    rng = np.random.default_rng(seed)
+    report = {"databases": {}}
+    for name, db in engine.databases.items():
+        emb = db.embedding
+        fps = db.fps
+        frames = rng.choice(len(emb["phase"]), min(sample, len(emb["phase"])), replace=False)
+        agree, total = 0, 0
+        for i, f in enumerate(frames):
+            scaled = bool(i % 2 == 0)
+            query = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
+                                         emb["amplitude"][f], fps, db.index.database.window_config,
+                                         scaled=scaled)
+            pose = db.index.database.pose[rng.integers(len(emb["phase"]))] if i % 4 < 2 else None
+            got = index_search(db.index, query, pose)
+            want = oracle_search(db.index.database, query, pose, db.index.config)
+            total += 1
+            if (got is None) == (want is None) and (got is None or got.frame == want.frame
+                                                     or got.cost <= want.cost * (1 + 1e-6)):
+                agree += 1
+        report["databases"][name] = {"searches": total, "agree": agree}
+        if agree < total:
+            raise BundleError(f"{path}: database {name!r}: index disagrees with the oracle on "
+                              f"{total - agree} of {total} sample searches")
+    report["summary"] = ", ".join(f"{n}: {r['agree']}/{r['searches']} searches match the oracle"
+                                  for n, r in report["databases"].items())
+    report["bundle_hash"] = engine.version
+    return report
