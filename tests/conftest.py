@@ -39,3 +39,25 @@ def synth_dirs(tmp_path_factory) -> dict[str, Path]:
         dirs[character] = root / character
         write_dataset(dirs[character], character, clips=6, seed=7)
     return dirs
+
+
+@pytest.fixture(scope="session")
+def tiny_model(synth_dirs, tmp_path_factory) -> Path:
+    """A VQ-PAE trained for a few steps on the synthetic biped and quadruped."""
+    from phasematch.database_builder.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("model") / "model.pt"
+    train(TrainConfig(characters={"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
+                      out=str(out), epochs=1, steps_per_epoch=60, progress=False), log=lambda m: None)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(synth_dirs, tiny_model, tmp_path_factory) -> Path:
+    """A published bundle of both synthetic characters."""
+    from phasematch.database_builder.build import assemble_bundle
+
+    out = tmp_path_factory.mktemp("bundles") / "bundle"
+    assemble_bundle(out, {"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
+                    checkpoint=tiny_model, log=lambda m: None)
+    return out

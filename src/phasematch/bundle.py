@@ -55,10 +55,15 @@ def write_manifest(root: Path, manifest: dict[str, Any]) -> dict[str, Any]:
     manifest = dict(manifest)
     manifest["format"] = BUNDLE_FORMAT
     manifest["files"] = file_table(root)
-    digest = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()
-    manifest["bundle_hash"] = digest
+    manifest["bundle_hash"] = manifest_digest(manifest)
     _write_json(root / MANIFEST, manifest)
     return manifest
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """SHA-256 of the whole manifest but its own hash: an edit anywhere is caught."""
+    body = {k: v for k, v in manifest.items() if k != "bundle_hash"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -84,9 +89,8 @@ def read_manifest(root: Path) -> dict[str, Any]:
     files = manifest.get("files")
     if not isinstance(files, dict):
         raise BundleError(f"{path}: no file table")
-    digest = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
-    if manifest.get("bundle_hash") != digest:
-        raise BundleError(f"{path}: bundle_hash does not match the file table (manifest edited?)")
+    if manifest.get("bundle_hash") != manifest_digest(manifest):
+        raise BundleError(f"{path}: bundle_hash does not match the manifest's content (edited?)")
     return manifest
 
 

@@ -1,0 +1,146 @@
+"""Building, verifying, corrupting, reindexing and killing bundles."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from phasematch.bundle import MANIFEST, BundleError, read_manifest
+from phasematch.engine import Engine, verify_bundle
+
+
+def _cli(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "phasematch.cli", *args], capture_output=True,
+                          text=True, timeout=300, **kw)
+
+
+def test_bundle_manifest_describes_everything(tiny_bundle):
+    manifest = read_manifest(tiny_bundle)
+    assert manifest["format"] == "phasematch-bundle/1"
+    assert {"phasematch", "onnx", "faiss"} <= set(manifest["versions"])
+    assert set(manifest["characters"]) == {"biped", "quad"}
+    quad = manifest["characters"]["quad"]
+    assert quad["fps"] == 60 and quad["window"] == 61 and len(quad["skeleton"]["names"]) == 21
+    assert manifest["training"]["model_config"]["codebook_size"] == 32
+    for rel, entry in manifest["files"].items():
+        assert (tiny_bundle / rel).stat().st_size == entry["size"]
+    clips = json.loads((tiny_bundle / "databases" / "biped" / "clips.json").read_text())
+    assert len(clips) == 12 and sum(c["mirrored"] for c in clips) == 6
+    assert not any(p.suffix in (".pkl", ".pickle", ".pt") for p in tiny_bundle.rglob("*"))
+
+
+def test_arrays_load_without_pickle(tiny_bundle):
+    for path in tiny_bundle.rglob("*.npy"):
+        np.load(path, allow_pickle=False)
+
+
+def test_verify_passes_and_reports_oracle_agreement(tiny_bundle):
+    report = verify_bundle(tiny_bundle, sample=40)
+    for name, r in report["databases"].items():
+        assert r["agree"] == r["searches"] == 40, name
+    result = _cli("verify", str(tiny_bundle))
+    assert result.returncode == 0 and "OK" in result.stdout
+
+
+def _corrupt_copy(tiny_bundle, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_bundle, copy)
+    return copy
+
+
+def _flip_byte(path, offset=None):
+    data = bytearray(path.read_bytes())
+    i = len(data) // 2 if offset is None else offset
+    data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", ["flip_array", "flip_onnx", "truncate_index", "edit_manifest",
+                                    "delete_file", "extra_file"])
+def test_corruption_is_caught_by_verify_and_by_loading(damage, tiny_bundle, tmp_path):
+    copy = _corrupt_copy(tiny_bundle, tmp_path)
+    db = copy / "databases" / "quad"
+    if damage == "flip_array":
+        _flip_byte(db / "embedding" / "phase.npy")
+    elif damage == "flip_onnx":
+        _flip_byte(copy / "model" / "quad" / "encoder.onnx")
+    elif damage == "truncate_index":
+        index = next((db / "matching").glob("*.faiss"))
+        index.write_bytes(index.read_bytes()[: index.stat().st_size // 2])
+    elif damage == "edit_manifest":
+        manifest = json.loads((copy / MANIFEST).read_text())
+        manifest["characters"]["quad"]["fps"] = 30
+        (copy / MANIFEST).write_text(json.dumps(manifest))
+    elif damage == "delete_file":
+        (db / "clips.json").unlink()
+    elif damage == "extra_file":
+        (db / "stray.npy").write_bytes(b"x")
+    with pytest.raises(BundleError):
+        Engine(copy)
+    result = _cli("verify", str(copy))
+    assert result.returncode == 1 and "FAILED" in result.stderr
+
+
+def test_reindex_removes_clips_without_training(tiny_bundle, synth_dirs, tmp_path):
+    fewer = tmp_path / "quad-fewer"
+    fewer.mkdir()
+    for bvh in sorted(synth_dirs["quadruped"].glob("*.bvh"))[:3]:
+        os.symlink(bvh, fewer / bvh.name)
+    out = tmp_path / "reindexed"
+    result = _cli("reindex", str(tiny_bundle), "--character", f"quad={fewer}",
+                  "--character", f"biped={synth_dirs['biped']}", "--out", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    new = read_manifest(out)
+    assert new["databases"]["quad"]["clips"] == 6  # 3 clips and their mirrors
+    assert new["databases"]["biped"]["clips"] == 12
+    old = read_manifest(tiny_bundle)
+    assert new["files"]["model/quad/encoder.onnx"] == old["files"]["model/quad/encoder.onnx"]
+    Engine(out)
+
+
+def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):
+    result = _cli("reindex", str(tiny_bundle), "--character", f"quad={synth_dirs['quadruped']}",
+                  "--out", str(tmp_path / "x"))
+    assert result.returncode == 1 and "biped" in result.stderr
+
+
+def test_build_reports_unknown_character_and_empty_folder(tiny_model, synth_dirs, tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = _cli("build", "--model", str(tiny_model), "--character", f"cat={synth_dirs['biped']}",
+                  "--out", str(tmp_path / "b"), "--quiet")
+    assert result.returncode == 1 and "no character 'cat'" in result.stderr
+    result = _cli("build", "--model", str(tiny_model), "--character", f"quad={tmp_path / 'empty'}",
+                  "--out", str(tmp_path / "b"), "--quiet")
+    assert result.returncode != 0 and "no .bvh files" in result.stderr
+    assert not (tmp_path / "b").exists()
+
+
+def test_killed_builds_leave_the_old_bundle(tiny_bundle, tiny_model, synth_dirs, tmp_path):
+    out = tmp_path / "live"
+    shutil.copytree(tiny_bundle, out)
+    old_hash = read_manifest(out)["bundle_hash"]
+    rng = np.random.default_rng(0)
+    args = [sys.executable, "-m", "phasematch.cli", "build", "--model", str(tiny_model),
+            "--character", f"biped={synth_dirs['biped']}", "--character",
+            f"quad={synth_dirs['quadruped']}", "--out", str(out), "--quiet"]
+    for delay in rng.uniform(0.5, 6.0, size=4):
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        engine = Engine(out)  # loadable after every kill
+        if engine.version != old_hash:  # the kill came after the publish: a complete new bundle
+            verify_bundle(out, sample=5)
+            old_hash = engine.version
+        # Leftover temporaries are never at the bundle path and carry no valid manifest.
+        for tmp in tmp_path.glob(".live.tmp-*"):
+            with pytest.raises(BundleError):
+                Engine(tmp)
