@@ -109,12 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from phasematch.bundle import BundleError
     from phasematch.motion import BVHError, SkeletonError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (BVHError, SkeletonError, FileNotFoundError) as exc:
+    except (BVHError, SkeletonError, BundleError, FileNotFoundError) as exc:
         print(f"phasematch {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,1 @@
+"""Clients of the phasematch server: SDK, replay, load tester."""
