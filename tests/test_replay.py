@@ -1,0 +1,76 @@
+"""In-process replay: the game loop, the written BVH, inertialization."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from phasematch.clients.replay import EngineMatcher, load_source, run_replay, target_from_engine
+from phasematch.engine import Engine
+from phasematch.motion import read_bvh
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_bundle):
+    return Engine(tiny_bundle)
+
+
+def _source(synth_dirs):
+    return sorted(synth_dirs["biped"].glob("*.bvh"))[1]
+
+
+def _replay(engine, path, halflife=0.1, online=False):
+    motion = load_source(path, engine.character("biped").fps)
+    matcher = EngineMatcher(engine, "biped", "quad", motion.global_positions(), motion.fps, online=online)
+    target, clip_frames = target_from_engine(engine, "quad")
+    return motion, *run_replay(matcher, target, clip_frames, motion.n_frames, motion.fps, halflife=halflife)
+
+
+def test_replay_cli_writes_a_target_bvh_and_a_log(tiny_bundle, synth_dirs, tmp_path):
+    src = _source(synth_dirs)
+    out, log = tmp_path / "dog.bvh", tmp_path / "log.json"
+    result = subprocess.run([sys.executable, "-m", "phasematch.cli", "replay", str(src), "--target", "quad",
+                             "--bundle", str(tiny_bundle), "--out", str(out), "--log", str(log), "--fast"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    written = read_bvh(out)
+    source = read_bvh(src)
+    quad = Engine(tiny_bundle).character("quad").skeleton
+    assert written.skeleton.names == quad.names
+    assert written.n_frames == source.n_frames and written.fps == source.fps
+    segments = json.loads(log.read_text())["segments"]
+    assert sum(len(s["frames"]) for s in segments) >= source.n_frames
+    assert all({"clip", "playback_rate", "cost", "source_frame"} <= set(s) for s in segments)
+    assert [s["source_frame"] for s in segments] == sorted(s["source_frame"] for s in segments)
+
+
+def test_segments_play_their_frames_at_the_reported_rate(engine, synth_dirs):
+    _, _, segments = _replay(engine, _source(synth_dirs))
+    for seg in segments:
+        steps = np.diff(seg.frames)
+        if len(steps):
+            np.testing.assert_allclose(steps, seg.playback_rate, rtol=1e-9)
+        clip = engine.database("quad").clips[seg.clip_index]
+        assert seg.clip == clip.name and 0 <= seg.frames[0] < clip.frames
+
+
+def test_inertialization_smooths_transitions(engine, synth_dirs):
+    src = _source(synth_dirs)
+    jumps = {}
+    for halflife in (0.0, 0.15):
+        _, motion, segments = _replay(engine, src, halflife=halflife)
+        pos = motion.global_positions()
+        starts = np.cumsum([len(s.frames) for s in segments])[:-1]
+        starts = starts[starts < len(pos)]
+        step = np.linalg.norm(np.diff(pos, axis=0), axis=-1).mean(axis=1)  # mean joint step per frame
+        jumps[halflife] = step[starts - 1].mean()
+    assert jumps[0.15] < jumps[0.0]
+
+
+def test_online_replay_runs_the_servers_path(engine, synth_dirs):
+    source, motion, segments = _replay(engine, _source(synth_dirs), online=True)
+    assert motion.n_frames == source.n_frames and len(segments) > 1
