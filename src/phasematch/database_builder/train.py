@@ -189,7 +189,8 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     out = Path(cfg.out)
     log_path = out.with_suffix(".log.json")
     model = VQPAE(cfg.model, character_specs(prep.arrays)).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.learning_rate)
+    # foreach: one kernel per step for all parameters (the per-tensor loop costs on CPU)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.learning_rate, foreach=True)
     step, epoch, history = 0, 0, []
     if cfg.resume and out.exists():
         ckpt = load_checkpoint(out)
