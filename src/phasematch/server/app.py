@@ -1,0 +1,77 @@
+"""The app factory: `create_app(settings)`; uvicorn's factory mode calls it with none
+(settings from PHASEMATCH_* env vars). The bundle is loaded in the lifespan."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+
+from fastapi import FastAPI
+
+from phasematch.server.errors import install_handlers
+from phasematch.server.metrics import Metrics
+from phasematch.server.middleware import Guard
+from phasematch.server.routes import api_router, health
+from phasematch.server.schemas import MatchRequest
+from phasematch.server.settings import Settings
+from phasematch.server.state import ServerState
+
+log = logging.getLogger("phasematch.server")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        import faiss
+
+        faiss.omp_set_num_threads(settings.threads)
+        state.start()
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
+            loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(_sighup(state)))
+        yield
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
+            loop.remove_signal_handler(signal.SIGHUP)
+
+    state = ServerState(settings, metrics)
+    app = FastAPI(title="phasematch", version="1", lifespan=lifespan,
+                  description="Cross-morphology motion matching on a learned phase manifold.")
+    app.state.server = state
+    install_handlers(app)
+    app.include_router(api_router)
+    app.include_router(health.router)
+    app.add_middleware(Guard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
+    app.openapi = _openapi_with_match_request(app)
+    return app
+
+
+async def _sighup(state: ServerState) -> None:
+    from anyio import to_thread
+
+    try:
+        new, _ = await to_thread.run_sync(state.reload, None)
+        log.info("SIGHUP: reloaded bundle %s", new.version)
+    except Exception as exc:
+        log.error("SIGHUP: reload refused, the old bundle keeps serving: %s", exc)
+
+
+def _openapi_with_match_request(app: FastAPI):
+    """POST /v1/match reads its body itself (JSON or binary); add its JSON schema."""
+    original = app.openapi
+
+    def openapi():
+        if app.openapi_schema is None:
+            schema = original()
+            defs = MatchRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, sub in defs.pop("$defs", {}).items():
+                components.setdefault(name, sub)
+            components["MatchRequest"] = defs
+        return app.openapi_schema
+
+    return openapi

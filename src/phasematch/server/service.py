@@ -1,0 +1,114 @@
+"""The match and embed logic behind both request bodies (JSON and binary): requests in,
+plain dicts out (serialised once, by the route)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from phasematch.engine import MatchRequestError
+from phasematch.matching import query_from_embedding
+from phasematch.server.errors import ApiError
+from phasematch.server.schemas import MatchOptions
+from phasematch.server.state import Loaded, ServerState
+from phasematch.server.tokens import Continuation
+
+MAX_ABS_POSITION = 1e6  # larger coordinates are not motion capture (and overflow velocities)
+
+
+def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
+                    joints: list[str] | None) -> None:
+    ch = loaded.engine.character(character)
+    if joints is not None and list(joints) != ch.skeleton.names:
+        raise MatchRequestError("bad_joints", f"joint names do not match the skeleton of "
+                                f"{character!r} ({ch.skeleton.n_joints} joints: "
+                                f"{', '.join(ch.skeleton.names[:4])}, ...)")
+    if positions.size and np.isfinite(positions).all() and np.abs(positions).max() > MAX_ABS_POSITION:
+        raise MatchRequestError("out_of_range", f"positions exceed {MAX_ABS_POSITION:g} in magnitude")
+
+
+def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tuple[int, float] | None:
+    engine = loaded.engine
+    db = engine.database(opts.database)
+    engine.character(opts.character)
+    if opts.continuation is not None and opts.start is not None:
+        raise ApiError(422, "invalid_request", "give either continuation or start, not both")
+    if opts.continuation is not None:
+        c = state.signer.verify(opts.continuation, bundle=loaded.version, database=opts.database,
+                                character=opts.character)
+        if not 0 <= c.clip < len(db.clips):
+            raise ApiError(400, "bad_token", "the continuation token names a clip outside the database")
+        clip = c.clip
+        frame = min(max(c.frame, 0.0), db.clips[clip].frames - 1)  # the stream may end on the last frame
+        return clip, frame
+    if opts.start is None:
+        return None
+    clip = opts.start.clip
+    if isinstance(clip, str):
+        try:
+            clip = loaded.clip_ids[opts.database][clip]
+        except KeyError:
+            raise MatchRequestError("unknown_clip", f"no clip {opts.start.clip!r} in database "
+                                    f"{opts.database!r}") from None
+    return clip, float(opts.start.frame)
+
+
+def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict:
+    """Mirrors Engine.match, timed per stage for the metrics."""
+    loaded = state.current
+    engine = loaded.engine
+    start = resolve_start(state, loaded, opts)
+    check_positions(loaded, opts.character, positions, opts.joints)
+    db = engine.databases[opts.database]
+    ch = engine.characters[opts.character]
+    t0 = time.perf_counter()
+    emb = engine.embed(opts.character, positions, opts.fps)
+    if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
+        raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
+                                "embedding)")
+    query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
+                                 db.index.database.window_config, scaled=opts.frequency_scaling)
+    t1 = time.perf_counter()
+    results = engine.match_query(db, query, start, opts.k)
+    t2 = time.perf_counter()
+    m = state.metrics
+    m.engine.labels(opts.database, "embed").observe(t1 - t0)
+    m.engine.labels(opts.database, "search").observe(t2 - t1)
+    if not results:
+        raise MatchRequestError("no_match", f"no window of {opts.database!r} is within the "
+                                "frequency ratio of this query")
+    m.cost.labels(opts.database).observe(results[0].cost["total"])
+    best = results[0]
+    token = state.signer.issue(Continuation(
+        bundle=loaded.version, database=opts.database, character=opts.character,
+        clip=best.clip_index, frame=best.next_frame, issued=time.time()))
+    return {
+        "results": [{"clip": r.clip, "clip_index": r.clip_index, "frame": float(r.frame),
+                     "frames": np.asarray(r.frames, dtype=np.float64).round(4).tolist(),
+                     "next_frame": float(r.next_frame), "playback_rate": float(r.playback_rate),
+                     "cost": {k: float(v) for k, v in r.cost.items()}} for r in results],
+        "query": {"phase": float(emb.phase_now), "frequency": float(query.frequency),
+                  "code": int(emb.code), "cycle_frames": float(query.frames)},
+        "continuation": token,
+        "bundle": loaded.version,
+    }
+
+
+def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,
+          joints: list[str] | None) -> dict:
+    loaded = state.current
+    check_positions(loaded, character, positions, joints)
+    t0 = time.perf_counter()
+    emb = loaded.engine.embed(character, positions, fps)
+    state.metrics.engine.labels("-", "embed").observe(time.perf_counter() - t0)
+    values = [emb.phase, emb.phase_now, emb.frequency]
+    if not (np.isfinite(values).all() and np.isfinite(emb.amplitude).all()
+            and np.isfinite(emb.manifold).all()):
+        raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
+                                "embedding)")
+    return {"phase": float(emb.phase), "phase_now": float(emb.phase_now),
+            "frequency": float(emb.frequency), "code": int(emb.code),
+            "amplitude": np.asarray(emb.amplitude, dtype=np.float64).tolist(),
+            "manifold": np.asarray(emb.manifold, dtype=np.float64).tolist(),
+            "bundle": loaded.version}

@@ -1,0 +1,114 @@
+"""What the app holds between requests: the loaded bundle (swappable), the token signer,
+the metrics. Heavy objects are created in the lifespan (see app.py), never at import."""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from phasematch.bundle import BundleError
+from phasematch.engine import Engine
+from phasematch.matching import index_search, query_from_embedding
+from phasematch.server.metrics import Metrics
+from phasematch.server.settings import Settings
+from phasematch.server.tokens import TokenSigner
+
+log = logging.getLogger("phasematch.server")
+
+
+@dataclass
+class Loaded:
+    """One bundle and what the routes need beside it; replaced whole on reload."""
+
+    engine: Engine
+    path: Path
+    clip_ids: dict[str, dict[str, int]]  # database -> clip name -> index
+    probes: dict[str, object]  # database -> self-test Query
+    loaded_at: float = field(default_factory=time.time)
+
+    @property
+    def version(self) -> str:
+        return self.engine.version
+
+
+def load(path: str | Path, threads: int = 1) -> Loaded:
+    """Load and check a bundle (Engine verifies the checksums), then one self-test search
+    per database. Raises BundleError."""
+    engine = Engine(path, threads=threads)
+    clip_ids, probes = {}, {}
+    for name, db in engine.databases.items():
+        ids: dict[str, int] = {}
+        for i, clip in enumerate(db.clips):
+            ids.setdefault(clip.name, i)
+        clip_ids[name] = ids
+        emb = db.embedding
+        f = len(emb["phase"]) // 2
+        probes[name] = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
+                                            np.asarray(emb["amplitude"][f]), db.fps,
+                                            db.index.database.window_config, scaled=True)
+    loaded = Loaded(engine=engine, path=Path(path), clip_ids=clip_ids, probes=probes)
+    problem = self_test(loaded)
+    if problem:
+        raise BundleError(f"{path}: self-test failed: {problem}")
+    return loaded
+
+
+def self_test(loaded: Loaded) -> str | None:
+    """None when every database answers its probe query, else what went wrong."""
+    try:
+        for name, query in loaded.probes.items():
+            if index_search(loaded.engine.databases[name].index, query, None) is None:
+                return f"database {name!r} found no window for its probe query"
+    except Exception as exc:  # readiness reports, never raises
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+class ServerState:
+    def __init__(self, settings: Settings, metrics: Metrics):
+        self.settings = settings
+        self.metrics = metrics
+        if settings.secret is not None:
+            key = settings.secret.get_secret_value().encode()
+        else:
+            key = secrets.token_bytes(32)
+            log.warning("PHASEMATCH_SECRET is not set: continuation tokens are signed with a "
+                        "random per-process key and work only on this process; set one shared "
+                        "secret for several workers or replicas")
+        self.signer = TokenSigner(key, settings.token_ttl_s)
+        self.current: Loaded | None = None
+        self._reload_lock = threading.Lock()
+
+    def start(self) -> None:
+        if self.settings.bundle is None:
+            raise BundleError("no bundle: pass BUNDLE to `phasematch serve` or set PHASEMATCH_BUNDLE")
+        self.install(load(self.settings.bundle, self.settings.threads))
+
+    def install(self, loaded: Loaded) -> None:
+        self.current = loaded  # one reference assignment: requests in flight keep the old one
+        self.metrics.bundle(loaded.engine.manifest, loaded.version)
+
+    def reload(self, path: str | Path | None = None) -> tuple[Loaded, Loaded | None]:
+        """Load `path` (default: the bundle now served, re-read) and swap it in. Blocking;
+        call from a worker thread. Raises BundleError and keeps the old bundle."""
+        with self._reload_lock:
+            old = self.current
+            target = Path(path) if path is not None else (old.path if old else self.settings.bundle)
+            try:
+                new = load(target, self.settings.threads)
+            except BundleError:
+                self.metrics.reloads.labels(outcome="refused").inc()
+                raise
+            except Exception as exc:  # an unreadable path is a refused bundle too
+                self.metrics.reloads.labels(outcome="refused").inc()
+                raise BundleError(f"{target}: {type(exc).__name__}: {exc}") from None
+            self.install(new)
+            self.metrics.reloads.labels(outcome="ok").inc()
+            log.info("serving bundle %s from %s", new.version, target)
+            return new, old

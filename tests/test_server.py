@@ -1,0 +1,504 @@
+"""The HTTP service, end to end: real uvicorn processes on 127.0.0.1 serving a real bundle
+built from synthetic data. Bounded in requests and time; nothing asserts on speed."""
+
+from __future__ import annotations
+
+import base64
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+pytest.register_assert_rewrite("server_fixtures")
+from server_fixtures import ADMIN, SECRET, run_server  # noqa: E402
+
+from phasematch.motion import read_bvh
+from phasematch.server.binary import MEDIA_TYPE, encode_match
+from phasematch.server.tokens import Continuation, TokenSigner
+
+pytest_plugins = ["server_fixtures"]  # server_bundles, server_logs, server, api
+
+BIN = {"content-type": MEDIA_TYPE}
+
+
+def biped_clips(folder: Path) -> list[Path]:
+    files = sorted(Path(folder).glob("*.bvh"))
+    assert files, f"no BVH files in {folder}"
+    return files
+
+
+@pytest.fixture(scope="module")
+def biped_positions(server_bundles) -> np.ndarray:
+    """A biped clip that starts running (a steady gait from its first second)."""
+    files = biped_clips(server_bundles["biped"])
+    runs = [f for f in files if "_run-" in f.name and "mirror" not in f.name]
+    return read_bvh(runs[0] if runs else files[0]).global_positions()
+
+
+@pytest.fixture(scope="module")
+def info(api) -> dict:
+    return api.get("/v1/databases").json()
+
+
+def window(positions: np.ndarray, end: int, frames: int = 31) -> np.ndarray:
+    return positions[end - frames + 1:end + 1]
+
+
+def match_body(positions: np.ndarray, **kw) -> dict:
+    return {"character": "biped", "database": "quad", "fps": 30.0,
+            "positions": positions if isinstance(positions, list) else np.asarray(positions).tolist(),
+            **kw}
+
+
+def assert_error(response: httpx.Response, status: int, code: str) -> None:
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert set(body) == {"error", "detail"}, body
+    assert body["error"] == code, body
+    assert isinstance(body["detail"], str) and body["detail"]
+
+
+# ------------------------------------------------------------------ the basics
+
+
+def test_databases_lists_characters_databases_and_bundle(info, server_bundles):
+    manifest = json.loads((Path(server_bundles["bundle"]) / "manifest.json").read_text())
+    assert info["bundle"] == manifest["bundle_hash"]
+    assert info["format"] == manifest["format"]
+    assert set(info["characters"]) == {"biped", "quad"}
+    assert info["characters"]["biped"]["fps"] == 30.0
+    assert len(info["characters"]["biped"]["joints"]) > 0
+    assert info["databases"]["quad"]["clips"] == len(info["databases"]["quad"]["clip_names"]) > 0
+
+
+def test_biped_window_returns_a_quadruped_segment(api, info, biped_positions):
+    r = api.post("/v1/match", json=match_body(window(biped_positions, 60)))
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["bundle"] == info["bundle"]
+    assert isinstance(answer["continuation"], str)
+    assert set(answer["query"]) == {"phase", "frequency", "code", "cycle_frames"}
+    (best,) = answer["results"]
+    assert best["clip"] in info["databases"]["quad"]["clip_names"]
+    assert info["databases"]["quad"]["clip_names"][best["clip_index"]] == best["clip"]
+    assert set(best["cost"]) == {"total", "phase", "pose", "frequency"}
+    assert best["playback_rate"] > 0
+    frames = np.array(best["frames"])
+    assert len(frames) >= 2 and np.all(np.diff(frames) > 0)
+    assert frames[0] == pytest.approx(best["frame"])
+    assert best["next_frame"] > frames[-1]
+
+
+def test_match_returns_k_results_best_first(api, biped_positions):
+    r = api.post("/v1/match", json=match_body(window(biped_positions, 60), k=3))
+    assert r.status_code == 200, r.text
+    totals = [x["cost"]["total"] for x in r.json()["results"]]
+    assert len(totals) == 3 and totals == sorted(totals)
+
+
+def test_binary_body_gives_the_same_answer_as_json(api, biped_positions):
+    w = window(biped_positions, 90).astype(np.float32)
+    as_json = api.post("/v1/match", json=match_body(w.astype(np.float64))).json()
+    header = {"character": "biped", "database": "quad", "fps": 30.0}
+    as_binary = api.post("/v1/match", content=encode_match(header, w), headers=BIN)
+    assert as_binary.status_code == 200, as_binary.text
+    assert as_binary.json()["results"] == as_json["results"]
+    assert as_binary.json()["query"] == as_json["query"]
+
+
+def test_embed_returns_phase_frequency_code_amplitude_and_manifold(api, biped_positions):
+    r = api.post("/v1/embed", json={"character": "biped", "fps": 30,
+                                    "positions": window(biped_positions, 60).tolist()})
+    assert r.status_code == 200, r.text
+    e = r.json()
+    assert 0 <= e["phase"] < 1.0 + 1e-9 and e["frequency"] > 0
+    assert isinstance(e["code"], int)
+    assert len(e["manifold"]) == len(e["amplitude"]) > 0
+    assert all(len(a) == 2 for a in e["amplitude"])
+
+
+def test_health_readiness_and_metrics(api, info, biped_positions):
+    assert api.get("/healthz").json() == {"status": "ok"}
+    assert api.get("/readyz").json() == {"status": "ready", "bundle": info["bundle"]}
+    api.post("/v1/match", json=match_body(window(biped_positions, 60)))
+    text = api.get("/metrics").text
+    assert 'phasematch_requests_total{method="POST",route="/v1/match",status="200"}' in text
+    assert "phasematch_request_seconds_bucket" in text
+    assert 'phasematch_engine_seconds_count{database="quad",stage="search"}' in text
+    assert "phasematch_match_cost_bucket" in text
+    assert f'hash="{info["bundle"]}"' in text
+    assert api.get("/docs").status_code == 200
+    assert "/v1/match" in api.get("/openapi.json").json()["paths"]
+
+
+def test_server_process_never_imports_torch(server, server_bundles):
+    maps = Path(f"/proc/{server.proc.pid}/maps")
+    if maps.exists():
+        assert "torch" not in maps.read_text()
+    code = ("import sys\n"
+            "from fastapi.testclient import TestClient\n"
+            "from phasematch.server.app import create_app\n"
+            "from phasematch.server.settings import Settings\n"
+            f"app = create_app(Settings(bundle={str(server_bundles['bundle'])!r}))\n"
+            "with TestClient(app) as c:\n"
+            "    assert c.get('/readyz').status_code == 200\n"
+            "print('torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+# ------------------------------------------------------------------ streaming
+
+
+def stream(post, positions: np.ndarray, segments: int = 10, use_token: bool = True) -> list[dict]:
+    """Play `segments` segments: each window ends where the previous segment's output ended."""
+    end, token, out = 30, None, []
+    for _ in range(segments):
+        body = match_body(window(positions, end))
+        if use_token and token:
+            body["continuation"] = token
+        r = post(body)
+        assert r.status_code == 200, r.text
+        answer = r.json()
+        out.append(answer)
+        token = answer["continuation"]
+        end += len(answer["results"][0]["frames"])
+        assert end < len(positions)
+    return out
+
+
+def test_streaming_with_the_token_continues_where_the_last_segment_ended(
+        api, biped_positions, server_bundles):
+    from phasematch.engine import Engine
+
+    answers = stream(lambda b: api.post("/v1/match", json=b), biped_positions)
+    engine = Engine(server_bundles["bundle"])  # in the test process: to recompute pose costs
+    db = engine.databases["quad"]
+    weight = engine.match_config.lambda_pose
+    end = 30 + len(answers[0]["results"][0]["frames"])
+    token_pose, free_pose, continued = [], [], 0
+    for prev, cur in zip(answers, answers[1:]):
+        p, c = prev["results"][0], cur["results"][0]
+        continued += c["clip_index"] == p["clip_index"] and abs(c["frame"] - p["next_frame"]) <= 2
+        clip = p["clip_index"]
+        j_start = engine.start_pose(db, (clip, min(p["next_frame"], db.clips[clip].frames - 1)))
+
+        def pose_cost(r):
+            j = db.index.database.pose[int(db.clip_starts[r["clip_index"]] + r["frame"])]
+            return weight * float(np.square(np.asarray(j, np.float64) - j_start).sum())
+
+        # The server used the pose of the frame the token names ...
+        assert c["cost"]["pose"] == pytest.approx(pose_cost(c), rel=1e-6, abs=1e-9)
+        # ... and no token (pose term off) lands further from it.
+        free = api.post("/v1/match", json=match_body(window(biped_positions, end))).json()
+        token_pose.append(c["cost"]["pose"])
+        free_pose.append(pose_cost(free["results"][0]))
+        end += len(c["frames"])
+    assert all(t <= f + 1e-6 for t, f in zip(token_pose, free_pose)), (token_pose, free_pose)
+    assert sum(token_pose) < sum(free_pose) or sum(free_pose) == 0, (token_pose, free_pose)
+    print(f"continued in place: {continued}/9; pose cost with token {sum(token_pose):.3f}, "
+          f"without {sum(free_pose):.3f}")
+    # The token carries exactly (clip, next_frame): an explicit start gives the same answer.
+    p = answers[3]["results"][0]
+    end = 30 + sum(len(a["results"][0]["frames"]) for a in answers[:4])
+    body = match_body(window(biped_positions, end))
+    by_start = api.post("/v1/match", json={**body, "start": {"clip": p["clip"], "frame": p["next_frame"]}})
+    by_index = api.post("/v1/match", json={**body, "start": {"clip": p["clip_index"],
+                                                             "frame": p["next_frame"]}})
+    assert by_start.json()["results"] == answers[4]["results"] == by_index.json()["results"]
+
+
+def test_a_stream_alternated_over_two_processes_gives_the_same_answers(
+        api, server_bundles, server_logs, biped_positions):
+    one = stream(lambda b: api.post("/v1/match", json=b), biped_positions)
+    with run_server(server_bundles["bundle"], server_logs, admin=None) as other, other.client() as b:
+        clients = [api, b]
+        calls = iter(range(100))
+        two = stream(lambda body: clients[next(calls) % 2].post("/v1/match", json=body),
+                     biped_positions)
+        assert_error(b.post("/v1/admin/reload", headers={"Authorization": f"Bearer {ADMIN}"}),
+                     404, "admin_disabled")
+    assert [a["results"] for a in one] == [a["results"] for a in two]
+
+
+def test_serve_with_two_workers_shares_one_generated_secret(server_bundles, server_logs,
+                                                            biped_positions):
+    with run_server(server_bundles["bundle"], server_logs, secret=None, admin=None,
+                    workers=2) as s:
+        # A new connection per request: the kernel spreads them over both workers; a token
+        # signed by one worker must be accepted by the other.
+        answers = stream(lambda b: httpx.post(s.url + "/v1/match", json=b, timeout=30.0),
+                         biped_positions, segments=8)
+    assert len(answers) == 8
+
+
+# ------------------------------------------------------------------ hot reload
+
+
+def test_hot_reload_under_load_fails_no_request_and_switches_bundles(
+        server_bundles, server_logs, biped_positions):
+    new_hash = json.loads((Path(server_bundles["bundle2"]) / "manifest.json").read_text())["bundle_hash"]
+    body = encode_match({"character": "biped", "database": "quad", "fps": 30.0},
+                        window(biped_positions, 60).astype(np.float32))
+    with run_server(server_bundles["bundle"], server_logs) as s, s.client() as admin:
+        old_hash = admin.get("/readyz").json()["bundle"]
+        assert old_hash != new_hash
+        seen: list[list[tuple[int, str]]] = [[], []]
+        stop = threading.Event()
+
+        def load(i: int) -> None:
+            after = 0  # requests sent once the reload has been answered
+            with s.client() as c:
+                for _ in range(1000):  # bounded; normally far fewer
+                    try:
+                        r = c.post("/v1/match", content=body, headers=BIN)
+                        seen[i].append((r.status_code, r.json().get("bundle", r.text)))
+                    except httpx.HTTPError as exc:
+                        seen[i].append((-1, repr(exc)))
+                    after += stop.is_set()
+                    if after >= 20:
+                        break
+
+        threads = [threading.Thread(target=load, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        try:
+            while sum(map(len, seen)) < 20:
+                time.sleep(0.02)
+            assert_error(admin.post("/v1/admin/reload", json={"bundle": str(server_bundles["bundle2"])}),
+                         401, "unauthorized")
+            assert_error(admin.post("/v1/admin/reload", headers={"Authorization": "Bearer wrong"},
+                                    json={"bundle": str(server_bundles["bundle2"])}),
+                         403, "forbidden")
+            auth = {"Authorization": f"Bearer {ADMIN}"}
+            r = admin.post("/v1/admin/reload", headers=auth, json={"bundle": str(server_bundles["bundle2"])})
+            assert r.status_code == 200, r.text
+            assert r.json()["bundle"] == new_hash and r.json()["previous"] == old_hash
+            # A bundle that fails verification is refused; the new one keeps serving.
+            refused = admin.post("/v1/admin/reload", headers=auth, json={"bundle": str(s.log)})
+            assert_error(refused, 409, "bundle_refused")
+            time.sleep(0.2)
+            stop.set()
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(timeout=120)
+        assert admin.get("/readyz").json()["bundle"] == new_hash
+        metrics = admin.get("/metrics").text
+    results = seen[0] + seen[1]
+    failed = [x for x in results if x[0] != 200]
+    assert not failed, failed[:5]
+    hashes = [h for _, h in results]
+    assert old_hash in hashes and new_hash in hashes
+    assert all(t[-1][1] == new_hash for t in seen)
+    assert 'phasematch_reloads_total{outcome="ok"} 1.0' in metrics
+
+
+def test_sighup_reloads_the_bundle_it_serves(server, api, info):
+    if not hasattr(signal, "SIGHUP"):
+        pytest.skip("no SIGHUP on this platform")
+    server.proc.send_signal(signal.SIGHUP)
+    deadline = time.monotonic() + 60
+    while 'phasematch_reloads_total{outcome="ok"}' not in api.get("/metrics").text:
+        assert server.proc.poll() is None, "the server died on SIGHUP"
+        assert time.monotonic() < deadline, "no reload after SIGHUP"
+        time.sleep(0.1)
+    assert api.get("/readyz").json()["bundle"] == info["bundle"]
+
+
+# ------------------------------------------------------------------ bad input
+
+
+@pytest.fixture(scope="module")
+def good(biped_positions) -> np.ndarray:
+    return window(biped_positions, 60)
+
+
+def raw_json(api, text: str) -> httpx.Response:
+    return api.post("/v1/match", content=text.encode(), headers={"content-type": "application/json"})
+
+
+def test_match_rejects_positions_with_the_wrong_number_of_joints(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good[:, :5])), 422, "bad_shape")
+
+
+def test_match_rejects_ragged_positions(api, good):
+    rows = good.tolist()
+    rows[3] = rows[3][:-1]
+    assert_error(api.post("/v1/match", json=match_body(rows)), 422, "bad_shape")
+
+
+def test_match_rejects_positions_that_are_not_frames_joints_xyz(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good[:, :, :2])), 422, "invalid_request")
+    assert_error(api.post("/v1/match", json=match_body(good[:, 0])), 422, "invalid_request")
+
+
+def test_match_rejects_fewer_frames_than_one_window(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good[-10:])), 422, "too_few_frames")
+
+
+def test_match_rejects_nan_positions(api, good):
+    rows = good.tolist()
+    rows[5][2][1] = float("nan")
+    text = json.dumps(match_body(rows))  # Python writes NaN, as many clients do
+    assert "NaN" in text
+    assert_error(raw_json(api, text), 422, "not_finite")
+    bad = good.astype(np.float32).copy()
+    bad[-1, 0, 0] = np.inf
+    r = api.post("/v1/match", content=encode_match({"character": "biped", "database": "quad",
+                                                    "fps": 30.0}, bad), headers=BIN)
+    assert_error(r, 422, "not_finite")
+
+
+def test_match_rejects_huge_coordinates(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good * 1e300)), 422, "out_of_range")
+
+
+def test_match_rejects_unknown_character_and_database(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good, character="cat")), 422,
+                 "unknown_character")
+    assert_error(api.post("/v1/match", json=match_body(good, database="cat")), 422,
+                 "unknown_database")
+
+
+def test_match_rejects_joint_names_that_do_not_match(api, good, info):
+    names = info["characters"]["biped"]["joints"]
+    assert api.post("/v1/match", json=match_body(good, joints=names)).status_code == 200
+    assert_error(api.post("/v1/match", json=match_body(good, joints=names[::-1])), 422, "bad_joints")
+
+
+def test_match_rejects_an_unusable_fps(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good, fps=500.0)), 422, "bad_fps")
+    assert_error(api.post("/v1/match", json=match_body(good, fps=0)), 422, "invalid_request")
+
+
+def test_match_rejects_a_body_larger_than_the_limit(api):
+    big = b"{" + b" " * (1 << 20) + b"}"
+    assert_error(api.post("/v1/match", content=big, headers={"content-type": "application/json"}),
+                 413, "body_too_large")
+
+    def chunks():  # no Content-Length: the limit applies to the bytes received
+        for _ in range(20):
+            yield b" " * (64 << 10)
+
+    assert_error(api.post("/v1/match", content=chunks(), headers=BIN), 413, "body_too_large")
+
+
+def test_match_rejects_a_malformed_binary_body(api, good):
+    body = encode_match({"character": "biped", "database": "quad", "fps": 30.0},
+                        good.astype(np.float32))
+    assert_error(api.post("/v1/match", content=b"XXXX" + body[4:], headers=BIN), 400, "bad_binary")
+    assert_error(api.post("/v1/match", content=body[:-4], headers=BIN), 400, "bad_binary")
+    assert_error(api.post("/v1/match", content=body[:6], headers=BIN), 400, "bad_binary")
+    assert_error(api.post("/v1/match", content=body[:8] + b"{x" + body[10:], headers=BIN), 422,
+                 "invalid_request")
+
+
+def test_match_rejects_other_media_types(api, good):
+    r = api.post("/v1/match", content=b"hello", headers={"content-type": "text/plain"})
+    assert_error(r, 415, "unsupported_media_type")
+
+
+def test_match_rejects_malformed_json_and_missing_fields(api):
+    assert_error(raw_json(api, "{not json"), 422, "invalid_request")
+    assert_error(api.post("/v1/match", json={"character": "biped"}), 422, "invalid_request")
+    assert_error(api.post("/v1/embed", json={"character": "biped"}), 422, "invalid_request")
+
+
+def test_match_rejects_an_unknown_start_clip_or_frame(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good, start={"clip": "nope", "frame": 0})),
+                 422, "unknown_clip")
+    assert_error(api.post("/v1/match", json=match_body(good, start={"clip": 0, "frame": 1e8})),
+                 422, "bad_frame")
+
+
+def test_match_rejects_too_many_results(api, good):
+    assert_error(api.post("/v1/match", json=match_body(good, k=11)), 422, "invalid_request")
+
+
+def test_unknown_routes_answer_in_the_error_shape(api):
+    assert_error(api.get("/v1/nothing"), 404, "not_found")
+    assert_error(api.get("/v1/match"), 405, "method_not_allowed")
+
+
+# ------------------------------------------------------------------ tokens
+
+
+def forge(info: dict, secret: str = SECRET, **kw) -> str:
+    fields = dict(bundle=info["bundle"], database="quad", character="biped", clip=0, frame=5.0,
+                  issued=time.time())
+    fields.update(kw)
+    return TokenSigner(secret.encode(), 60.0).issue(Continuation(**fields))
+
+
+def test_a_token_signed_with_the_server_secret_is_accepted(api, good, info):
+    r = api.post("/v1/match", json=match_body(good, continuation=forge(info)))
+    assert r.status_code == 200, r.text
+    assert r.json()["results"][0]["cost"]["pose"] >= 0
+
+
+def test_a_forged_token_is_refused(api, good, info):
+    r = api.post("/v1/match", json=match_body(good, continuation=forge(info, secret="x" * 32)))
+    assert_error(r, 400, "bad_token")
+
+
+def test_a_tampered_token_is_refused(api, good, info):
+    body, mac = forge(info).split(".")
+    payload = json.loads(base64.urlsafe_b64decode(body + "=" * (-len(body) % 4)))
+    payload["i"] = 1
+    edited = base64.urlsafe_b64encode(json.dumps(payload).encode()).rstrip(b"=").decode()
+    assert_error(api.post("/v1/match", json=match_body(good, continuation=f"{edited}.{mac}")),
+                 400, "bad_token")
+
+
+@pytest.mark.parametrize("token", ["", "abc", "a.b.c", "!!!.???", "e30.AAAA"])
+def test_a_malformed_token_is_refused(api, good, token):
+    assert_error(api.post("/v1/match", json=match_body(good, continuation=token)), 400, "bad_token")
+
+
+def test_a_stale_token_is_refused(api, good, info):
+    for token in (forge(info, issued=time.time() - 600), forge(info, bundle="0" * 64),
+                  forge(info, database="biped"), forge(info, character="quad"),
+                  forge(info, clip=10_000)):
+        assert_error(api.post("/v1/match", json=match_body(good, continuation=token)), 400,
+                     "bad_token")
+
+
+def test_token_and_start_together_are_refused(api, good, info):
+    r = api.post("/v1/match", json=match_body(good, continuation=forge(info),
+                                              start={"clip": 0, "frame": 0}))
+    assert_error(r, 422, "invalid_request")
+
+
+# ------------------------------------------------------------------ schema fuzzing
+
+schemathesis = pytest.importorskip("schemathesis")
+from hypothesis import HealthCheck, Phase, settings
+from schemathesis.checks import not_a_server_error
+
+
+@pytest.fixture(scope="module")
+def api_schema(server):
+    return schemathesis.openapi.from_url(server.url + "/openapi.json").include(
+        path_regex="^/v1/(match|embed|databases)$")
+
+
+fuzz = schemathesis.pytest.from_fixture("api_schema")
+
+
+@fuzz.parametrize()
+@settings(max_examples=30, deadline=None, derandomize=True, database=None,
+          phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+def test_no_client_input_produces_a_server_error(case):
+    response = case.call(timeout=30)
+    case.validate_response(response, checks=[not_a_server_error])
+    if response.status_code >= 400:
+        body = response.json()
+        assert set(body) == {"error", "detail"}, body

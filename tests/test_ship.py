@@ -1,0 +1,70 @@
+"""What ships: the demo's steps, the Dockerfile, the scripts its RUN steps call."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from phasematch.engine import Engine
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_demo_steps_build_a_servable_bundle(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "phasematch.cli", "demo", "--out", str(tmp_path), "--no-serve",
+         "--steps", "80", "--minutes", "2", "--clips", "3", "--quiet"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "curl" in result.stdout and "/docs" in result.stdout and "phasematch replay" in result.stdout
+    engine = Engine(tmp_path / "bundle")
+    assert set(engine.databases) == {"biped", "quadruped"}
+
+
+def _stages(text: str) -> dict[str, list[str]]:
+    stages, current = {}, None
+    for line in text.splitlines():
+        m = re.match(r"FROM\s+\S+\s+AS\s+(\w+)", line, re.I)
+        if m:
+            current = m.group(1)
+            stages[current] = []
+        elif current and line.strip() and not line.lstrip().startswith("#"):
+            stages[current].append(line.strip())
+    return stages
+
+
+def test_dockerfile_has_build_and_runtime_stages():
+    stages = _stages((REPO / "Dockerfile").read_text())
+    assert set(stages) == {"build", "runtime"}
+    build, runtime = stages["build"], stages["runtime"]
+    assert any("install.sh build" in s for s in build)
+    assert any("install.sh server" in s for s in runtime)
+    assert not any("install.sh build" in s for s in runtime)  # no torch at run time
+    user = [s for s in runtime if s.startswith("USER")]
+    assert user and user[-1] != "USER root"
+    assert any(s.startswith("HEALTHCHECK") for s in runtime)
+    assert any("healthcheck.py" in s for s in runtime)
+    entry = [s for s in runtime if s.startswith("ENTRYPOINT")]
+    assert entry == ['ENTRYPOINT ["phasematch", "serve", "/bundle"]']
+
+
+def test_every_run_step_calls_a_script_of_the_repo():
+    text = (REPO / "Dockerfile").read_text()
+    runs = [line.strip()[4:] for line in text.splitlines() if line.strip().startswith("RUN ")]
+    assert runs
+    for run in runs:
+        scripts = re.findall(r"scripts/[\w./-]+", run)
+        assert scripts or run.startswith(("useradd", "mkdir")), run
+        for script in scripts:
+            assert (REPO / script).is_file(), script
+
+
+def test_ci_and_readme_run_the_same_tests():
+    ci = (REPO / ".ci" / "run").read_text()
+    readme = (REPO / "README.md").read_text()
+    assert "python3 -m pytest -q" in ci and "python3 -m pytest -q" in readme
+    assert "scripts/install.sh" in ci
+    first_commands = re.findall(r"```bash\n(.*?)```", readme, re.S)[0].strip().splitlines()
+    assert first_commands == ["bash scripts/demo.sh", "python3 -m pytest -q"]
