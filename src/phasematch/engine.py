@@ -27,6 +27,7 @@ from phasematch.matching import (
     query_from_sequence,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
+from phasematch.motion.features import local_velocities
 
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
 
@@ -222,8 +223,8 @@ class Engine:
             positions = resample_positions(positions, fps, ch.fps)
         # Two extra frames where available make the edge velocities central differences.
         tail = positions[-min(len(positions), ch.window + 2):]
-        feats = compute_features(tail, ch.info, ch.skeleton.parents, ch.fps)
-        vel = feats.velocities.reshape(len(tail), -1)[-ch.window:]  # (T, C)
+        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
+        vel = vel.reshape(len(tail), -1)[-ch.window:]  # (T, C)
         return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
 
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:

@@ -36,6 +36,24 @@ def _horizontal_axes(up_axis: int) -> tuple[int, int]:
     return tuple(a for a in range(3) if a != up_axis)  # type: ignore[return-value]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross for (..., 3) arrays without its axis bookkeeping (hot on the server's path)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def time_derivative(x: np.ndarray, fps: float) -> np.ndarray:
+    """d/dt along axis 0: central differences inside, one-sided at the ends (np.gradient)."""
+    d = np.empty_like(x, dtype=np.float64)
+    d[1:-1] = (x[2:] - x[:-2]) * (0.5 * fps)
+    d[0] = (x[1] - x[0]) * fps
+    d[-1] = (x[-1] - x[-2]) * fps
+    return d
+
+
 def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     """Gaussian smoothing along axis 0 with edge padding (keeps the length)."""
     if sigma_frames <= 0 or x.shape[0] < 2:
@@ -69,7 +87,7 @@ def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.nda
     across = smooth(across, smooth_seconds * fps)
     up = np.zeros(3)
     up[info.up_axis] = 1.0
-    forward = np.cross(across, up)
+    forward = _cross(across, up)
     norm = np.linalg.norm(forward, axis=-1, keepdims=True)
     fallback = np.zeros(3)
     fallback[_horizontal_axes(info.up_axis)[1]] = 1.0
@@ -85,13 +103,21 @@ def to_character_frame(vectors: np.ndarray, facing: np.ndarray, up_axis: int) ->
     """
     up = np.zeros(3)
     up[up_axis] = 1.0
-    side = np.cross(up, facing)  # (F, 3), the character's left for a right-handed frame
+    side = _cross(up, facing)  # (F, 3), the character's left for a right-handed frame
     h0, h1 = _horizontal_axes(up_axis)
     out = np.empty_like(vectors)
     out[..., h0] = np.einsum("fjc,fc->fj", vectors, side)
     out[..., up_axis] = vectors[..., up_axis]
     out[..., h1] = np.einsum("fjc,fc->fj", vectors, facing)
     return out
+
+
+def local_velocities(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
+                     fps: float) -> np.ndarray:
+    """Only the network input: joint velocities (F, J, 3) in the character frame, units/s."""
+    positions = np.asarray(positions, dtype=np.float64)
+    facing = facing_directions(positions, info, parents, fps=fps)
+    return to_character_frame(time_derivative(positions, fps), facing, info.up_axis)
 
 
 def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
@@ -104,10 +130,10 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     root = positions[:, info.root].copy()
     root[:, up] = 0.0
     facing = facing_directions(positions, info, parents, fps=fps)
-    velocity = np.gradient(positions, axis=0) * fps  # (F, J, 3)
+    velocity = time_derivative(positions, fps)  # (F, J, 3)
     local_vel = to_character_frame(velocity, facing, up)
     local_pos = to_character_frame(positions - root[:, None, :], facing, up)
-    root_vel = np.gradient(root, axis=0) * fps
+    root_vel = time_derivative(root, fps)
     h0, h1 = _horizontal_axes(up)
     angle = np.unwrap(np.arctan2(facing[:, h0], facing[:, h1]))
     feet = np.asarray(info.feet, dtype=int)
@@ -118,7 +144,7 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
         velocities=local_vel.astype(np.float32),
         local_positions=local_pos.astype(np.float32),
         root_speed=np.linalg.norm(root_vel, axis=-1),
-        turning_rate=np.gradient(angle) * fps,
+        turning_rate=time_derivative(angle, fps),
         foot_heights=positions[:, feet, up],
         foot_speeds=np.linalg.norm(velocity[:, feet], axis=-1),
     )
