@@ -1,0 +1,168 @@
+"""The matching cost (DESIGN section 3) and its brute-force numpy oracle.
+
+cost_k = ||P_i - Q_k||^2 + lambda_pose ||J_start - J_k||^2
+         + lambda_frequency * max(f_i / f_k, f_k / f_i)
+over valid windows k with max(f_i / f_k, f_k / f_i) <= max_frequency_ratio.
+Without a start pose the pose term is 0; without frequency scaling the
+windows are fixed-length and there is neither a frequency term nor an
+exclusion.  Ties go to the lowest frame index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .windows import Query, WindowConfig, Windows, build_windows, frequency_clamp
+
+__all__ = [
+    "MatchConfig",
+    "MatchDatabase",
+    "Match",
+    "build_database",
+    "cost_terms",
+    "match_playback",
+    "oracle_search",
+]
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    lambda_pose: float = 0.5  # lambda1
+    lambda_frequency: float = 1.0  # lambda2
+    max_frequency_ratio: float = 1.5
+
+
+@dataclass
+class MatchDatabase:
+    """One target character's windows and per-frame arrays (parallel over frames)."""
+
+    cycle: Windows  # frequency-scaled windows
+    fixed: Windows  # fixed-length windows
+    frequency: np.ndarray  # (F,) float64, Hz, clamped
+    pose: np.ndarray  # (F, D) float32, J
+    clip_starts: np.ndarray  # (C,) int64
+    clip_lengths: np.ndarray  # (C,) int64
+    fps: float
+    window_config: WindowConfig
+
+    def windows(self, scaled: bool) -> Windows:
+        return self.cycle if scaled else self.fixed
+
+
+@dataclass
+class Match:
+    frame: int  # k, database frame where the window starts
+    cost: float
+    phase_cost: float
+    pose_cost: float
+    frequency_cost: float
+    rate: float  # L_k / L_i, database frames per output frame
+    cycle_frames: float  # L_k
+    query_frames: float  # L_i
+    frames: np.ndarray  # (round(L_i),) fractional database frames to play, k .. < k + L_k
+
+
+def build_database(
+    manifold: np.ndarray,
+    frequency: np.ndarray,
+    pose: np.ndarray,
+    clip_starts: np.ndarray,
+    clip_lengths: np.ndarray,
+    fps: float,
+    config: WindowConfig = WindowConfig(),
+) -> MatchDatabase:
+    cycle, fixed = build_windows(manifold, frequency, clip_starts, clip_lengths, fps, config)
+    return MatchDatabase(
+        cycle=cycle,
+        fixed=fixed,
+        frequency=frequency_clamp(frequency, config),
+        pose=np.ascontiguousarray(pose, dtype=np.float32),
+        clip_starts=np.asarray(clip_starts, dtype=np.int64),
+        clip_lengths=np.asarray(clip_lengths, dtype=np.int64),
+        fps=float(fps),
+        window_config=config,
+    )
+
+
+def cost_terms(
+    query: Query,
+    start_pose: np.ndarray | None,
+    vectors: np.ndarray,
+    poses: np.ndarray,
+    frequency: np.ndarray,
+    config: MatchConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(phase, pose, frequency, eligible) for rows of windows; (n,) each.
+
+    The single definition of the cost: the oracle and the index both call it,
+    so one frame gets bit-identical costs from either.
+    """
+    q = query.window.astype(np.float64)
+    phase = np.square(vectors.astype(np.float64) - q).sum(axis=1)
+    if start_pose is None:
+        pose = np.zeros_like(phase)
+    else:
+        j = np.asarray(start_pose, dtype=np.float64)
+        pose = config.lambda_pose * np.square(poses.astype(np.float64) - j).sum(axis=1)
+    if query.scaled:
+        ratio = np.maximum(query.frequency / frequency, frequency / query.frequency)
+        freq = config.lambda_frequency * ratio
+        eligible = ratio <= config.max_frequency_ratio
+    else:
+        freq = np.zeros_like(phase)
+        eligible = np.ones(phase.shape, dtype=bool)
+    return phase, pose, freq, eligible
+
+
+def match_playback(frame: int, cycle_frames: float, query_frames: float) -> tuple[float, np.ndarray]:
+    """Time warp: round(L_i) output frames covering k .. k + L_k at rate L_k / L_i."""
+    rate = cycle_frames / query_frames
+    count = max(1, int(round(query_frames)))
+    return rate, frame + np.arange(count) * rate
+
+
+def _match_make(database: MatchDatabase, query: Query, frame: int, phase: float, pose: float,
+                freq: float) -> Match:
+    cycle_frames = float(database.windows(query.scaled).frames[frame])
+    rate, frames = match_playback(frame, cycle_frames, query.frames)
+    return Match(frame=int(frame), cost=phase + pose + freq, phase_cost=phase, pose_cost=pose,
+                 frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
+                 query_frames=query.frames, frames=frames)
+
+
+def _query_check(database: MatchDatabase, query: Query, start_pose) -> None:
+    dim = database.windows(query.scaled).vectors.shape[1]
+    if query.window.shape != (dim,):
+        raise ValueError(f"query window has shape {query.window.shape}, database {dim}")
+    if start_pose is not None and np.shape(start_pose) != database.pose.shape[1:]:
+        raise ValueError(f"start pose has shape {np.shape(start_pose)}, database "
+                         f"{database.pose.shape[1:]}")
+
+
+def oracle_search(
+    database: MatchDatabase,
+    query: Query,
+    start_pose: np.ndarray | None = None,
+    config: MatchConfig = MatchConfig(),
+    *,
+    chunk: int = 16_384,
+) -> Match | None:
+    """Brute force over all valid windows, chunked; None when no window is eligible."""
+    _query_check(database, query, start_pose)
+    windows = database.windows(query.scaled)
+    best = (np.inf, -1, 0.0, 0.0, 0.0)
+    for s in range(0, windows.valid.size, chunk):
+        rows = slice(s, s + chunk)
+        phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[rows],
+                                                 database.pose[rows], database.frequency[rows],
+                                                 config)
+        cost = phase + pose + freq
+        cost[~(eligible & windows.valid[rows])] = np.inf
+        i = int(np.argmin(cost))
+        if cost[i] < best[0]:
+            best = (cost[i], s + i, phase[i], pose[i], freq[i])
+    if best[1] < 0:
+        return None
+    return _match_make(database, query, best[1], *best[2:])

@@ -1,0 +1,219 @@
+"""Control windows: the phase manifold over the next cycle (or fixed span).
+
+A window is P resampled at N evenly spaced times over one cycle (frequency
+scaling) or over a fixed duration T0 (no frequency scaling), flattened to
+N*L values.  Vectors are stored multiplied by sqrt(reference_samples / N), so
+that their squared L2 distance is the paper's 60-sample sum whatever N is:
+N only changes how accurately the sum over a cycle is sampled, never the
+weight of the phase term against the pose and frequency terms.
+
+Database windows and offline query windows follow Algorithm 1 (P of the
+actual coming frames, linear interpolation between frames); online query
+windows extrapolate one embedding, P(phi + s), assuming constant A and f.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "WindowConfig",
+    "Windows",
+    "Query",
+    "manifold_point",
+    "frequency_clamp",
+    "build_windows",
+    "query_from_embedding",
+    "query_from_sequence",
+]
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    samples: int = 16  # N, points per window (see README of the matching notes)
+    reference_samples: int = 60  # the phase term is scaled to a sum over this many samples
+    min_hz: float = 0.25  # frequencies are clamped to [min_hz, max_hz] everywhere
+    max_hz: float = 8.0
+    cycle_ratio_cap: float = 1.5  # within a cycle from k, f is clamped to f_k / cap .. f_k * cap
+    fixed_seconds: float = 1.0  # T0 of the no-frequency-scaling mode
+
+    @property
+    def scale(self) -> float:
+        return float(np.sqrt(self.reference_samples / self.samples))
+
+
+@dataclass
+class Windows:
+    """Per-frame windows of one mode (parallel arrays over database frames)."""
+
+    vectors: np.ndarray  # (F, N*L) float32, scaled by WindowConfig.scale
+    frames: np.ndarray  # (F,) float64, window length in frames (L_k, or T0 * fps)
+    valid: np.ndarray  # (F,) bool, window ends inside its clip
+    scaled: bool  # True: frequency-scaled cycle windows; False: fixed T0 windows
+
+
+@dataclass
+class Query:
+    """The control of one query frame i."""
+
+    window: np.ndarray  # (N*L,) float32, same scaling as Windows.vectors
+    frequency: float  # f_i, Hz, clamped
+    frames: float  # L_i in query frames (cycle, or T0 * fps_query)
+    scaled: bool
+    extrapolated: bool = False  # True: built from one embedding, not from coming frames
+
+
+def manifold_point(phase: np.ndarray, amplitude: np.ndarray) -> np.ndarray:
+    """P = A0 cos(2 pi phi) + A1 sin(2 pi phi); phase (...,), amplitude (..., L, 2) -> (..., L)."""
+    a = 2 * np.pi * np.asarray(phase, dtype=np.float64)[..., None]
+    amp = np.asarray(amplitude, dtype=np.float64)
+    return amp[..., 0] * np.cos(a) + amp[..., 1] * np.sin(a)
+
+
+def frequency_clamp(frequency, config: WindowConfig = WindowConfig()):
+    return np.clip(np.asarray(frequency, dtype=np.float64), config.min_hz, config.max_hz)
+
+
+def _clip_last(clip_starts: np.ndarray, clip_lengths: np.ndarray, n_frames: int) -> np.ndarray:
+    """(F,) index of the last frame of each frame's clip."""
+    starts = np.asarray(clip_starts, dtype=np.int64)
+    lengths = np.asarray(clip_lengths, dtype=np.int64)
+    if starts.size == 0 or lengths.sum() != n_frames or (lengths <= 0).any():
+        raise ValueError("clip table must cover all frames with positive lengths")
+    if not np.array_equal(starts, np.concatenate([[0], np.cumsum(lengths)[:-1]])):
+        raise ValueError("clips must be concatenated in order")
+    return np.repeat(starts + lengths - 1, lengths)
+
+
+def _cycle_frames(freq: np.ndarray, last: np.ndarray, starts: np.ndarray, fps: float,
+                  cap: float) -> np.ndarray:
+    """Fractional frames until the phase, advancing f'_{k+m} / fps per frame, reaches 1 cycle.
+
+    freq is already clamped to [min_hz, max_hz]; f' is also held within
+    [f_k / cap, f_k * cap]; past the clip's last frame its frequency is held.
+    """
+    fk = freq[starts]
+    lo, hi = fk / cap, fk * cap
+    out = np.empty(starts.size)
+    acc = np.zeros(starts.size)
+    todo = np.arange(starts.size)
+    m = 0
+    while todo.size:
+        idx = np.minimum(starts[todo] + m, last[starts[todo]])
+        step = np.clip(freq[idx], lo[todo], hi[todo]) / fps
+        done = acc[todo] + step >= 1.0
+        t = todo[done]
+        out[t] = m + (1.0 - acc[t]) / step[done]
+        keep = todo[~done]
+        acc[keep] += step[~done]
+        todo = keep
+        m += 1
+    return out
+
+
+def _sample(manifold: np.ndarray, last: np.ndarray, starts: np.ndarray, frames: np.ndarray,
+            n: int, scale: float) -> np.ndarray:
+    """P at starts + frames * j / n (j < n), linear between frames -> (S, n*L) float32."""
+    t = starts[:, None] + frames[:, None] * (np.arange(n) / n)[None, :]  # (S, n)
+    i0 = np.floor(t).astype(np.int64)
+    w = (t - i0)[..., None]
+    lim = last[starts][:, None]
+    i1 = np.minimum(i0 + 1, lim)
+    i0 = np.minimum(i0, lim)
+    p = manifold[i0] * (1.0 - w) + manifold[i1] * w  # (S, n, L)
+    return (p * scale).reshape(starts.size, -1).astype(np.float32)
+
+
+def build_windows(
+    manifold: np.ndarray,
+    frequency: np.ndarray,
+    clip_starts: np.ndarray,
+    clip_lengths: np.ndarray,
+    fps: float,
+    config: WindowConfig = WindowConfig(),
+    *,
+    chunk: int = 32_768,
+) -> tuple[Windows, Windows]:
+    """Windows of every frame for both modes: (frequency-scaled, fixed-length).
+
+    manifold (F, L) and frequency (F,) over all clips concatenated; a window
+    is valid when its span k .. k + L_k ends at or before its clip's last frame.
+    """
+    manifold = np.asarray(manifold, dtype=np.float64)
+    n_frames, latent = manifold.shape
+    last = _clip_last(clip_starts, clip_lengths, n_frames)
+    freq = frequency_clamp(frequency, config)
+    n, dim = config.samples, config.samples * latent
+    out = {}
+    for scaled in (True, False):
+        vectors = np.empty((n_frames, dim), dtype=np.float32)
+        frames = np.empty(n_frames)
+        for s in range(0, n_frames, chunk):
+            starts = np.arange(s, min(s + chunk, n_frames))
+            if scaled:
+                fr = _cycle_frames(freq, last, starts, fps, config.cycle_ratio_cap)
+            else:
+                fr = np.full(starts.size, config.fixed_seconds * fps)
+            frames[starts] = fr
+            vectors[starts] = _sample(manifold, last, starts, fr, n, config.scale)
+        valid = np.arange(n_frames) + frames <= last
+        out[scaled] = Windows(vectors=vectors, frames=frames, valid=valid, scaled=scaled)
+    return out[True], out[False]
+
+
+def query_from_embedding(
+    phase: float,
+    frequency: float,
+    amplitude: np.ndarray,
+    fps: float,
+    config: WindowConfig = WindowConfig(),
+    *,
+    scaled: bool = True,
+) -> Query:
+    """Online control from one embedding (phase now, f, A (L, 2)) at the query's fps.
+
+    Scaled: P(phi + s), s = j / N over one cycle, L_i = fps / f.
+    Fixed: P(phi + f T0 s), L_i = T0 * fps.
+    """
+    f = float(frequency_clamp(frequency, config))
+    s = np.arange(config.samples) / config.samples
+    span = 1.0 if scaled else f * config.fixed_seconds
+    p = manifold_point(phase + span * s, np.broadcast_to(amplitude, (s.size, *np.shape(amplitude))))
+    frames = fps / f if scaled else config.fixed_seconds * fps
+    window = (p * config.scale).reshape(-1).astype(np.float32)
+    return Query(window=window, frequency=f, frames=float(frames), scaled=scaled, extrapolated=True)
+
+
+def query_from_sequence(
+    phase: np.ndarray,
+    frequency: np.ndarray,
+    amplitude: np.ndarray,
+    fps: float,
+    frame: int,
+    config: WindowConfig = WindowConfig(),
+    *,
+    scaled: bool = True,
+) -> Query:
+    """Offline control at ``frame`` of a query clip embedded with centred windows.
+
+    Exactly a database window of that clip (Algorithm 1); where the span runs
+    past the clip's end, the control falls back to extrapolating that frame's
+    embedding (``extrapolated=True``).
+    """
+    phase = np.asarray(phase, dtype=np.float64)
+    n_frames = phase.size
+    manifold = manifold_point(phase, amplitude)
+    last = np.full(n_frames, n_frames - 1)
+    freq = frequency_clamp(frequency, config)
+    starts = np.array([frame], dtype=np.int64)
+    if scaled:
+        fr = _cycle_frames(freq, last, starts, fps, config.cycle_ratio_cap)
+    else:
+        fr = np.array([config.fixed_seconds * fps])
+    if frame + fr[0] > n_frames - 1:
+        return query_from_embedding(phase[frame], freq[frame], np.asarray(amplitude)[frame], fps,
+                                    config, scaled=scaled)
+    window = _sample(manifold, last, starts, fr, config.samples, config.scale)[0]
+    return Query(window=window, frequency=float(freq[frame]), frames=float(fr[0]), scaled=scaled)
