@@ -1,0 +1,111 @@
+"""Database build and search on real data: build time and memory, index vs oracle.
+
+    python benchmarks/bench_build.py --model runs/real.pt --out runs/real-bundle \
+        [--queries 1000] [--held-out 40]
+
+1. Builds a bundle from the checkpoint (dog + human from ../shared/data; the human database
+   holds dataset-1 clips only, so dataset-2 clips are held apart as queries) and prints each
+   database's embed + windows + index time and the process's peak memory.
+2. On random query frames of held-apart human clips (against the dog database) and of dog
+   clips (against the dog database), compares the indexed search with the brute-force oracle
+   in the four modes (start pose yes/no x frequency scaling yes/no): agreement, worst cost
+   excess, and single-query time (one thread) with the ratio to the oracle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def human_split(folder: Path, tmp: Path) -> tuple[Path, list[Path]]:
+    """dataset-1 clips as the database (symlinks), dataset-2 clips as held-apart queries."""
+    db = tmp / "human-db"
+    db.mkdir()
+    for f in sorted(folder.glob("dataset-1_*.bvh")):
+        (db / f.name).symlink_to(f)
+    return db, sorted(folder.glob("dataset-2_*.bvh"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--queries", type=int, default=1000)
+    parser.add_argument("--held-out", type=int, default=40, help="held-apart human clips to embed")
+    parser.add_argument("--skip-build", action="store_true", help="reuse --out")
+    args = parser.parse_args()
+
+    import faiss
+
+    from phasematch.database_builder.build import assemble_bundle
+    from phasematch.engine import Engine
+    from phasematch.matching import index_search, oracle_search, query_from_sequence
+    from phasematch.motion import read_bvh
+
+    with tempfile.TemporaryDirectory() as tmp:
+        human_db, human_queries = human_split(SHARED / "human", Path(tmp))
+        if not args.skip_build:
+            start = time.perf_counter()
+            manifest = assemble_bundle(args.out, {"dog": str(SHARED / "dog"), "human": str(human_db)},
+                                       checkpoint=args.model, log=print)
+            print(f"\nbuild total {time.perf_counter() - start:.1f} s (export, both databases, verify)")
+            for name, d in manifest["databases"].items():
+                print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
+            print(f"  peak memory (max RSS) {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+    faiss.omp_set_num_threads(1)
+    engine = Engine(args.out)
+    dog = engine.database("dog")
+    rng = np.random.default_rng(0)
+    sources = {
+        "human->dog": ("human", [read_bvh(f) for f in human_queries[: args.held_out]]),
+        "dog->dog": ("dog", [read_bvh(f) for f in sorted((SHARED / "dog").glob("*.bvh"))[:10]]),
+    }
+    wc = dog.index.database.window_config
+    print(f"\ndog database: {len(dog.index.database.frequency)} frames; "
+          f"{dog.index.database.cycle.vectors.shape[1]} floats per window\n")
+    print("| queries | mode | agreement | worst excess | index median ms | oracle median ms | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for label, (character, motions) in sources.items():
+        fps = engine.character(character).fps
+        embeddings = [engine.embed_clip_frames(character, m.global_positions()) for m in motions]
+        picks = [(c, int(rng.integers(len(embeddings[c]["phase"])))) for c in rng.integers(len(motions), size=args.queries)]
+        poses = dog.index.database.pose[rng.integers(len(dog.index.database.pose), size=args.queries)]
+        for scaled in (True, False):
+            queries = [query_from_sequence(embeddings[c]["phase"], embeddings[c]["frequency"],
+                                           embeddings[c]["amplitude"], fps, f, wc, scaled=scaled)
+                       for c, f in picks]
+            for posed in (True, False):
+                same, worst, t_index, t_oracle = 0, 0.0, [], []
+                for i, q in enumerate(queries):
+                    pose = poses[i] if posed else None
+                    t0 = time.perf_counter()
+                    got = index_search(dog.index, q, pose)
+                    t1 = time.perf_counter()
+                    if i < 100:  # the oracle is slow: time it on the first 100
+                        want = oracle_search(dog.index.database, q, pose, dog.index.config)
+                        t_oracle.append(time.perf_counter() - t1)
+                    else:
+                        want = oracle_search(dog.index.database, q, pose, dog.index.config)
+                    t_index.append(t1 - t0)
+                    if got is None or want is None:
+                        same += got is None and want is None
+                        continue
+                    same += got.frame == want.frame
+                    worst = max(worst, (got.cost - want.cost) / max(abs(want.cost), 1e-12))
+                mi, mo = np.median(t_index) * 1e3, np.median(t_oracle) * 1e3
+                mode = f"{'scaled' if scaled else 'fixed'}, {'pose' if posed else 'no pose'}"
+                print(f"| {label} | {mode} | {same / len(queries):.1%} | {worst:.2%} | "
+                      f"{mi:.3f} | {mo:.1f} | {mo / mi:.0f}x |")
+
+
+if __name__ == "__main__":
+    main()
