@@ -197,8 +197,10 @@ class Encoder(nn.Module):
         excess = centroid - self.min_frequency + raw_f  # (B,)
         freq = self.min_frequency + F.softplus(excess, beta=4.0)  # (B,) Hz, > min_frequency
         phase = phase_from_signal(y, freq, self.t, self.least_squares)  # (B,) cycles
-        raw_amplitude = self.amp_mlp(latent.mean(dim=-1))  # (B, 2L)
+        offset = latent.mean(dim=-1)  # (B, L)
+        raw_amplitude = self.amp_mlp(offset)  # (B, 2L)
         return {
+            "offset": offset,
             "latent": latent,
             "signal": y,
             "frequency": freq,
@@ -219,9 +221,14 @@ class Decoder(nn.Module):
         self.register_buffer("t", window_times(n_frames, spec.fps), persistent=False)  # (T,)
 
     def forward(
-        self, amplitude: torch.Tensor, phase: torch.Tensor, freq: torch.Tensor
+        self, amplitude: torch.Tensor, phase: torch.Tensor, freq: torch.Tensor,
+        offset: torch.Tensor | None = None,
     ) -> torch.Tensor:
         z = manifold_curve(amplitude, phase, freq, self.t)  # (B, L, T)
+        if offset is not None:
+            # The window's mean latent (the PAE's offset B): without it the only way to
+            # reconstruct a window's mean velocity is a near-zero frequency, and f collapses.
+            z = z + offset[:, :, None]  # (B, L, T)
         return self.conv2(F.elu(self.conv1(z)))  # (B, C, T)
 
 
@@ -464,7 +471,8 @@ class VQPAE(nn.Module):
         z_q, code, vq_loss = self.quantizer(enc["raw_amplitude"])  # (B, 2L), (B,), ()
         amplitude = z_q.view(B, L, 2)  # (B, L, 2)
         P = manifold_point(amplitude, enc["phase"])  # (B, L)
-        recon = self.decoders[character](amplitude, enc["phase"], enc["frequency"])  # (B, C, T)
+        recon = self.decoders[character](amplitude, enc["phase"], enc["frequency"],
+                                         enc["offset"])  # (B, C, T)
         # P.detach(): the average-pose network reads the manifold, it does not shape it
         avg_pose = self.avg_pose[character](P.detach())  # (B, pose_size)
         recon_loss = F.mse_loss(recon, x)
