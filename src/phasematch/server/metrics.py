@@ -43,7 +43,7 @@ class Metrics:
 
     def bundle(self, manifest: dict, version: str) -> None:
         self.bundle_info.info({"hash": str(version), "format": str(manifest.get("format", "")),
-                               "phasematch_version": str(manifest.get("phasematch_version", ""))})
+                               "phasematch_version": str(manifest.get("versions", {}).get("phasematch", ""))})
         self.bundle_loaded.set(time.time())
 
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:

@@ -20,4 +20,4 @@ def get_databases(loaded: LoadedDep) -> DatabasesPublic:
                                      fps=d.fps, clip_names=[c.name for c in d.clips])
                    for n, d in e.databases.items()},
         format=str(e.manifest.get("format")), bundle=e.version,
-        phasematch_version=e.manifest.get("phasematch_version"))
+        phasematch_version=e.manifest.get("versions", {}).get("phasematch"))
