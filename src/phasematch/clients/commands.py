@@ -1,4 +1,4 @@
-"""Client subcommands: replay (loadtest joins with the SDK)."""
+"""Client subcommands: replay (in-process or through a server) and loadtest."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 
 
 def _replay(args: argparse.Namespace) -> int:
+    from phasematch.clients._exceptions import PhasematchError  # light: no httpx
     from phasematch.clients.replay import (
         EngineMatcher,
         guess_source,
@@ -17,7 +18,15 @@ def _replay(args: argparse.Namespace) -> int:
     )
     from phasematch.motion import write_bvh
 
-    if args.bundle:
+    if not args.server and not args.bundle:
+        print("phasematch replay: error: give --bundle BUNDLE (in-process), or --server URL "
+              "with --bundle BUNDLE", file=sys.stderr)
+        return 2
+    if args.server and args.online:
+        print("phasematch replay: error: --online is the in-process imitation of --server; "
+              "give one of them", file=sys.stderr)
+        return 2
+    if not args.server:
         from phasematch.engine import Engine
 
         engine = Engine(args.bundle)
@@ -37,9 +46,20 @@ def _replay(args: argparse.Namespace) -> int:
     else:
         from phasematch.clients.remote import remote_setup
 
-        matcher, target, clip_frames, motion, fps, source = remote_setup(args)
-    out_motion, segments = run_replay(matcher, target, clip_frames, motion.n_frames, fps,
-                                      halflife=args.halflife, realtime=not args.fast)
+        try:
+            matcher, target, clip_frames, motion, fps, source = remote_setup(args)
+        except PhasematchError as exc:
+            print(f"phasematch replay: error: {exc}", file=sys.stderr)
+            return 2
+    try:
+        out_motion, segments = run_replay(matcher, target, clip_frames, motion.n_frames, fps,
+                                          halflife=args.halflife, realtime=not args.fast)
+    except PhasematchError as exc:
+        print(f"phasematch replay: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if hasattr(matcher, "close"):
+            matcher.close()
     write_bvh(out_motion, args.out)
     rates = [s.playback_rate for s in segments]
     print(f"{args.source} ({source}, {motion.n_frames} frames at {fps:g} fps) -> {args.out} "
@@ -57,12 +77,19 @@ def register(sub) -> None:
         "replay", help="stream a BVH clip through the matcher and write the target's motion",
         description="Simulates a game loop: feeds SOURCE frame by frame, asks for a new segment "
         "when the current one ends, plays the returned frames on the target skeleton with "
-        "inertialization, and writes the result as BVH (viewable in Blender).")
+        "inertialization, and writes the result as BVH (viewable in Blender). Matching runs "
+        "in-process against --bundle, or through a running server with --server URL --bundle "
+        "BUNDLE: the server matches, the bundle (the one the server serves) provides the "
+        "target's skeleton and motion, which the server does not send. With --server, "
+        "$PHASEMATCH_API_KEY (if set) is sent as Authorization: Bearer.")
     p.add_argument("source", metavar="SOURCE.bvh")
     p.add_argument("--target", required=True, help="the database (character) to play, e.g. dog")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--server", metavar="URL", help="a running phasematch server")
-    where.add_argument("--bundle", metavar="BUNDLE", help="match in-process against a bundle")
+    p.add_argument("--bundle", metavar="BUNDLE",
+                   help="the bundle: matched in-process, or with --server the target's motion")
+    p.add_argument("--server", metavar="URL",
+                   help="match through a running phasematch server (needs --bundle too)")
+    p.add_argument("--payload", choices=["json", "binary"], default="json",
+                   help="with --server: the request body (default json)")
     p.add_argument("--out", required=True, metavar="OUT.bvh")
     p.add_argument("--log", metavar="OUT.json", help="write every segment (frames, rate, costs)")
     p.add_argument("--source-character", help="the source's character (default: by skeleton)")
@@ -74,3 +101,7 @@ def register(sub) -> None:
                    help="with --bundle: query like the server (last second, extrapolated) "
                    "instead of the whole clip's centred embeddings")
     p.set_defaults(func=_replay)
+
+    from phasematch.clients import loadtest
+
+    loadtest.register(sub)

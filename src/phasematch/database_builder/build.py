@@ -165,9 +165,13 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     tmp = temporary_dir(out)
     try:
         if checkpoint is not None:
-            from phasematch.exporter.export import export_checkpoint
+            from phasematch.exporter.export import export_checkpoint, raw_windows
 
-            export_checkpoint(checkpoint, tmp / "model", log=log)
+            # ONNX against torch on real windows of every character built: a failed parity
+            # check stops the build before anything is published.
+            parity = {name: raw_windows(data, 500) for name, data in datas.items()}
+            export_checkpoint(checkpoint, tmp / "model", log=log, parity_windows=parity,
+                              parity_sources={name: str(characters[name]) for name in datas})
         else:
             shutil.copytree(Path(source_bundle) / "model", tmp / "model")
         export = LoadedExport(tmp / "model", threads=threads)

@@ -1,0 +1,462 @@
+"""`Client` (blocking) and `AsyncClient` (asyncio) over httpx, and their `Stream`s.
+
+Both share everything but the sending: a call is described once (`_Call`: method, path,
+body, how to parse the answer) by `_Base`, and each class only sends it, with the retries.
+
+    with Client(base_url="http://127.0.0.1:8000") as client:
+        answer = client.match(window, character="biped", database="dog", fps=30)
+        stream = client.stream(character="biped", database="dog", fps=30)
+        for frame in frames:                 # (J, 3) or (F, J, 3) per push
+            segment = stream.push(frame)     # a MatchSegment when one is due, else None
+
+Retries: a call that could not connect (refused, reset, connect timeout, the server closing
+a kept-alive connection) or that got 503 is repeated up to `retries` more times, after
+`backoff * 2**attempt` seconds (at most `max_backoff`, or the server's Retry-After if that
+is shorter). Every call of the API is free of side effects, so repeating one is safe.
+A read timeout is not repeated: it raises `Timeout`.
+
+Authentication: `api_key="..."` sends `Authorization: Bearer <key>` with every request
+(for a gateway or proxy in front of the server; the server itself does not ask for one).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+
+from phasematch.clients import _wire
+from phasematch.clients._exceptions import (
+    BadRequest,
+    ConnectionFailed,
+    ProtocolError,
+    Timeout,
+    error_for_status,
+)
+from phasematch.clients._models import Databases, Embedding, Health, MatchResult, MatchSegment
+from phasematch.clients._wire import Payload
+
+__all__ = ["AsyncClient", "AsyncStream", "Client", "Stream"]
+
+USER_AGENT = "phasematch-client/1"
+MAX_RETRIES = 10
+
+
+@dataclass(frozen=True)
+class _Call:
+    method: str
+    path: str
+    parse: Callable[[Any], Any]
+    content: bytes | None = None
+    content_type: str | None = None
+    ok: frozenset[int] = frozenset({200})
+    retry_503: bool = True
+
+
+def _parse_health(data) -> Health:
+    if not isinstance(data, dict):
+        raise ProtocolError(f"GET /readyz answered {data!r}")
+    if data.get("status") == "ready":
+        return Health(ready=True, bundle=data.get("bundle"))
+    return Health(ready=False, detail=data.get("detail"))
+
+
+class _Base:
+    def __init__(self, *, base_url: str, timeout: float, retries: int, backoff: float,
+                 max_backoff: float, api_key: str | None, payload: Payload,
+                 headers: dict[str, str] | None):
+        if payload not in _wire.PAYLOADS:
+            raise ValueError(f"payload must be one of {', '.join(_wire.PAYLOADS)}, not {payload!r}")
+        if not 0 <= retries <= MAX_RETRIES:
+            raise ValueError(f"retries must be 0 to {MAX_RETRIES}, not {retries}")
+        if not (timeout > 0 and backoff >= 0 and max_backoff >= 0):
+            raise ValueError("timeout must be positive, backoff and max_backoff not negative")
+        try:
+            self.base_url = httpx.URL(base_url)
+        except (httpx.InvalidURL, TypeError) as exc:
+            raise ValueError(f"invalid base URL {base_url!r}: {exc}") from exc
+        if self.base_url.scheme not in ("http", "https") or not self.base_url.host:
+            raise ValueError(f"base URL must be http(s)://host[:port], not {base_url!r}")
+        self.timeout, self.retries = float(timeout), int(retries)
+        self.backoff, self.max_backoff = float(backoff), float(max_backoff)
+        self.payload = payload
+        self._headers = {"User-Agent": USER_AGENT, "Accept": "application/json", **(headers or {})}
+        if api_key is not None:
+            self._headers["Authorization"] = f"Bearer {api_key}"
+        self._databases: Databases | None = None  # cached for the streams
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(base_url={str(self.base_url)!r})"
+
+    def _timeout(self) -> httpx.Timeout:
+        return httpx.Timeout(self.timeout, connect=min(self.timeout, 5.0))
+
+    # ------------------------------------------------------------ calls
+
+    def _match_call(self, positions, *, character: str, database: str, fps: float, joints=None,
+                    continuation: str | None = None, start=None, frequency_scaling: bool = True,
+                    k: int = 1, payload: Payload | None = None) -> _Call:
+        options = _wire.match_options(character=character, database=database, fps=fps,
+                                      joints=joints, continuation=continuation, start=start,
+                                      frequency_scaling=frequency_scaling, k=k)
+        body, kind = _wire.match_body(options, _wire.as_positions(positions), payload or self.payload)
+        return _Call("POST", "/v1/match", MatchResult.from_json, body, kind)
+
+    def _embed_call(self, positions, *, character: str, fps: float, joints=None) -> _Call:
+        fields = {"character": character, "fps": float(fps)}
+        if joints is not None:
+            fields["joints"] = list(joints)
+        body = _wire.encode_json(fields, _wire.as_positions(positions))
+        return _Call("POST", "/v1/embed", Embedding.from_json, body, _wire.JSON_TYPE)
+
+    def _databases_call(self) -> _Call:
+        return _Call("GET", "/v1/databases", self._remember_databases)
+
+    def _health_call(self) -> _Call:
+        return _Call("GET", "/readyz", _parse_health, ok=frozenset({200, 503}), retry_503=False)
+
+    def _remember_databases(self, data) -> Databases:
+        self._databases = Databases.from_json(data)
+        return self._databases
+
+    # ------------------------------------------------------------ sending
+
+    def _request_args(self, call: _Call) -> dict:
+        headers = {"Content-Type": call.content_type} if call.content_type else None
+        return {"method": call.method, "url": call.path, "content": call.content, "headers": headers}
+
+    def _failure(self, call: _Call, exc: httpx.HTTPError, attempt: int) -> tuple[bool, Exception]:
+        """(retry?, the SDK's exception) for an httpx exception."""
+        where = f"{call.method} {self.base_url.join(call.path)}"
+        if isinstance(exc, httpx.TimeoutException) and not isinstance(exc, httpx.ConnectTimeout):
+            return False, Timeout(f"{where}: no answer within {self.timeout:g} s ({type(exc).__name__})")
+        retry = isinstance(exc, (httpx.NetworkError, httpx.RemoteProtocolError, httpx.ConnectTimeout))
+        tries = f" after {attempt + 1} attempt(s)" if attempt else ""
+        return (retry and attempt < self.retries,
+                ConnectionFailed(f"{where}: {type(exc).__name__}: {exc}{tries}"))
+
+    def _delay(self, attempt: int, response: httpx.Response | None = None) -> float:
+        delay = min(self.backoff * 2 ** attempt, self.max_backoff)
+        after = response.headers.get("retry-after") if response is not None else None
+        if after is not None:
+            try:
+                delay = min(max(float(after), 0.0), self.max_backoff)
+            except ValueError:
+                pass
+        return delay
+
+    def _should_retry(self, call: _Call, response: httpx.Response, attempt: int) -> bool:
+        return response.status_code == 503 and call.retry_503 and attempt < self.retries
+
+    def _finish(self, call: _Call, response: httpx.Response):
+        try:
+            data = _wire.decode_json(response.content)
+        except ValueError as exc:
+            data = exc
+        if response.status_code in call.ok:
+            if isinstance(data, ValueError):
+                raise ProtocolError(f"{call.method} {call.path} answered {response.status_code} "
+                                    f"with a body that is not JSON") from data
+            return call.parse(data)
+        raise error_for_status(response.status_code, data)
+
+
+class Client(_Base):
+    """A blocking client of one phasematch server (keeps its connections alive; close it,
+    or use it as a context manager)."""
+
+    def __init__(self, *, base_url: str = "http://127.0.0.1:8000", timeout: float = 10.0,
+                 retries: int = 2, backoff: float = 0.1, max_backoff: float = 2.0,
+                 api_key: str | None = None, payload: Payload = "json",
+                 headers: dict[str, str] | None = None, max_connections: int = 10,
+                 transport: httpx.BaseTransport | None = None):
+        super().__init__(base_url=base_url, timeout=timeout, retries=retries, backoff=backoff,
+                         max_backoff=max_backoff, api_key=api_key, payload=payload, headers=headers)
+        self._http = httpx.Client(base_url=self.base_url, timeout=self._timeout(),
+                                  headers=self._headers, transport=transport,
+                                  limits=httpx.Limits(max_connections=max_connections,
+                                                      max_keepalive_connections=max_connections))
+
+    def _send(self, call: _Call):
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(**self._request_args(call))
+            except httpx.HTTPError as exc:
+                retry, error = self._failure(call, exc, attempt)
+                if not retry:
+                    raise error from exc
+                time.sleep(self._delay(attempt))
+                attempt += 1
+                continue
+            if self._should_retry(call, response, attempt):
+                time.sleep(self._delay(attempt, response))
+                attempt += 1
+                continue
+            return self._finish(call, response)
+
+    def match(self, positions, *, character: str, database: str, fps: float, joints=None,
+              continuation: str | None = None, start: tuple[int | str, float] | None = None,
+              frequency_scaling: bool = True, k: int = 1,
+              payload: Payload | None = None) -> MatchResult:
+        """A window of the source character (F, J, 3; the last frame is now; at least one
+        second) -> what the target database plays next. `start` = (clip, frame) playing now,
+        or the previous answer's `continuation`."""
+        return self._send(self._match_call(
+            positions, character=character, database=database, fps=fps, joints=joints,
+            continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
+            payload=payload))
+
+    def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
+        """A window of a character -> its phase, frequency, code and manifold point."""
+        return self._send(self._embed_call(positions, character=character, fps=fps, joints=joints))
+
+    def databases(self) -> Databases:
+        """The characters and target databases of the bundle being served."""
+        return self._send(self._databases_call())
+
+    def health(self) -> Health:
+        """Readiness (GET /readyz); not ready is an answer, not an exception."""
+        return self._send(self._health_call())
+
+    def stream(self, *, character: str, database: str, fps: float, joints=None,
+               frequency_scaling: bool = True, payload: Payload | None = None,
+               window: int | None = None) -> Stream:
+        """A stream of source frames that asks for the next segment when one is due."""
+        return Stream(self, _StreamState(character=character, database=database, fps=fps,
+                                         joints=joints, frequency_scaling=frequency_scaling,
+                                         payload=payload, window=window))
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class AsyncClient(_Base):
+    """The asyncio client: the same calls as `Client`, awaited. One instance keeps its
+    connections alive across tasks (`max_connections` of them); `aclose` it or use
+    `async with`."""
+
+    def __init__(self, *, base_url: str = "http://127.0.0.1:8000", timeout: float = 10.0,
+                 retries: int = 2, backoff: float = 0.1, max_backoff: float = 2.0,
+                 api_key: str | None = None, payload: Payload = "json",
+                 headers: dict[str, str] | None = None, max_connections: int = 10,
+                 transport: httpx.AsyncBaseTransport | None = None):
+        super().__init__(base_url=base_url, timeout=timeout, retries=retries, backoff=backoff,
+                         max_backoff=max_backoff, api_key=api_key, payload=payload, headers=headers)
+        self._http = httpx.AsyncClient(base_url=self.base_url, timeout=self._timeout(),
+                                       headers=self._headers, transport=transport,
+                                       limits=httpx.Limits(max_connections=max_connections,
+                                                           max_keepalive_connections=max_connections))
+
+    async def _send(self, call: _Call):
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.request(**self._request_args(call))
+            except httpx.HTTPError as exc:
+                retry, error = self._failure(call, exc, attempt)
+                if not retry:
+                    raise error from exc
+                await asyncio.sleep(self._delay(attempt))
+                attempt += 1
+                continue
+            if self._should_retry(call, response, attempt):
+                await asyncio.sleep(self._delay(attempt, response))
+                attempt += 1
+                continue
+            return self._finish(call, response)
+
+    async def match(self, positions, *, character: str, database: str, fps: float, joints=None,
+                    continuation: str | None = None, start: tuple[int | str, float] | None = None,
+                    frequency_scaling: bool = True, k: int = 1,
+                    payload: Payload | None = None) -> MatchResult:
+        """See `Client.match`."""
+        return await self._send(self._match_call(
+            positions, character=character, database=database, fps=fps, joints=joints,
+            continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
+            payload=payload))
+
+    async def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
+        return await self._send(self._embed_call(positions, character=character, fps=fps,
+                                                 joints=joints))
+
+    async def databases(self) -> Databases:
+        return await self._send(self._databases_call())
+
+    async def health(self) -> Health:
+        return await self._send(self._health_call())
+
+    def stream(self, *, character: str, database: str, fps: float, joints=None,
+               frequency_scaling: bool = True, payload: Payload | None = None,
+               window: int | None = None) -> AsyncStream:
+        return AsyncStream(self, _StreamState(character=character, database=database, fps=fps,
+                                              joints=joints, frequency_scaling=frequency_scaling,
+                                              payload=payload, window=window))
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+
+# ---------------------------------------------------------------- streams
+
+
+@dataclass
+class _StreamState:
+    """The bookkeeping of a stream, apart from sending: the last frames, the segment playing,
+    the token. One output frame is played per source frame pushed."""
+
+    character: str
+    database: str
+    fps: float
+    joints: Any = None
+    frequency_scaling: bool = True
+    payload: Payload | None = None
+    window: int | None = None  # the character's window (frames at its own fps)
+    character_fps: float | None = None
+    continuation: str | None = None
+    result: MatchResult | None = None
+    segment_start: int | None = None  # source frame at which the current segment started
+    frames_pushed: int = 0
+    segments: int = 0
+    _buffer: np.ndarray | None = field(default=None, repr=False)
+
+    def needs_window(self) -> bool:
+        return self.window is None or self.character_fps is None
+
+    def learn(self, info: Databases) -> None:
+        try:
+            ch = info.characters[self.character]
+        except KeyError:
+            raise BadRequest(422, "unknown_character", f"unknown character {self.character!r}; "
+                             f"known: {', '.join(info.characters)}") from None
+        self.window = self.window or ch.window
+        self.character_fps = ch.fps
+
+    @property
+    def keep(self) -> int:
+        """Frames sent per query: the window plus two (central differences at its edges)."""
+        return math.ceil((self.window + 1) * self.fps / self.character_fps - 1e-9) + 1
+
+    @property
+    def segment(self) -> MatchSegment | None:
+        return self.result.best if self.result is not None else None
+
+    def add(self, frames) -> np.ndarray | None:
+        """Append frames; the query window (oldest frames repeated to fill it) when due."""
+        arr = np.asarray(frames, dtype=np.float64)
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3 or arr.shape[-1] != 3:
+            raise ValueError(f"push frames x joints x 3 (or one joints x 3 pose), got {arr.shape}")
+        if not len(arr):
+            return None
+        if self._buffer is not None and self._buffer.shape[1] != arr.shape[1]:
+            raise ValueError(f"{arr.shape[1]} joints pushed, the stream has {self._buffer.shape[1]}")
+        keep = self.keep
+        buf = arr if self._buffer is None else np.concatenate([self._buffer, arr])
+        self._buffer = buf[-keep:]
+        self.frames_pushed += len(arr)
+        now = self.frames_pushed - 1
+        seg = self.segment
+        if seg is not None and now < self.segment_start + len(seg.frames):
+            return None
+        if len(self._buffer) < keep:  # the stream's first second: its first frame repeats
+            pad = np.repeat(self._buffer[:1], keep - len(self._buffer), axis=0)
+            return np.concatenate([pad, self._buffer])
+        return self._buffer
+
+    def options(self, continuation: str | None) -> dict:
+        return dict(character=self.character, database=self.database, fps=self.fps,
+                    joints=self.joints, continuation=continuation,
+                    frequency_scaling=self.frequency_scaling, payload=self.payload)
+
+    def accept(self, result: MatchResult) -> MatchSegment:
+        self.result, self.continuation = result, result.continuation
+        self.segment_start = self.frames_pushed - 1
+        self.segments += 1
+        return result.best
+
+
+def _stale_token(exc: BadRequest, token: str | None) -> bool:
+    return token is not None and exc.error == "bad_token"
+
+
+class Stream:
+    """Feeds source frames and hands back the next segment when the current one has run out.
+
+    `push(frames)` appends (F, J, 3) frames (or one (J, 3) pose); one output frame plays per
+    source frame. When the segment playing has no frames left for the newest frame, it sends
+    the last second (ending at the newest frame) with the previous answer's continuation
+    token and returns the new `MatchSegment`, else None. Pushing many frames at once skips
+    the segments that would have played in between: only the newest is asked for. A token
+    the server refuses (expired, another bundle) is dropped and the window sent again
+    without it, once.
+    """
+
+    def __init__(self, client: Client, state: _StreamState):
+        self._client, self._state = client, state
+
+    def __getattr__(self, name):  # continuation, result, segment, segment_start, frames_pushed, ...
+        if name.startswith("_"):  # private and dunder names: not the state's
+            raise AttributeError(name)
+        return getattr(self._state, name)
+
+    def push(self, frames) -> MatchSegment | None:
+        s = self._state
+        if s.needs_window():
+            s.learn(self._client._databases or self._client.databases())
+        window = s.add(frames)
+        if window is None:
+            return None
+        try:
+            result = self._client.match(window, **s.options(s.continuation))
+        except BadRequest as exc:
+            if not _stale_token(exc, s.continuation):
+                raise
+            result = self._client.match(window, **s.options(None))
+        return s.accept(result)
+
+
+class AsyncStream:
+    """`Stream` for the `AsyncClient`: `await stream.push(frames)`."""
+
+    def __init__(self, client: AsyncClient, state: _StreamState):
+        self._client, self._state = client, state
+
+    def __getattr__(self, name):
+        if name.startswith("_"):  # private and dunder names: not the state's
+            raise AttributeError(name)
+        return getattr(self._state, name)
+
+    async def push(self, frames) -> MatchSegment | None:
+        s = self._state
+        if s.needs_window():
+            s.learn(self._client._databases or await self._client.databases())
+        window = s.add(frames)
+        if window is None:
+            return None
+        try:
+            result = await self._client.match(window, **s.options(s.continuation))
+        except BadRequest as exc:
+            if not _stale_token(exc, s.continuation):
+                raise
+            result = await self._client.match(window, **s.options(None))
+        return s.accept(result)

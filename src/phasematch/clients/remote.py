@@ -1,0 +1,121 @@
+"""Replay through a running server: `phasematch replay SOURCE.bvh --target T --server URL
+--bundle BUNDLE`.
+
+Matching goes through the server (POST /v1/match, the online path: the last second of
+source frames, with the previous answer's continuation token); the bundle only provides
+what the server does not serve, the target's skeleton and per-frame motion, read straight
+from its arrays (no model, no index). The bundle must be the one the server serves.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from phasematch.bundle import BundleError, load_array, read_manifest
+from phasematch.clients._client import Client
+from phasematch.clients._exceptions import PhasematchError
+from phasematch.clients._wire import Payload
+from phasematch.clients.replay import Segment, TargetDatabase, load_source, online_window
+from phasematch.motion import Skeleton, SkeletonInfo, read_bvh
+
+__all__ = ["RemoteSetupError", "ServerMatcher", "remote_setup", "target_from_bundle"]
+
+
+class RemoteSetupError(PhasematchError):
+    """The server and the command line's arguments do not fit together."""
+
+
+class ServerMatcher:
+    """A `Matcher` (replay) that asks the server: `next_segment(frame)` posts the window
+    `online_window(positions, frame, window)` with the previous continuation token."""
+
+    def __init__(self, client: Client, source: str, target: str, positions: np.ndarray, fps: float,
+                 frequency_scaling: bool = True, *, window: int | None = None,
+                 payload: Payload | None = None):
+        self.client, self.source, self.target = client, source, target
+        self.positions, self.fps = np.asarray(positions, dtype=np.float64), float(fps)
+        self.scaled, self.payload = frequency_scaling, payload
+        if window is None:
+            info = client.databases()
+            if source not in info.characters:
+                raise RemoteSetupError(f"the server has no character {source!r} "
+                                       f"(it has {', '.join(info.characters)})")
+            window = info.characters[source].window
+        self.window = int(window)
+        self.continuation: str | None = None
+
+    def next_segment(self, frame: int) -> Segment:
+        window = online_window(self.positions, frame, self.window)
+        answer = self.client.match(window, character=self.source, database=self.target,
+                                   fps=self.fps, continuation=self.continuation,
+                                   frequency_scaling=self.scaled, payload=self.payload)
+        self.continuation = answer.continuation
+        r = answer.best
+        return Segment(frame, r.clip, r.clip_index, list(r.frames), r.playback_rate,
+                       {"total": r.cost.total, "phase": r.cost.phase, "pose": r.cost.pose,
+                        "frequency": r.cost.frequency}, r.next_frame, answer.continuation)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def target_from_bundle(bundle: str | Path, target: str) -> tuple[TargetDatabase, dict[int, int], str]:
+    """The target's skeleton, clip table and motion arrays (memory-mapped) from a bundle,
+    plus the bundle's hash (to check it is the one the server serves)."""
+    root = Path(bundle)
+    manifest = read_manifest(root)
+    if target not in manifest.get("databases", {}) or target not in manifest.get("characters", {}):
+        raise BundleError(f"{root}: no database {target!r} "
+                          f"(it has {', '.join(manifest.get('databases', {}))})")
+    meta = manifest["characters"][target]
+    skeleton = Skeleton.from_dict(meta["skeleton"])
+    info = SkeletonInfo.from_dict(meta["skeleton_info"])
+    db = root / "databases" / target
+    try:
+        clips = json.loads((db / "clips.json").read_text())
+        starts = np.array([int(c["start"]) for c in clips])
+        frames = {i: int(c["frames"]) for i, c in enumerate(clips)}
+        fps = float(clips[0]["fps"]) if clips else float(meta["fps"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BundleError(f"{db / 'clips.json'}: unreadable clip table ({exc})") from None
+    n, J = sum(frames.values()), skeleton.n_joints
+    rotations = load_array(db / "motion" / "rotations.npy", dtype=np.float32, shape=(n, J, 4), mmap=True)
+    translations = load_array(db / "motion" / "translations.npy", dtype=np.float32, shape=(n, J, 3),
+                              mmap=True)
+    return (TargetDatabase(skeleton, info, fps, starts, rotations, translations), frames,
+            manifest["bundle_hash"])
+
+
+def remote_setup(args):
+    """-> (matcher, target, clip_frames, motion, fps, source_character) for `replay --server`."""
+    if not args.bundle:
+        raise RemoteSetupError("--server needs --bundle too: the bundle the server serves "
+                               "provides the target's skeleton and motion")
+    client = Client(base_url=args.server, timeout=30.0, retries=3,
+                    api_key=os.environ.get("PHASEMATCH_API_KEY"),
+                    payload=getattr(args, "payload", None) or "json")
+    try:
+        info = client.databases()
+        if args.target not in info.databases:
+            raise RemoteSetupError(f"the server has no database {args.target!r} "
+                                   f"(it has {', '.join(info.databases)})")
+        target, clip_frames, version = target_from_bundle(args.bundle, args.target)
+        if version != info.bundle:
+            raise RemoteSetupError(f"{args.bundle} is bundle {version[:12]}, the server serves "
+                                   f"{info.bundle[:12]}: give the bundle the server serves")
+        source = args.source_character or info.character_for(read_bvh(args.source).skeleton.names)
+        if source is None or source not in info.characters:
+            raise RemoteSetupError(f"{args.source}: no character of the server has this skeleton "
+                                   f"({', '.join(info.characters)}); pass --source-character")
+        ch = info.characters[source]
+        motion = load_source(args.source, ch.fps)
+        matcher = ServerMatcher(client, source, args.target, motion.global_positions(), ch.fps,
+                                frequency_scaling=not args.no_frequency_scaling, window=ch.window)
+    except BaseException:
+        client.close()
+        raise
+    return matcher, target, clip_frames, motion, ch.fps, source
