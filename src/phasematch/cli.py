@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "phasematch.exporter.commands",
     "phasematch.server.commands",
     "phasematch.clients.commands",
+    "phasematch.evaluation.commands",
     "phasematch.demo",
 ]
 

@@ -1,0 +1,144 @@
+"""Evaluation: footfall frequency, the evaluate report and its gates, the plots."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phasematch.cli import main
+from phasematch.evaluation.cadence import footfall_frequency, leg_length
+from phasematch.evaluation.evaluate import check_thresholds, circular_difference, evaluate
+from phasematch.motion import compute_features, detect
+from phasematch.motion.synthetic import generate_clip, write_dataset
+
+
+def _feet(character: str, gait: str, seed: int):
+    motion, truth = generate_clip(character, [gait], seed=seed, segment_seconds=5.0)
+    pos = motion.global_positions()
+    info = detect(motion, positions=pos)
+    f = compute_features(pos, info, motion.skeleton.parents, motion.fps)
+    return f, motion, info, truth
+
+
+@pytest.mark.parametrize("character,gait", [("biped", "walk"), ("biped", "run"),
+                                            ("quadruped", "walk"), ("quadruped", "trot")])
+def test_footfall_frequency_recovers_ground_truth(character, gait):
+    f, motion, info, truth = _feet(character, gait, seed=3)
+    est = footfall_frequency(f.foot_heights, f.foot_speeds, motion.fps,
+                             size=leg_length(motion.skeleton, info))
+    want = float(np.mean(truth["frequency"]))
+    assert est is not None and abs(est / want - 1) < 0.10, (est, want)
+
+
+def test_footfall_frequency_is_none_when_standing():
+    f, motion, info, _ = _feet("biped", "idle", seed=1)
+    assert footfall_frequency(f.foot_heights, f.foot_speeds, motion.fps,
+                              size=leg_length(motion.skeleton, info)) is None
+
+
+def test_circular_difference_wraps():
+    assert np.allclose(circular_difference([0.95, 0.05, 0.5], [0.05, 0.95, 0.0]), [-0.1, 0.1, -0.5])
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory) -> Path:
+    """Two short synthetic biped clips that are not in the tiny bundle (renamed: split by clip)."""
+    raw = tmp_path_factory.mktemp("heldout_raw")
+    write_dataset(raw, "biped", clips=2, seed=123, segment_seconds=2.5)
+    out = tmp_path_factory.mktemp("heldout")
+    for p in raw.iterdir():
+        shutil.copy(p, out / f"held-{p.name}")
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_bundle, synth_dirs, held_out, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "report.json"
+    rc = main(["evaluate", str(tiny_bundle), "--queries", str(held_out), "--json", str(out),
+               "--database-truth", str(synth_dirs["biped"]), "--database-truth", str(synth_dirs["quadruped"]),
+               "--min-label-accuracy", "0", "--max-clip-share", "1", "--no-progress"])
+    return rc, json.loads(out.read_text())
+
+
+def test_evaluate_reports_every_metric(evaluated):
+    rc, report = evaluated
+    assert rc == 0 and report["passed"]
+    assert report["clips"] == 2 and report["clips_with_truth"] == 2
+    assert set(report["databases"]) == {"biped", "quad"}
+    assert report["databases"]["biped"]["relation"] == "same"
+    assert report["databases"]["quad"]["relation"] == "cross"
+    assert not report["overlap"]["biped"]
+    for entry in report["databases"].values():
+        for mode in ("scaled", "unscaled"):
+            m = entry[mode]
+            assert {"cadence", "speed", "gait", "phase", "cost"} <= set(m)
+            assert {"median_ratio", "p25", "p75", "iqr", "error", "windows"} <= set(m["cadence"])
+            assert {"spearman", "units"} <= set(m["speed"])
+            assert {"walk_target_speed", "run_target_speed", "walk_spearman", "run_spearman",
+                    "top_clip_share", "per_label"} <= set(m["gait"])
+            assert 0 < m["gait"]["top_clip_share"] <= 1
+            assert m["phase"]["frames"] > 0 and 0 <= m["phase"]["median_error"] <= 0.5
+        s = entry["smoothness"]
+        assert {"jump", "jump_no_inertialization", "motion_elsewhere", "ratio"} <= set(s)
+        assert s["transitions"] > 0 and s["motion_elsewhere"] > 0
+    label = report["databases"]["biped"]["scaled"]["label_retrieval"]
+    assert label["label_source"] == "ground-truth gait per frame"
+    assert label["frames"] > 0 and 0 <= label["accuracy"] <= 1
+    # The tiny model is barely trained: the cadence is measured, not judged, here.
+    cad = report["databases"]["biped"]["scaled"]["cadence"]
+    assert cad["windows"] > 0 and cad["median_ratio"] > 0 and cad["p25"] <= cad["median_ratio"] <= cad["p75"]
+
+
+def test_impossible_threshold_exits_3(tiny_bundle, held_out, capsys):
+    rc = main(["evaluate", str(tiny_bundle), "--queries", str(held_out), "--max-clips", "1",
+               "--no-unscaled", "--no-progress", "--min-label-accuracy", "1.01"])
+    assert rc == 3
+    assert "--min-label-accuracy 1.01" in capsys.readouterr().err
+
+
+def test_thresholds_fail_when_unmeasured_and_pass_when_met():
+    def db(rel, **scaled):
+        base = {"label_retrieval": {"accuracy": None}, "speed": {"spearman": None},
+                "cadence": {"error": None}, "gait": {"top_clip_share": None}}
+        for k, v in scaled.items():
+            base[k] = v
+        return {"relation": rel, "scaled": base}
+
+    report = {"databases": {"human": db("same", label_retrieval={"accuracy": 0.8}),
+                            "dog": db("cross", speed={"spearman": 0.6}, cadence={"error": 0.05},
+                                      gait={"top_clip_share": 0.2})}}
+    ok = check_thresholds(report, min_label_accuracy=0.7, min_speed_spearman=0.5,
+                          max_cadence_error=0.1, max_clip_share=0.3)
+    assert len(ok) == 4 and all(c["ok"] for c in ok)
+    bad = check_thresholds(report, min_label_accuracy=0.9, max_cadence_error=0.01)
+    assert [c["ok"] for c in bad] == [False, False]
+    report["databases"]["dog"]["scaled"]["speed"]["spearman"] = None
+    (c,) = check_thresholds(report, min_speed_spearman=-1)
+    assert not c["ok"] and "not measured" in c["message"]
+
+
+def test_queries_inside_the_database_are_flagged(tiny_bundle, synth_dirs):
+    report = evaluate(tiny_bundle, synth_dirs["biped"], max_clips=1, compare_unscaled=False,
+                      log=lambda m: None)
+    assert len(report["overlap"]["biped"]) == 1
+    assert any("in database 'biped'" in w for w in report["warnings"])
+    assert report["databases"]["biped"]["scaled"]["label_retrieval"]["accuracy"] is None
+
+
+def test_plot_writes_four_pngs(tiny_bundle, synth_dirs, tmp_path):
+    import matplotlib.image as mpimg
+
+    rc = main(["plot", str(tiny_bundle), "--out", str(tmp_path), "--clips", "2",
+               "--database-truth", str(synth_dirs["biped"])])
+    assert rc == 0
+    names = ["manifold.png", "phase_frequency.png", "codebook_usage.png", "match_costs.png"]
+    for name in names:
+        path = tmp_path / name
+        assert path.stat().st_size > 1000
+        img = mpimg.imread(path)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+        assert float(np.ptp(img[..., :3])) > 0  # not a blank canvas
