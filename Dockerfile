@@ -13,6 +13,9 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY src ./src
 COPY scripts ./scripts
+# PyPI's Linux torch wheel is the CUDA build (several GB); pass an index of CPU-only
+# wheels here to keep the build stage small. RUN steps see build arguments as env vars.
+ARG PIP_EXTRA_INDEX_URL=
 RUN scripts/install.sh build
 ARG BAKE_BUNDLE=none
 RUN mkdir -p /bundle && if [ "$BAKE_BUNDLE" = "demo" ]; then scripts/build-bundle.sh /bundle; fi
