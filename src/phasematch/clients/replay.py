@@ -118,6 +118,14 @@ class Player:
     rotations: list[np.ndarray] = field(default_factory=list)
     translations: list[np.ndarray] = field(default_factory=list)
 
+    @property
+    def _root_chain(self) -> list[int]:
+        chain, j = [], self.target.info.root
+        while j >= 0:
+            chain.append(j)
+            j = int(self.target.skeleton.parents[j])
+        return chain
+
     def play(self, segment: Segment, count: int) -> None:
         frames = np.asarray(segment.frames[:count])
         motion = self.target.sample(segment.clip_index, frames, self.clip_frames[segment.clip_index])
@@ -159,6 +167,20 @@ class Player:
             return rot, trans
         prev_rot, prev_trans = self.rotations[-1][-1], self.translations[-1][-1]
         offset = quat_normalize(quat_mul(prev_rot, quat_conj(rot[0])))  # (J, 4)
+        # Joints above the character root (the human data's static joint_Root) carry each
+        # segment's alignment; rotating them would swing the body about a far pivot. Their
+        # difference goes into the character root's offset instead, expressed in its parent.
+        root, above = self._root_chain[0], self._root_chain[1:]
+        if above:
+            def parent_rotation(local: np.ndarray) -> np.ndarray:
+                q = np.array([1.0, 0.0, 0.0, 0.0])
+                for j in reversed(above):
+                    q = quat_mul(q, local[j])
+                return q
+
+            p_prev, p_new = parent_rotation(prev_rot), parent_rotation(rot[0])
+            offset[root] = quat_normalize(quat_mul(quat_mul(quat_conj(p_new), p_prev), offset[root]))
+            offset[above] = [1.0, 0.0, 0.0, 0.0]
         offset = np.where(offset[:, :1] < 0, -offset, offset)
         t = np.arange(len(rot)) / self.output_fps
         decay = 0.5 ** (t / self.halflife)  # 1 at the transition, halving every half-life
@@ -167,9 +189,12 @@ class Player:
         for i, w in enumerate(decay):
             blend = quat_slerp(identity, offset, np.full(len(offset), w))
             rot[i] = quat_mul(blend, rot[i])
-        # Position channels of non-root joints jump only by rounding; blend them the same way.
+        # Translation channels below the character root only differ by small amounts
+        # between clips; blend them the same way. The chain from the file's ROOT to the
+        # character root (the human data's joint_Root -> Hips) carries the clip's world
+        # position, which the alignment already placed: blending it would slide the body.
         pos_offset = prev_trans - trans[0]
-        pos_offset[0] = 0.0  # the root was aligned already
+        pos_offset[self._root_chain] = 0.0
         trans += decay[:, None, None] * pos_offset[None]
         return rot, trans
 
