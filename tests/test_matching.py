@@ -12,10 +12,12 @@ from phasematch.matching import (
     WindowConfig,
     build_database,
     build_index,
+    build_windows,
     index_load,
     index_save,
     index_search,
     index_verify,
+    manifold_point,
     match_playback,
     oracle_search,
     query_from_embedding,
@@ -115,3 +117,145 @@ def test_save_and_load_give_the_same_answers(synth, tmp_path):
         a, b = index_search(index, q, pose), index_search(loaded, q, pose)
         assert a.frame == b.frame and a.cost == b.cost
     assert WindowConfig().samples * 10 == db.cycle.vectors.shape[1]
+
+
+# ----------------------------------------------------------------------------- more
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+@pytest.mark.parametrize("posed", [True, False])
+def test_the_servers_fast_search_agrees_with_the_oracle_in_every_mode(synth, scaled, posed):
+    s, db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
+                                       scaled=scaled, seed=13)
+    report = index_verify(index, queries, poses if posed else None, exact=False)
+    assert report["agreement"] >= 0.99
+    assert report["worst_excess"] <= 0.01
+
+
+def test_index_and_oracle_give_one_frame_the_same_cost_to_the_bit(synth):
+    s, db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0, seed=17)
+    for q, pose in zip(queries, poses):
+        got, want = index_search(index, q, pose, exact=False), oracle_search(db, q, pose)
+        if got.frame == want.frame:
+            assert got.cost == want.cost
+            assert (got.phase_cost, got.pose_cost, got.frequency_cost) == (
+                want.phase_cost, want.pose_cost, want.frequency_cost)
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+def test_the_screened_oracle_equals_plain_brute_force(synth, scaled):
+    s, db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 25, fps=30.0,
+                                       scaled=scaled, seed=19)
+    for q, pose in zip(queries, poses):
+        for p in (pose, None):
+            a = oracle_search(db, q, p)
+            b = oracle_search(db, q, p, screen=False, chunk=1000)
+            assert a.frame == b.frame and a.cost == b.cost
+
+
+def test_ties_go_to_the_lowest_frame():
+    # two identical clips: every window has a twin, the oracle and the index pick the first
+    fps, n = 60.0, 400
+    rng = np.random.default_rng(0)
+    phase = np.tile((np.arange(n) * 1.5 / fps) % 1.0, 2)
+    amplitude = np.tile(rng.normal(size=(1, 10, 2)), (2 * n, 1, 1))
+    pose = np.tile(rng.normal(size=(n, 6)), (2, 1)).astype(np.float32)
+    db = build_database(manifold_point(phase, amplitude), np.full(2 * n, 1.5), pose,
+                        np.array([0, n]), np.array([n, n]), fps)
+    index = build_index(db)
+    q = query_from_embedding(0.3, 1.5, amplitude[0], 30.0)
+    for p in (None, pose[50]):
+        want = oracle_search(db, q, p)
+        assert want.frame < n
+        assert index_search(index, q, p).frame == want.frame
+        assert index_search(index, q, p, exact=False).frame == want.frame
+
+
+def test_nothing_eligible_gives_none(synth):
+    s, db, index = synth
+    q = query_from_embedding(0.0, 0.01, s.codebook[0], 30.0, WindowConfig(min_hz=0.01))
+    assert oracle_search(db, q) is None
+    assert index_search(index, q) is None and index_search(index, q, exact=False) is None
+
+
+def test_fixed_windows_span_t0_and_stop_at_the_clip_end(synth):
+    s, db, index = synth
+    config = WindowConfig()
+    assert db.fixed.vectors.shape[1] == config.fixed_samples * 10
+    np.testing.assert_allclose(db.fixed.frames, config.fixed_seconds * s.fps)
+    ends = s.clip_starts + s.clip_lengths - 1
+    for end in ends:
+        frames = np.arange(end - 80, end + 1)
+        np.testing.assert_array_equal(db.fixed.valid[frames], frames + s.fps <= end)
+    q = query_from_embedding(0.2, 2.0, s.codebook[3], 30.0, scaled=False)
+    assert q.frames == pytest.approx(30.0) and q.window.shape == (config.fixed_samples * 10,)
+
+
+@given(f=st.floats(0.3, 6.0), fps=st.sampled_from([30.0, 60.0, 120.0]))
+@settings(max_examples=30, deadline=None)
+def test_cycle_frames_are_fps_over_f_for_any_constant_gait(f, fps):
+    n = int(3 * fps / f) + 10
+    manifold = np.zeros((n, 2))
+    cycle, fixed = build_windows(manifold, np.full(n, f), [0], [n], fps)
+    np.testing.assert_allclose(cycle.frames, fps / f, rtol=1e-9)
+    assert cycle.valid[0] and not cycle.valid[-1]
+    end = np.arange(n) + fps / f
+    clear = np.abs(end - (n - 1)) > 1e-6  # away from the boundary, where rounding decides
+    np.testing.assert_array_equal(cycle.valid[clear], (end <= n - 1)[clear])
+
+
+def test_a_near_zero_frequency_cannot_make_an_endless_window():
+    fps, n = 60.0, 2000
+    freq = np.full(n, 1e-6)
+    cycle, _ = build_windows(np.zeros((n, 3)), freq, [0], [n], fps)
+    config = WindowConfig()
+    np.testing.assert_allclose(cycle.frames, fps / config.min_hz)
+    # within a cycle, frequency is held within the start frame's ratio cap
+    freq = np.full(n, 2.0)
+    freq[10:] = 0.01
+    cycle, _ = build_windows(np.zeros((n, 3)), freq, [0], [n], fps)
+    assert cycle.frames[0] <= fps / (2.0 / config.cycle_ratio_cap) + 1e-9
+
+
+def test_offline_control_falls_back_to_extrapolation_at_the_clip_end():
+    fps, f, n = 60.0, 2.0, 200
+    phase = (np.arange(n) * f / fps) % 1.0
+    amplitude = np.tile(np.random.default_rng(3).normal(size=(1, 10, 2)), (n, 1, 1))
+    q = query_from_sequence(phase, np.full(n, f), amplitude, fps, n - 5)
+    assert q.extrapolated and q.frames == pytest.approx(fps / f)
+    assert not query_from_sequence(phase, np.full(n, f), amplitude, fps, 10).extrapolated
+
+
+def test_a_clip_table_that_does_not_cover_the_frames_is_refused():
+    with pytest.raises(ValueError):
+        build_windows(np.zeros((10, 2)), np.ones(10), [0, 5], [5, 4], 60.0)
+    with pytest.raises(ValueError):
+        build_windows(np.zeros((10, 2)), np.ones(10), [0, 6], [5, 5], 60.0)
+
+
+def test_query_shapes_are_checked(synth):
+    s, db, index = synth
+    q = query_from_embedding(0.0, 1.0, s.codebook[0], 30.0)
+    with pytest.raises(ValueError):
+        index_search(index, q, np.zeros(5))
+    with pytest.raises(ValueError):
+        oracle_search(db, query_from_embedding(0.0, 1.0, s.codebook[0][:4], 30.0))
+
+
+def test_saved_files_load_without_pickle(synth, tmp_path):
+    s, db, index = synth
+    files = index_save(index, tmp_path / "idx")
+    assert {f.rsplit(".", 1)[1] for f in files} <= {"npy", "faiss", "json"}
+    for f in files:
+        if f.endswith(".npy"):
+            assert np.load(tmp_path / "idx" / f, allow_pickle=False).dtype != object
+    loaded = index_load(tmp_path / "idx", mmap=True)
+    q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 5, fps=30.0, scaled=False,
+                                 seed=23)
+    for query, pose in zip(q, poses):
+        a = index_search(index, query, pose, exact=False)
+        b = index_search(loaded, query, pose, exact=False)
+        assert a.frame == b.frame and a.cost == b.cost

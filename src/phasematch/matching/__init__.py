@@ -12,7 +12,15 @@ from .cost import (
     match_playback,
     oracle_search,
 )
-from .index import MatchIndex, ModeIndex, build_index, index_load, index_save, index_search, index_verify
+from .index import (
+    MatchIndex,
+    ModeIndex,
+    build_index,
+    index_load,
+    index_save,
+    index_search,
+    index_verify,
+)
 from .windows import (
     Query,
     WindowConfig,

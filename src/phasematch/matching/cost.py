@@ -10,16 +10,16 @@ exclusion.  Ties go to the lowest frame index.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .windows import Query, WindowConfig, Windows, build_windows, frequency_clamp
 
 __all__ = [
+    "Match",
     "MatchConfig",
     "MatchDatabase",
-    "Match",
     "build_database",
     "cost_terms",
     "match_playback",
@@ -34,7 +34,7 @@ class MatchConfig:
     max_frequency_ratio: float = 1.5
 
 
-@dataclass
+@dataclass(eq=False)
 class MatchDatabase:
     """One target character's windows and per-frame arrays (parallel over frames)."""
 
@@ -46,12 +46,23 @@ class MatchDatabase:
     clip_lengths: np.ndarray  # (C,) int64
     fps: float
     window_config: WindowConfig
+    _norms: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def windows(self, scaled: bool) -> Windows:
         return self.cycle if scaled else self.fixed
 
+    def norms(self, name: str, chunk: int = 65_536) -> np.ndarray:
+        """Cached squared row norms, float64, of "cycle", "fixed" or "pose"."""
+        if name not in self._norms:
+            rows = self.pose if name == "pose" else self.windows(name == "cycle").vectors
+            out = np.empty(rows.shape[0])
+            for s in range(0, out.size, chunk):
+                out[s : s + chunk] = np.square(rows[s : s + chunk].astype(np.float64)).sum(1)
+            self._norms[name] = out
+        return self._norms[name]
 
-@dataclass
+
+@dataclass(eq=False)
 class Match:
     frame: int  # k, database frame where the window starts
     cost: float
@@ -119,7 +130,7 @@ def cost_terms(
 def match_playback(frame: int, cycle_frames: float, query_frames: float) -> tuple[float, np.ndarray]:
     """Time warp: round(L_i) output frames covering k .. k + L_k at rate L_k / L_i."""
     rate = cycle_frames / query_frames
-    count = max(1, int(round(query_frames)))
+    count = max(1, round(query_frames))
     return rate, frame + np.arange(count) * rate
 
 
@@ -147,22 +158,80 @@ def oracle_search(
     start_pose: np.ndarray | None = None,
     config: MatchConfig = MatchConfig(),
     *,
+    screen: bool = True,
     chunk: int = 16_384,
 ) -> Match | None:
-    """Brute force over all valid windows, chunked; None when no window is eligible."""
+    """Brute force over all valid windows, chunked; None when no window is eligible.
+
+    screen=False evaluates ``cost_terms`` on every row.  screen=True (same
+    answer, several times faster) first bounds every row's cost with float32
+    dot products, |a|^2 - 2 a.b + |b|^2, whose rounding error is at most
+    gamma_n |a| |b| (gamma_n = (n + 2) u, u = 2^-24, any summation order), and
+    evaluates ``cost_terms`` only on rows whose lower bound is within the least
+    upper bound: the exact optimum and all its ties are among them.
+    """
     _query_check(database, query, start_pose)
     windows = database.windows(query.scaled)
-    best = (np.inf, -1, 0.0, 0.0, 0.0)
+    if not screen:
+        best = (np.inf, -1, 0.0, 0.0, 0.0)
+        for s in range(0, windows.valid.size, chunk):
+            rows = slice(s, s + chunk)
+            phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[rows],
+                                                     database.pose[rows],
+                                                     database.frequency[rows], config)
+            cost = phase + pose + freq
+            cost[~(eligible & windows.valid[rows])] = np.inf
+            i = int(np.argmin(cost))
+            if cost[i] < best[0]:
+                best = (cost[i], s + i, phase[i], pose[i], freq[i])
+        if best[1] < 0:
+            return None
+        return _match_make(database, query, best[1], *best[2:])
+
+    u = 2.0**-24
+    q32 = query.window
+    q64 = q32.astype(np.float64)
+    qq = float(q64 @ q64)
+    gam_q = (q32.size + 2) * u * 1.01
+    v_norms = database.norms("cycle" if query.scaled else "fixed")
+    if start_pose is not None:
+        j64 = np.asarray(start_pose, dtype=np.float64)
+        j32 = j64.astype(np.float32)
+        jj = float(j64 @ j64)
+        gam_j = (j32.size + 2) * u * 1.01
+        p_norms = database.norms("pose")
+    upper = np.inf
+    keep_rows, keep_lower = [], []
     for s in range(0, windows.valid.size, chunk):
         rows = slice(s, s + chunk)
-        phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[rows],
-                                                 database.pose[rows], database.frequency[rows],
-                                                 config)
-        cost = phase + pose + freq
-        cost[~(eligible & windows.valid[rows])] = np.inf
-        i = int(np.argmin(cost))
-        if cost[i] < best[0]:
-            best = (cost[i], s + i, phase[i], pose[i], freq[i])
-    if best[1] < 0:
+        vn = v_norms[rows]
+        approx = vn - 2.0 * (windows.vectors[rows] @ q32).astype(np.float64) + qq
+        err = 2.0 * gam_q * np.sqrt(vn * qq) + 1e-12 * (vn + qq)
+        if start_pose is not None:
+            pn = p_norms[rows]
+            pose = pn - 2.0 * (database.pose[rows] @ j32).astype(np.float64) + jj
+            approx += config.lambda_pose * pose
+            err += config.lambda_pose * (2.0 * gam_j * np.sqrt(pn * jj) + 1e-12 * (pn + jj))
+        ok = windows.valid[rows].copy()
+        if query.scaled:
+            f = database.frequency[rows]
+            ratio = np.maximum(query.frequency / f, f / query.frequency)
+            approx += config.lambda_frequency * ratio
+            ok &= ratio <= config.max_frequency_ratio
+        lower = np.where(ok, approx - err, np.inf)
+        upper = min(upper, float(np.min(np.where(ok, approx + err, np.inf), initial=np.inf)))
+        pick = np.flatnonzero(lower <= upper)
+        keep_rows.append(s + pick)
+        keep_lower.append(lower[pick])
+    frames = np.concatenate(keep_rows)[np.concatenate(keep_lower) <= upper]
+    if frames.size == 0:
         return None
-    return _match_make(database, query, best[1], *best[2:])
+    phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[frames],
+                                             database.pose[frames], database.frequency[frames],
+                                             config)
+    cost = phase + pose + freq
+    cost[~eligible] = np.inf
+    i = int(np.lexsort((frames, cost))[0])
+    if not np.isfinite(cost[i]):
+        return None
+    return _match_make(database, query, int(frames[i]), phase[i], pose[i], freq[i])

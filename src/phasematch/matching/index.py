@@ -1,30 +1,29 @@
-"""Indexed search: FAISS IVF over PCA lower bounds, checked against the oracle's cost.
+"""Indexed search: FAISS IVF over lower bounds of the cost, checked by its exact value.
 
-One index per mode (frequency scaling yes/no x start pose yes/no).  The
-first two cost terms are one squared L2 distance between x = [Q, sqrt(l1) J]
-vectors.  The IVF stores each x as y = [z, r]: z = B^T (x - m), its
-coordinates on the d leading principal axes of the database, and r, the norm
-of what they miss.  Since the rest is orthogonal, |r_q - r_x| <= its true
-distance, so ||y_q - y_x||^2 <= ||q - x||^2: every index distance is a lower
-bound of the exact L2 part, at d + 1 floats per window (the machine's memory
-bandwidth, not arithmetic, sets the cost of a scan).
+One index per mode (frequency scaling yes/no x start pose yes/no).  The first
+two cost terms are one squared L2 distance between x = [Q, sqrt(l1) J]
+vectors.  The IVF stores each x as y: its coordinates on the d leading
+principal axes of the database (d = 32 scaled, 96 fixed), the norms of its
+coordinates in bands of further axes (1.5d-2d, 2d-3d, 3d-4d) and the norm of
+the rest; in the scaled modes also c log f, with c chosen so that
+(c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every
+eligible pair.  Per band ||a| - |b|| <= |a - b|, so an index distance plus
+lambda2 (scaled modes) is a lower bound of the exact cost, at d + 5 or d + 6
+floats per window (memory bandwidth, not arithmetic, sets the cost of a scan).
 
-Every list also has a lower bound for all its members: y is cut into blocks
-(coordinates 0-2, 2-4, 4-8, ..., z's rest, r) and in each block the triangle
-inequality gives (|y_q,b - c_b| - radius_b)^2, summed; plus the least
-frequency term of the list's frequency range; lists outside the eligible
-range are skipped.  Ids are ranks in frequency order, so the ratio <= 1.5
+Each list bounds all its members too: y is cut into blocks (coordinates 0-2,
+2-4, 4-8, ..., each norm) and per block the triangle inequality gives
+(|y_q,b - c_b| - radius_b)^2, summed, or the least frequency term of the
+list's frequency range.  Ids are ranks in frequency order, so the ratio <= 1.5
 exclusion is one IDSelectorRange; invalid windows are not in the index.
 
-A search probes the lists nearest the query, takes the k smallest bounds
-among eligible windows there, evaluates their exact cost with
-``cost_terms`` (the oracle's own function and tie-break), and stops once the
-best exact cost is <= every bound left (the k-th index distance +
-lambda_frequency for windows not evaluated, the least list bound for lists
-not probed): then the answer is provably the oracle's.  Otherwise it probes
-the lists whose bound is below the best so far and widens k, within a budget
-(exact=False, the server's setting) or without one (exact=True, falling back
-to the oracle after max_rounds).
+A search takes the k smallest bounds among eligible windows of the probed
+lists, evaluates them with ``cost_terms`` (the oracle's own function and
+tie-break) and stops once the best exact cost is <= every bound left (the
+k-th index distance + lambda2 for windows not evaluated, the list bounds for
+lists not probed).  ``index_search`` has two policies: exact=True (default,
+used by verify) always answers the oracle's optimum, proving it or asking the
+oracle; exact=False (the server) stops early for queries near the data.
 """
 
 from __future__ import annotations
@@ -36,34 +35,51 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from .cost import MatchConfig, MatchDatabase, Match, _match_make, _query_check, cost_terms
-from .cost import oracle_search
+from .cost import (
+    Match,
+    MatchConfig,
+    MatchDatabase,
+    _match_make,
+    _query_check,
+    cost_terms,
+    oracle_search,
+)
 from .windows import Query, WindowConfig, Windows
 
-__all__ = ["ModeIndex", "MatchIndex", "build_index", "index_search", "index_save", "index_load",
-           "index_verify"]
+__all__ = [
+    "MatchIndex",
+    "ModeIndex",
+    "build_index",
+    "index_load",
+    "index_save",
+    "index_search",
+    "index_verify",
+]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (False, True),
           "fixed": (False, False)}
 
 
-@dataclass
+@dataclass(eq=False)
 class ModeIndex:
     scaled: bool
     posed: bool
-    ivf: faiss.IndexIVFFlat  # over y = [z, r] (d + 1 dims); ids are ranks in frequency order
+    ivf: faiss.IndexIVFFlat  # over y (d + m + 1 dims); ids are ranks in frequency order
     mean: np.ndarray  # (X,) float64
-    basis: np.ndarray  # (X, d) float64, orthonormal columns, descending variance
+    basis: np.ndarray  # (X, A) float64, orthonormal principal axes, descending variance
+    layout: np.ndarray  # (m + 1,) int64: d, then band edges up to A (see _layout_make)
     frame: np.ndarray  # (n,) int64, id -> database frame (valid frames only)
     frequency: np.ndarray  # (n,) float64, ascending, frequency of each id
-    edges: np.ndarray  # (B + 1,) int64, block edges over y's d + 1 coordinates
-    centroids: np.ndarray  # (nlist, d + 1) float64
+    edges: np.ndarray  # (B + 1,) int64, block edges over y's coordinates
+    centroids: np.ndarray  # (nlist, d + m + 1) float64, list means in y
+    keys: np.ndarray  # (n,) int64 ascending: list * n + id, to count a list's eligible ids
     radius: np.ndarray  # (nlist, B) float64, max |y_b - c_b| over the list; nan when empty
     fmin: np.ndarray  # (nlist,) float64
     fmax: np.ndarray  # (nlist,) float64
     norm_max: float  # max |y| over the database, sets the rounding tolerance
-    _blocks: np.ndarray = field(init=False, repr=False)  # (d + 1, B) block indicator
+    fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
+    _blocks: np.ndarray = field(init=False, repr=False)  # (d + m + 1, B) block indicator
 
     def __post_init__(self) -> None:
         dim, nb = int(self.edges[-1]), self.edges.size - 1
@@ -72,7 +88,7 @@ class ModeIndex:
             self._blocks[self.edges[b] : self.edges[b + 1], b] = 1.0
 
 
-@dataclass
+@dataclass(eq=False)
 class MatchIndex:
     database: MatchDatabase
     config: MatchConfig
@@ -92,9 +108,32 @@ def _mode_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, po
     return x
 
 
-def _edges_make(dims: int) -> np.ndarray:
-    heads = [e for e in (0, 2, 4, 8, 16, 32, 64) if e < dims]
-    return np.array(heads + [dims, dims + 1], dtype=np.int64)
+def _layout_make(dims: int, bands: tuple[int, ...], width: int) -> np.ndarray:
+    """Principal-axis edges of y: dims explicit coordinates, then one norm per band
+    [e_i, e_i+1) and one for the rest.  Returns (dims, e_1, ..., e_m) clipped to width."""
+    edges = [min(dims, width)] + [e for e in bands if dims < e < width]
+    return np.array(edges, dtype=np.int64)
+
+
+def _y_make(xc: np.ndarray, basis: np.ndarray, layout: np.ndarray) -> np.ndarray:
+    """y rows (n, d + m + 1) float64 from centred x rows (n, X)."""
+    z = xc @ basis  # (n, A)
+    d = int(layout[0])
+    z2 = np.square(z)
+    y = np.empty((z.shape[0], d + layout.size))
+    y[:, :d] = z[:, :d]
+    if layout.size > 1:
+        y[:, d:-1] = np.sqrt(np.add.reduceat(z2, layout[:-1], axis=1))
+    y[:, -1] = np.sqrt(np.maximum(0.0, np.square(xc).sum(1) - z2.sum(1)))
+    return y
+
+
+def _edges_make(layout: np.ndarray) -> np.ndarray:
+    """Blocks of y for the list bounds: 0-2, 2-4, 4-8, ... of the explicit coordinates,
+    then each norm coordinate alone."""
+    d = int(layout[0])
+    heads = [e for e in (0, 2, 4, 8, 16, 32, 64) if e < d]
+    return np.array(heads + list(range(d, d + layout.size + 1)), dtype=np.int64)
 
 
 def _segments_reduce(ufunc, values: np.ndarray, starts: np.ndarray, counts: np.ndarray,
@@ -107,38 +146,56 @@ def _segments_reduce(ufunc, values: np.ndarray, starts: np.ndarray, counts: np.n
     return out
 
 
+def _fweight(config: MatchConfig) -> float:
+    """c such that (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for
+    every eligible pair: exp(x) - 1 >= a x^2 on 0 <= x <= log cap, a = (cap - 1) / log(cap)^2
+    ((exp(x) - 1) / x^2 decreases there), c = sqrt(a lambda2).  With it the index distance
+    bounds the frequency term too, less lambda2, which it always adds."""
+    cap = config.max_frequency_ratio
+    if cap <= 1.0 or config.lambda_frequency <= 0.0:
+        return 0.0
+    return float(np.sqrt(config.lambda_frequency * (cap - 1.0) / np.log(cap) ** 2) * 0.999)
+
+
 def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, posed: bool,
                 frame: np.ndarray, freq: np.ndarray, mean: np.ndarray, cov: np.ndarray,
-                dims: int, nlist: int | None, seed: int, chunk: int) -> ModeIndex:
+                dims: int, bands: tuple[int, ...], nlist: int | None, seed: int,
+                chunk: int) -> ModeIndex:
     windows = database.windows(scaled)
     n = frame.size
     _, vecs = np.linalg.eigh(cov)
-    d = min(dims, cov.shape[0])
-    basis = np.ascontiguousarray(vecs[:, ::-1][:, :d])
-    y = np.empty((n, d + 1), dtype=np.float32)
+    layout = _layout_make(dims, bands, cov.shape[0])
+    basis = np.ascontiguousarray(vecs[:, ::-1][:, : int(layout[-1])])
+    fweight = _fweight(config) if scaled else 0.0
+    base = int(layout[0]) + layout.size
+    width = base + (fweight > 0)
+    y = np.empty((n, width), dtype=np.float32)
     for s in range(0, n, chunk):
         xc = _mode_rows(database, windows, frame[s : s + chunk], posed, config) - mean
-        z = xc @ basis
-        r = np.sqrt(np.maximum(0.0, np.square(xc).sum(1) - np.square(z).sum(1)))
-        y[s : s + chunk, :d] = z
-        y[s : s + chunk, d] = r
+        y[s : s + chunk, :base] = _y_make(xc, basis, layout)
+    if fweight > 0:
+        y[:, base] = fweight * np.log(freq)
 
     if nlist is None:
         nlist = int(2 ** np.clip(np.round(np.log2(np.sqrt(n) * 2.0)), 0, 12))
     nlist = max(1, min(nlist, n // 16 or 1))
     rng = np.random.default_rng(seed)
-    kmeans = faiss.Kmeans(d + 1, nlist, niter=16, seed=seed, max_points_per_centroid=64,
+    kmeans = faiss.Kmeans(width, nlist, niter=16, seed=seed, max_points_per_centroid=64,
                           min_points_per_centroid=1, verbose=False)
     kmeans.train(y[rng.choice(n, size=min(n, 64 * nlist), replace=False)])
     _, assign = kmeans.index.search(y, 1)
     assign = np.ascontiguousarray(assign[:, 0], dtype=np.int64)
-    centroids = kmeans.centroids.astype(np.float64)
+    counts = np.bincount(assign, minlength=nlist)
+    perm = np.argsort(assign, kind="stable")  # ids by list, ascending within a list
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    centroids = _segments_reduce(np.add, y[perm].astype(np.float64), starts, counts, 0.0)
+    centroids /= np.maximum(counts, 1)[:, None]
+    keys = assign[perm] * n + perm
 
     # Per-list radii (per block) and frequency range, over the lists' members.
-    edges = _edges_make(d)
-    perm = np.argsort(assign, kind="stable")
-    counts = np.bincount(assign, minlength=nlist)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    edges = _edges_make(layout)
+    if fweight > 0:
+        edges = np.append(edges, width)  # the frequency coordinate: a block of its own
     blocks = np.empty((n, edges.size - 1))
     for s in range(0, n, chunk):
         idx = perm[s : s + chunk]
@@ -148,16 +205,17 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
     fmin = _segments_reduce(np.minimum, freq[perm], starts, counts, np.inf)
     fmax = _segments_reduce(np.maximum, freq[perm], starts, counts, -np.inf)
 
-    quantizer = faiss.IndexFlatL2(d + 1)
-    quantizer.add(kmeans.centroids)
-    ivf = faiss.IndexIVFFlat(quantizer, d + 1, nlist, faiss.METRIC_L2)
+    quantizer = faiss.IndexFlatL2(width)  # not used by the search (lists are preassigned)
+    quantizer.add(centroids.astype(np.float32))
+    ivf = faiss.IndexIVFFlat(quantizer, width, nlist, faiss.METRIC_L2)
     ivf.is_trained = True
     ids = np.arange(n, dtype=np.int64)  # held: swig_ptr does not keep its array alive
     ivf.add_core(n, faiss.swig_ptr(y), faiss.swig_ptr(ids), faiss.swig_ptr(assign))
     norm_max = float(np.sqrt(np.square(y.astype(np.float64)).sum(1).max()))
-    return ModeIndex(scaled=scaled, posed=posed, ivf=ivf, mean=mean, basis=basis, frame=frame,
-                     frequency=freq, edges=edges, centroids=centroids, radius=radius, fmin=fmin,
-                     fmax=fmax, norm_max=norm_max)
+    return ModeIndex(scaled=scaled, posed=posed, ivf=ivf, mean=mean, basis=basis,
+                     layout=layout, frame=frame, frequency=freq, edges=edges,
+                     centroids=centroids, keys=keys, radius=radius, fmin=fmin, fmax=fmax,
+                     norm_max=norm_max, fweight=fweight)
 
 
 def build_index(
@@ -165,12 +223,15 @@ def build_index(
     config: MatchConfig = MatchConfig(),
     *,
     dims: int = 32,
+    fixed_dims: int = 96,
     nlist: int | None = None,
     seed: int = 0,
     chunk: int = 16_384,
 ) -> MatchIndex:
-    """The four mode indices (d = dims principal axes).  lambda_pose is baked into the
-    pose indices; the index keeps ``config`` and searches with it."""
+    """The four mode indices: d = dims explicit principal axes for the frequency-scaled
+    modes, fixed_dims for the fixed-length ones (their windows span several cycles,
+    so they need more), then band norms at 1.5, 2, 3, 4 d and the rest.
+    lambda_pose is baked into the pose indices; the index keeps ``config``."""
     modes = {}
     for scaled in (True, False):
         windows = database.windows(scaled)
@@ -192,8 +253,10 @@ def build_index(
         for posed in (True, False):
             m, c = (mean, cov) if posed else (mean[:p].copy(), cov[:p, :p].copy())
             name = ("cycle" if scaled else "fixed") + ("_pose" if posed else "")
-            modes[name] = _mode_build(database, config, scaled, posed, frame, freq, m, c, dims,
-                                      nlist, seed, chunk)
+            d = dims if scaled else fixed_dims
+            bands = tuple(int(d * f) for f in (1.5, 2, 3, 4))
+            modes[name] = _mode_build(database, config, scaled, posed, frame, freq, m, c, d,
+                                      bands, nlist, seed, chunk)
     return MatchIndex(database=database, config=config, modes=modes)
 
 
@@ -215,14 +278,144 @@ def _faiss_search(ivf, y32, k, lists, lo, hi, everything):
     return dist[0], ids[0]
 
 
-def _list_bounds(mi: ModeIndex, y: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per list: (lower bound of the L2 part of any member, squared distance to the centre).
+def _list_bounds(mi: ModeIndex, y: np.ndarray, lists: np.ndarray,
+                 tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per list, lower bounds of any member's index distance: over all of y's blocks, and
+    without the frequency coordinate's block (the L2 part alone)."""
+    sq = np.square(mi.centroids[lists] - y) @ mi._blocks  # (n, B)
+    terms = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius[lists] - tol))
+    total = terms.sum(1)
+    return total, (total - terms[:, -1] if mi.fweight > 0 else total)
 
-    nan bounds for empty lists.
-    """
-    sq = np.square(mi.centroids - y) @ mi._blocks  # (nlist, B)
-    lb = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius - tol)).sum(1)
-    return lb, sq.sum(1)
+
+def _query_vector(mi: ModeIndex, config: MatchConfig, query: Query, start_pose) -> np.ndarray:
+    q = query.window.astype(np.float64)
+    if mi.posed:
+        q = np.concatenate([q, np.asarray(start_pose, np.float64) * np.sqrt(config.lambda_pose)])
+    y = _y_make((q - mi.mean)[None], mi.basis, mi.layout)[0]
+    if mi.fweight > 0:
+        y = np.append(y, mi.fweight * np.log(query.frequency))
+    return y
+
+
+class _Search:
+    """One query's search state: the eligible id range, the best exact cost so far."""
+
+    def __init__(self, index: MatchIndex, query: Query, start_pose) -> None:
+        db, cfg = index.database, index.config
+        self.index, self.query, self.start_pose = index, query, start_pose
+        self.mi = mi = index.mode(query.scaled, start_pose is not None)
+        self.windows = db.windows(query.scaled)
+        self.y = _query_vector(mi, cfg, query, start_pose)
+        self.y32 = self.y.astype(np.float32)
+        self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
+        self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
+        self.f_lo, self.f_hi = -np.inf, np.inf
+        if query.scaled:
+            fi, cap = query.frequency, cfg.max_frequency_ratio
+            self.f_lo, self.f_hi = fi / cap * (1 - 1e-9), fi * cap * (1 + 1e-9)
+            self.lo = int(np.searchsorted(mi.frequency, self.f_lo, "left"))
+            self.hi = int(np.searchsorted(mi.frequency, self.f_hi, "right"))
+            self.everything = self.lo == 0 and self.hi == mi.frame.size
+            self.floor = cfg.lambda_frequency
+        self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
+        self.candidates = 0
+
+    def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lists holding eligible windows (ids in [lo, hi)), and how many each."""
+        mi, n = self.mi, self.mi.frame.size
+        count = (np.searchsorted(mi.keys, lists * n + self.hi)
+                 - np.searchsorted(mi.keys, lists * n + self.lo))
+        keep = count > 0
+        return lists[keep], count[keep]
+
+    def lists_bound(self, lists: np.ndarray) -> np.ndarray:
+        """Lower bound of the full cost of any eligible member of each list."""
+        mi, cfg = self.mi, self.index.config
+        total, l2 = _list_bounds(mi, self.y, lists, self.tol)
+        if not self.query.scaled:
+            return total
+        fi, fmin, fmax = self.query.frequency, mi.fmin[lists], mi.fmax[lists]
+        ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
+        by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
+        return np.maximum(total + self.floor, by_range)
+
+    def evaluate(self, lists: np.ndarray, k: int) -> float:
+        """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
+        mi, db, cfg = self.mi, self.index.database, self.index.config
+        k = max(1, min(k, self.hi - self.lo))
+        dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.lo, self.hi, self.everything)
+        got = ids >= 0
+        frames = mi.frame[ids[got]]
+        self.candidates += frames.size
+        if frames.size:
+            phase, pose, freq, eligible = cost_terms(self.query, self.start_pose,
+                                                     self.windows.vectors[frames],
+                                                     db.pose[frames], db.frequency[frames], cfg)
+            cost = phase + pose + freq
+            cost[~eligible] = np.inf
+            i = np.lexsort((frames, cost))[0]
+            if (cost[i], frames[i]) < self.best[:2]:
+                self.best = (float(cost[i]), int(frames[i]), phase[i], pose[i], freq[i])
+        if not got.all():
+            return np.inf
+        return max(0.0, np.sqrt(max(0.0, float(dist[-1]))) - self.tol) ** 2 + self.floor
+
+    def run(self, lists: np.ndarray, nprobe: int, k: int, k_max: int, max_probe: int,
+            max_rounds: int, lazy: bool, check: int = 0) -> tuple[bool, int, int, int]:
+        """Probe lists (nearest first) and widen until the best is bounded.
+
+        Probes the first nprobe, then those whose bound is below the best so far
+        (in bound order, at most max_probe in all), and quadruples k (up to
+        k_max) while windows not retrieved from probed lists could be better.
+        Returns (bounded, rounds, lists probed, k): bounded, no window of
+        ``lists`` can beat the best.  lazy: also bounded when, after the first
+        round, no window of the probed lists can, after probing at most
+        ``check`` more lists whose bound is below the best.
+        """
+        lb = None  # the lists' bounds, computed when first needed
+        left = np.ones(lists.size, dtype=bool)  # not probed yet
+        left[:nprobe] = False
+        todo = lists[:nprobe]
+        probed = nprobe
+        bounds: list[float] = []  # bound of the unevaluated members of each searched group
+        rounds = 0
+        for rounds in range(1, max_rounds + 1):
+            bounds.append(self.evaluate(todo, k))
+            best = self.best[0]
+            unretrieved = min(bounds)
+            if lb is None:
+                lb = self.lists_bound(lists) if not (lazy and check == 0) else None
+            if lazy and rounds == 1 and best <= unretrieved:
+                if lb is not None:
+                    add = np.flatnonzero(left & (lb < best))
+                    add = add[np.argsort(lb[add], kind="stable")][:check]
+                    if add.size:
+                        self.evaluate(lists[add], k)
+                        probed += add.size
+                return True, rounds, probed, k
+            if lb is None:
+                lb = self.lists_bound(lists)
+            unprobed = float(lb[left].min()) if left.any() else np.inf
+            if best <= min(unretrieved, unprobed):
+                return True, rounds, probed, k
+            add = np.flatnonzero(left & (lb < best))
+            add = add[np.argsort(lb[add], kind="stable")][: max(0, max_probe - probed)]
+            left[add] = False
+            probed += add.size
+            if best > unretrieved and k < k_max:  # more of every probed list
+                k = min(4 * k, k_max)
+                todo, bounds = lists[~left], []
+            elif add.size:  # more lists
+                todo = lists[add]
+            else:
+                break
+        return False, rounds, probed, k
+
+    def match(self) -> Match | None:
+        if self.best[1] < 0:
+            return None
+        return _match_make(self.index.database, self.query, self.best[1], *self.best[2:])
 
 
 def index_search(
@@ -230,125 +423,70 @@ def index_search(
     query: Query,
     start_pose: np.ndarray | None = None,
     *,
-    exact: bool = False,
-    k: int = 16,
+    exact: bool = True,
+    k: int = 32,
     nprobe: int = 8,
-    max_probe: int = 32,
+    near: int = 64,
+    max_probe: int = 48,
+    k_max: int = 1024,
     max_rounds: int = 8,
+    check: int = 8,
     trace: dict | None = None,
 ) -> Match | None:
     """Best window through the mode's index; None when no window is eligible.
 
-    Probes the nprobe lists nearest the query, then, while the bound cannot
-    prove the best so far optimal, the lists whose bound is below it (nearest
-    first) and a larger k.  exact=True: no budget, and after max_rounds the
-    oracle, so the answer is always the oracle's.  exact=False: at most
-    max_probe lists; the answer is still proven exact whenever the bound holds
-    (``trace["certified"]``) and otherwise agrees with the oracle in practice
-    (``index_verify``, the benchmark).
-    ``trace`` (a dict) receives rounds, k, nprobe, candidates, certified, fallback.
+    exact=True (the default; verify): the answer is the oracle's.  Probes the
+    lists nearest the query holding nprobe lists' worth of eligible windows,
+    then, while the bounds cannot prove the best so far optimal over the whole
+    database, the lists whose bound is below it and a larger k; when max_probe
+    lists and k_max do not settle it, the oracle answers.
+    exact=False (the server's latency path): the same among the ``near``
+    nearest lists only; done when no other window of the first round's lists
+    can beat the best (queries near the data), after probing up to ``check``
+    more lists whose bound is below it.  Otherwise (queries far from the data)
+    the lists whose bound is below the best, a larger k, then the oracle.
+    Measured agreement with the oracle: benchmarks/bench_matching.py.
+    ``trace`` (a dict) receives rounds, k, nprobe (lists probed), candidates,
+    certified (proven optimal over the whole database), fallback (oracle).
     """
-    db, cfg = index.database, index.config
-    _query_check(db, query, start_pose)
-    mi = index.mode(query.scaled, start_pose is not None)
-    windows = db.windows(query.scaled)
-
-    q = query.window.astype(np.float64)
-    if mi.posed:
-        q = np.concatenate([q, np.asarray(start_pose, np.float64) * np.sqrt(cfg.lambda_pose)])
-    qc = q - mi.mean
-    z = qc @ mi.basis
-    y = np.append(z, np.sqrt(max(0.0, float(qc @ qc - z @ z))))
-    tol = 1e-5 * (np.sqrt(y @ y) + mi.norm_max) + 1e-9
-
-    lb, near = _list_bounds(mi, y, tol)
-    lo, hi, everything = 0, mi.frame.size, True
-    freq_floor = 0.0
-    if query.scaled:
-        fi, cap = query.frequency, cfg.max_frequency_ratio
-        f_lo, f_hi = fi / cap * (1 - 1e-9), fi * cap * (1 + 1e-9)
-        ratio = np.where(fi < mi.fmin, mi.fmin / fi, np.where(fi > mi.fmax, fi / mi.fmax, 1.0))
-        lb += cfg.lambda_frequency * np.minimum(ratio, cap)
-        lb[(mi.fmax < f_lo) | (mi.fmin > f_hi)] = np.inf
-        lo = int(np.searchsorted(mi.frequency, f_lo, "left"))
-        hi = int(np.searchsorted(mi.frequency, f_hi, "right"))
-        everything = lo == 0 and hi == mi.frame.size
-        freq_floor = cfg.lambda_frequency
-    lb[np.isnan(lb)] = np.inf
-    live = int(np.count_nonzero(np.isfinite(lb)))
-    if live == 0 or lo >= hi:
+    _query_check(index.database, query, start_pose)
+    search = _Search(index, query, start_pose)
+    mi = search.mi
+    if search.lo >= search.hi:
         return None
-    near[~np.isfinite(lb)] = np.inf
-    limit = live if exact else min(live, max_probe)
-    nprobe = min(nprobe, limit)
-    probe = np.argpartition(near, nprobe - 1)[:nprobe] if nprobe < near.size else np.arange(nprobe)
-    left = np.ones(lb.size, dtype=bool)  # lists not probed yet
-    left[probe] = False
-
-    y32 = y.astype(np.float32)
-    k = min(k, hi - lo)
-    k_limit = hi - lo if exact else min(hi - lo, 64 * k)
-    best = (np.inf, -1, 0.0, 0.0, 0.0)
-    certified = False
-    candidates = 0
-    bounds: list[float] = []  # lower bound of the unretrieved members of each searched group
-    todo = probe
-    for rounds in range(1, max_rounds + 1):
-        dist, ids = _faiss_search(mi.ivf, y32, k, todo, lo, hi, everything)
-        got = ids >= 0
-        frames = mi.frame[ids[got]]
-        candidates += frames.size
-        phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[frames],
-                                                 db.pose[frames], db.frequency[frames], cfg)
-        cost = phase + pose + freq
-        cost[~eligible] = np.inf
-        if frames.size:
-            i = np.lexsort((frames, cost))[0]
-            if (cost[i], frames[i]) < best[:2]:
-                best = (float(cost[i]), int(frames[i]), phase[i], pose[i], freq[i])
-        if got.all():
-            bounds.append(max(0.0, np.sqrt(max(0.0, float(dist[-1]))) - tol) ** 2 + freq_floor)
-        unretrieved = min(bounds, default=np.inf)
-        unprobed = float(lb[left].min()) if left.any() else np.inf
-        if best[0] <= min(unretrieved, unprobed):
-            certified = True
-            break
-        if best[0] > unretrieved and k < k_limit:  # more of every probed list
-            k = min(4 * k, k_limit)
-            add = _lists_next(lb, near, left, best[0], limit - probe.size)
-            probe = np.concatenate([probe, add])
-            left[add] = False
-            todo, bounds = probe, []
-        elif best[0] > unprobed and probe.size < limit:  # more lists
-            todo = _lists_next(lb, near, left, best[0], limit - probe.size)
-            probe = np.concatenate([probe, todo])
-            left[todo] = False
-        else:
-            break
-    fallback = exact and not certified
+    nlist = mi.ivf.nlist
+    lists = count = None
+    if not exact:
+        _, found = mi.ivf.quantizer.search(search.y32[None], min(nlist, max(near, nprobe)))
+        lists, count = search.lists_eligible(found[0][found[0] >= 0])
+    if exact or lists.size == 0:  # (or none of the nearest lists holds an eligible window)
+        lists, count = search.lists_eligible(np.arange(nlist))
+        order = np.argsort(np.square(mi.centroids[lists] - search.y).sum(1), kind="stable")
+        lists, count = lists[order], count[order]
+        if not exact:
+            lists, count = lists[:near], count[:near]
+    if lists.size == 0:
+        return None
+    # First round: the nearest lists holding nprobe lists' worth of eligible windows (the
+    # lists nearest a start pose may hold few windows of an eligible frequency).
+    first = int(np.searchsorted(np.cumsum(count), nprobe * mi.frame.size / nlist)) + 1
+    first = min(first, lists.size, max(max_probe, nprobe))
+    bounded, rounds, probed, k = search.run(lists, first, k, k_max, max_probe, max_rounds,
+                                            lazy=not exact, check=check)
     if trace is not None:
-        trace.update(rounds=rounds, k=k, nprobe=int(probe.size), candidates=candidates,
-                     certified=certified, fallback=fallback)
-    if fallback:
-        return oracle_search(db, query, start_pose, cfg)
-    if best[1] < 0:
-        return None
-    return _match_make(db, query, best[1], *best[2:])
-
-
-def _lists_next(lb, near, left, best, room) -> np.ndarray:
-    """Unprobed lists whose bound is below best, nearest first, at most room of them."""
-    cand = np.flatnonzero(left & (lb < best))
-    cand = cand[np.argsort(near[cand], kind="stable")]
-    return cand[: max(0, room)]
+        trace.update(rounds=rounds, k=k, nprobe=probed, candidates=search.candidates,
+                     certified=bounded and exact, fallback=not bounded)
+    if not bounded:
+        return oracle_search(index.database, query, start_pose, index.config)
+    return search.match()
 
 
 # ----------------------------------------------------------------------------- save / load
 
 _DB_ARRAYS = ("cycle_vectors", "cycle_frames", "cycle_valid", "fixed_vectors", "fixed_frames",
               "fixed_valid", "frequency", "pose", "clip_starts", "clip_lengths")
-_MODE_ARRAYS = ("mean", "basis", "frame", "frequency", "edges", "centroids", "radius", "fmin",
-                "fmax")
+_MODE_ARRAYS = ("mean", "basis", "layout", "frame", "frequency", "edges", "centroids", "keys",
+                "radius", "fmin", "fmax")
 
 
 def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
@@ -375,7 +513,7 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
         for key in _MODE_ARRAYS:
             np.save(out / f"{name}_{key}.npy", getattr(mi, key), allow_pickle=False)
             files.append(f"{name}_{key}.npy")
-        modes[name] = {"norm_max": mi.norm_max}
+        modes[name] = {"norm_max": mi.norm_max, "fweight": mi.fweight}
     meta = {
         "format": "phasematch.matching",
         "format_version": FORMAT_VERSION,
@@ -411,8 +549,10 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
         ivf = faiss.read_index(str(src / f"{name}.faiss"))
         arrays = {key: np.load(src / f"{name}_{key}.npy", allow_pickle=False)
                   for key in _MODE_ARRAYS}
+        info = meta["modes"][name]
         modes[name] = ModeIndex(scaled=scaled, posed=posed, ivf=ivf,
-                                norm_max=float(meta["modes"][name]["norm_max"]), **arrays)
+                                norm_max=float(info["norm_max"]), fweight=float(info["fweight"]),
+                                **arrays)
     return MatchIndex(database=db, config=MatchConfig(**meta["match_config"]), modes=modes)
 
 

@@ -3,8 +3,10 @@
 A database imitates what the builder produces for one character: clips of
 smoothly varying frequency, a phase that integrates it, piecewise-constant
 codes of one shared codebook (K ellipses in L dimensions), and a pose
-descriptor J that follows the code and the phase (plus noise), or is white
-noise (``pose="random"``, the hardest case for an index).  With ``mirror``
+descriptor J that follows the code and the phase through a low-rank map
+(``pose="phase"``: 95% of its variance in about 8 principal axes, 99% in
+about 16, like the real dog's normalised joint positions, which measure 7
+and 16), or is white noise (``pose="random"``, the worst case for an index).  With ``mirror``
 every clip gets a mirrored copy (mirrored code, phase + 1/2, signed joint
 permutation), as the real databases double by left/right mirroring.
 """
@@ -20,7 +22,7 @@ from .windows import Query, WindowConfig, manifold_point, query_from_embedding
 __all__ = ["SyntheticDatabase", "synthetic_database", "synthetic_queries"]
 
 
-@dataclass
+@dataclass(eq=False)
 class SyntheticDatabase:
     phase: np.ndarray  # (F,) cycles
     frequency: np.ndarray  # (F,) Hz
@@ -63,7 +65,10 @@ def synthetic_database(
     mirror_code = rng.permutation(codes)
     joint_perm = rng.permutation(pose_dims)
     joint_sign = rng.choice([-1.0, 1.0], size=pose_dims)
-    pose_gain = rng.normal(size=(codes, pose_dims, 5)) / np.sqrt(5)  # J = G_c h(phi)
+    rank = 16
+    decay = 0.8 ** np.arange(rank)  # spectrum of the pose's principal axes
+    pose_axes = np.linalg.qr(rng.normal(size=(pose_dims, rank)))[0] * np.sqrt(pose_dims)
+    pose_gain = rng.normal(size=(codes, rank, 5)) * decay[None, :, None] / np.sqrt(5)
 
     lengths = []
     total = 0
@@ -88,15 +93,16 @@ def synthetic_database(
         phase.append(ph % 1.0)
         freq.append(f)
         code.append(c)
-        clip_pose.append(rng.normal(size=pose_dims) * 0.2)
+        clip_pose.append(rng.normal(size=rank) * decay * 0.3)
 
     def _clip_pose(ph: np.ndarray, c: np.ndarray, offset: np.ndarray) -> np.ndarray:
         if pose == "random":
             return rng.normal(size=(ph.size, pose_dims))
         a = 2 * np.pi * ph
         h = np.stack([np.cos(a), np.sin(a), np.cos(2 * a), np.sin(2 * a), np.ones_like(a)], 1)
-        j = np.einsum("ndh,nh->nd", pose_gain[c], h) + offset
-        return j + 0.05 * rng.normal(size=j.shape)
+        latent = np.einsum("nrh,nh->nr", pose_gain[c], h) + offset  # (n, rank)
+        latent += 0.05 * decay * rng.normal(size=latent.shape)
+        return latent @ pose_axes.T + 0.12 * rng.normal(size=(ph.size, pose_dims))
 
     poses = [_clip_pose(p, c, o) for p, c, o in zip(phase, code, clip_pose)]
     if mirror:
@@ -106,6 +112,8 @@ def synthetic_database(
         poses += [j[:, joint_perm] * joint_sign for j in poses]
         lengths = lengths + lengths
 
+    pose_a = np.concatenate(poses)
+    pose_a = (pose_a - pose_a.mean(0)) / pose_a.std(0)  # normalised per channel, like J
     phase_a = np.concatenate(phase)
     code_a = np.concatenate(code)
     amplitude = codebook[code_a]
@@ -117,7 +125,7 @@ def synthetic_database(
         amplitude=amplitude,
         code=code_a,
         manifold=manifold_point(phase_a, amplitude),
-        pose=np.concatenate(poses).astype(np.float32),
+        pose=pose_a.astype(np.float32),
         clip_starts=starts,
         clip_lengths=lengths_a,
         fps=fps,

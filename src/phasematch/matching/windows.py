@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "Query",
     "WindowConfig",
     "Windows",
-    "Query",
-    "manifold_point",
-    "frequency_clamp",
     "build_windows",
+    "frequency_clamp",
+    "manifold_point",
     "query_from_embedding",
     "query_from_sequence",
 ]
@@ -32,29 +32,43 @@ __all__ = [
 
 @dataclass(frozen=True)
 class WindowConfig:
-    samples: int = 16  # N, points per window (see README of the matching notes)
+    """How windows are sampled.
+
+    N = 16 per cycle: against N = 60 (the paper), oracle answers on a synthetic
+    database cost at most 0.7 % more at the 99th percentile with a start pose
+    (N = 8: 16 %, 12: 5 %, 24: 0.2 %); without one, where the phase term is
+    small, 8 % (N = 12: 300 %, 32: 7 %: code changes inside a cycle, not N,
+    bound it).  A fixed 1 s window holds up to 4 cycles, so it takes 32
+    (p99 excess 0.4 % with a pose, 3 % without; 16: 5 % and 46 %).
+    """
+
+    samples: int = 16  # N, points per cycle window (frequency scaling)
+    fixed_samples: int = 32  # points per fixed window (T0 holds up to ~4 cycles)
     reference_samples: int = 60  # the phase term is scaled to a sum over this many samples
     min_hz: float = 0.25  # frequencies are clamped to [min_hz, max_hz] everywhere
     max_hz: float = 8.0
     cycle_ratio_cap: float = 1.5  # within a cycle from k, f is clamped to f_k / cap .. f_k * cap
     fixed_seconds: float = 1.0  # T0 of the no-frequency-scaling mode
 
-    @property
-    def scale(self) -> float:
-        return float(np.sqrt(self.reference_samples / self.samples))
+    def count(self, scaled: bool) -> int:
+        return self.samples if scaled else self.fixed_samples
+
+    def scale(self, scaled: bool) -> float:
+        """Factor on P so that squared L2 over the window is a reference_samples sum."""
+        return float(np.sqrt(self.reference_samples / self.count(scaled)))
 
 
-@dataclass
+@dataclass(eq=False)
 class Windows:
     """Per-frame windows of one mode (parallel arrays over database frames)."""
 
-    vectors: np.ndarray  # (F, N*L) float32, scaled by WindowConfig.scale
+    vectors: np.ndarray  # (F, N*L) float32, scaled by WindowConfig.scale(scaled)
     frames: np.ndarray  # (F,) float64, window length in frames (L_k, or T0 * fps)
     valid: np.ndarray  # (F,) bool, window ends inside its clip
     scaled: bool  # True: frequency-scaled cycle windows; False: fixed T0 windows
 
 
-@dataclass
+@dataclass(eq=False)
 class Query:
     """The control of one query frame i."""
 
@@ -145,10 +159,10 @@ def build_windows(
     n_frames, latent = manifold.shape
     last = _clip_last(clip_starts, clip_lengths, n_frames)
     freq = frequency_clamp(frequency, config)
-    n, dim = config.samples, config.samples * latent
     out = {}
     for scaled in (True, False):
-        vectors = np.empty((n_frames, dim), dtype=np.float32)
+        n = config.count(scaled)
+        vectors = np.empty((n_frames, n * latent), dtype=np.float32)
         frames = np.empty(n_frames)
         for s in range(0, n_frames, chunk):
             starts = np.arange(s, min(s + chunk, n_frames))
@@ -157,7 +171,7 @@ def build_windows(
             else:
                 fr = np.full(starts.size, config.fixed_seconds * fps)
             frames[starts] = fr
-            vectors[starts] = _sample(manifold, last, starts, fr, n, config.scale)
+            vectors[starts] = _sample(manifold, last, starts, fr, n, config.scale(scaled))
         valid = np.arange(n_frames) + frames <= last
         out[scaled] = Windows(vectors=vectors, frames=frames, valid=valid, scaled=scaled)
     return out[True], out[False]
@@ -178,11 +192,12 @@ def query_from_embedding(
     Fixed: P(phi + f T0 s), L_i = T0 * fps.
     """
     f = float(frequency_clamp(frequency, config))
-    s = np.arange(config.samples) / config.samples
+    n = config.count(scaled)
+    s = np.arange(n) / n
     span = 1.0 if scaled else f * config.fixed_seconds
     p = manifold_point(phase + span * s, np.broadcast_to(amplitude, (s.size, *np.shape(amplitude))))
     frames = fps / f if scaled else config.fixed_seconds * fps
-    window = (p * config.scale).reshape(-1).astype(np.float32)
+    window = (p * config.scale(scaled)).reshape(-1).astype(np.float32)
     return Query(window=window, frequency=f, frames=float(frames), scaled=scaled, extrapolated=True)
 
 
@@ -215,5 +230,6 @@ def query_from_sequence(
     if frame + fr[0] > n_frames - 1:
         return query_from_embedding(phase[frame], freq[frame], np.asarray(amplitude)[frame], fps,
                                     config, scaled=scaled)
-    window = _sample(manifold, last, starts, fr, config.samples, config.scale)[0]
+    n = config.count(scaled)
+    window = _sample(manifold, last, starts, fr, n, config.scale(scaled))[0]
     return Query(window=window, frequency=float(freq[frame]), frames=float(fr[0]), scaled=scaled)

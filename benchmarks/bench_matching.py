@@ -1,0 +1,148 @@
+"""Matching benchmark: window + index build, memory, single-query latency, oracle agreement.
+
+    python benchmarks/bench_matching.py                       # synthetic dog-sized database
+    python benchmarks/bench_matching.py --real-npz db.npz     # real per-frame arrays
+
+The synthetic database has the dog's size: 86,634 frames, mirrored (173,268),
+L = 10, D = 63, 60 fps.  A real .npz holds phase, frequency, amplitude, code,
+pose, clip_starts, clip_lengths, fps (used as is: mirror it beforehand).
+Queries imitate the server's: one embedding (a random frame's quantised
+amplitude, a uniform phase, that frame's frequency times 0.8..1.25) at the
+query's fps, and in the pose modes a start pose J of another random frame.
+Everything runs on one thread (faiss and BLAS).  Timed: index_search as the
+server calls it (exact=False; --exact for the proven path) and oracle_search.
+"fallback" counts searches the index handed to the oracle (far queries).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import faiss
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from phasematch.matching import (
+    WindowConfig,
+    build_database,
+    build_index,
+    index_search,
+    manifold_point,
+    oracle_search,
+)
+from phasematch.matching.synthetic import synthetic_database, synthetic_queries
+
+
+def peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def arrays_load(args) -> dict:
+    if args.real_npz:
+        z = np.load(args.real_npz, allow_pickle=False)
+        data = {key: z[key] for key in ("phase", "frequency", "amplitude", "pose", "clip_starts",
+                                        "clip_lengths")}
+        data["fps"] = float(z["fps"])
+        data["manifold"] = manifold_point(data["phase"], data["amplitude"])
+        data["source"] = f"real arrays from {args.real_npz}"
+        return data
+    s = synthetic_database(args.frames, seed=args.seed, pose=args.pose)
+    return {"phase": s.phase, "frequency": s.frequency, "amplitude": s.amplitude,
+            "pose": s.pose, "clip_starts": s.clip_starts, "clip_lengths": s.clip_lengths,
+            "fps": s.fps, "manifold": s.manifold,
+            "source": f"synthetic, {args.frames} frames mirrored, pose model {args.pose!r}"}
+
+
+def percentiles(ms: list[float]) -> tuple[float, float]:
+    a = np.asarray(ms)
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--real-npz", type=Path)
+    ap.add_argument("--frames", type=int, default=86_634, help="synthetic frames before mirroring")
+    ap.add_argument("--pose", default="phase", choices=["phase", "random"],
+                    help="synthetic pose model (random: white-noise J, the worst case)")
+    ap.add_argument("--query-npz", type=Path,
+                    help="query embeddings of another character (amplitude, frequency, fps), "
+                         "e.g. the human's for a dog database; default: the database's own")
+    ap.add_argument("--queries", type=int, default=1000)
+    ap.add_argument("--query-fps", type=float, default=30.0)
+    ap.add_argument("--exact", action="store_true",
+                    help="time index_search(exact=True) instead of the server's exact=False")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    faiss.omp_set_num_threads(1)
+
+    data = arrays_load(args)
+    frames = data["phase"].size
+    print(f"database: {data['source']}: {frames} frames, {data['clip_starts'].size} clips, "
+          f"L={data['manifold'].shape[1]}, D={data['pose'].shape[1]}, fps={data['fps']:g}")
+    config = WindowConfig()
+    t0 = time.perf_counter()
+    db = build_database(data["manifold"], data["frequency"], data["pose"], data["clip_starts"],
+                        data["clip_lengths"], data["fps"], config)
+    t1 = time.perf_counter()
+    index = build_index(db)
+    t2 = time.perf_counter()
+    for name in ("cycle", "fixed", "pose"):
+        db.norms(name)  # the oracle's cached row norms, built once, outside its timings
+    print(f"windows: N={config.samples} per cycle, {config.fixed_samples} per "
+          f"{config.fixed_seconds:g} s fixed window; valid {db.cycle.valid.mean():.1%} cycle, "
+          f"{db.fixed.valid.mean():.1%} fixed")
+    print(f"build: windows {t1 - t0:.1f} s, index {t2 - t1:.1f} s; peak RSS {peak_mib():.0f} MiB")
+    for name, mi in index.modes.items():
+        print(f"  {name:10s}: {mi.frame.size} windows, {mi.ivf.nlist} lists, "
+              f"{mi.centroids.shape[1]} dims of {mi.mean.size}")
+
+    source = (data["amplitude"], data["frequency"])
+    query_fps = args.query_fps
+    if args.query_npz:
+        z = np.load(args.query_npz, allow_pickle=False)
+        source, query_fps = (z["amplitude"], z["frequency"]), float(z["fps"])
+        print(f"queries: embeddings of {args.query_npz} at {query_fps:g} fps")
+    print(f"\n{args.queries} queries per mode, one thread; times in ms "
+          f"(index_search exact={args.exact})")
+    print(f"{'mode':12s} {'index med':>9s} {'p99':>7s} {'oracle med':>10s} {'p99':>7s} "
+          f"{'ratio':>6s} {'agree':>7s} {'mismatch':>8s} {'worst excess':>12s} {'fallback':>8s}")
+    for scaled in (True, False):
+        queries, poses = synthetic_queries(*source, data["pose"], args.queries, fps=query_fps,
+                                           config=config, scaled=scaled, seed=args.seed + 1)
+        for posed in (True, False):
+            starts = [p if posed else None for p in poses]
+            got, t_index, fallbacks = [], [], 0
+            for q, p in zip(queries, starts):
+                trace: dict = {}
+                t = time.perf_counter()
+                got.append(index_search(index, q, p, exact=args.exact, trace=trace))
+                t_index.append((time.perf_counter() - t) * 1e3)
+                fallbacks += trace["fallback"]
+            want, t_oracle = [], []
+            for q, p in zip(queries, starts):
+                t = time.perf_counter()
+                want.append(oracle_search(db, q, p))
+                t_oracle.append((time.perf_counter() - t) * 1e3)
+            same = sum(a.frame == b.frame for a, b in zip(got, want))
+            excess = [(a.cost - b.cost) / b.cost for a, b in zip(got, want) if a.frame != b.frame]
+            mi_med, mi_p99 = percentiles(t_index)
+            mo_med, mo_p99 = percentiles(t_oracle)
+            name = ("scaled" if scaled else "fixed") + ("+pose" if posed else "")
+            print(f"{name:12s} {mi_med:9.3f} {mi_p99:7.3f} {mo_med:10.2f} {mo_p99:7.2f} "
+                  f"{mo_med / mi_med:5.0f}x {same / len(queries):7.1%} {len(excess):8d} "
+                  f"{max(excess, default=0.0):12.2%} {fallbacks:8d}")
+    print(f"\npeak RSS {peak_mib():.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
