@@ -17,6 +17,7 @@ dog2000:    2,000 steps on the dog alone; training reconstruction error at the e
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -46,7 +47,7 @@ def throughput(steps: int) -> None:
               f"{torch.get_num_threads()} threads, incl. epoch evaluation)")
 
 
-def synthetic(minutes: float, lr: float) -> None:
+def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
     from phasematch.motion.synthetic import read_truth, write_dataset
 
     root = Path("/tmp/bench_synth")
@@ -54,12 +55,12 @@ def synthetic(minutes: float, lr: float) -> None:
         if not (root / ch).exists():
             write_dataset(root / ch, ch, clips=8, seed=3)
     cfg = TrainConfig(characters={"biped": str(root / "biped"), "quad": str(root / "quadruped")},
-                      out=str(root / "model.pt"), epochs=1000, steps_per_epoch=500, progress=False,
-                      time_budget_min=minutes, val_fraction=0.0, model=VQPAEConfig(learning_rate=lr))
+                      out=out, epochs=1000, steps_per_epoch=500, progress=False,
+                      time_budget_min=minutes, val_fraction=0.0, model=model_config)
     ckpt = train(cfg, log=lambda m: None)
     model = VQPAE.from_checkpoint_dict(ckpt)
     prep = prepare(cfg, log=lambda m: None)
-    print(f"trained {ckpt['step']} steps in {minutes} min (lr {lr})")
+    print(f"trained {ckpt['step']} steps in {minutes} min; model config {model_config}")
     codes_by_gait: dict[str, dict[str, np.ndarray]] = {}
     for name, folder in (("biped", "biped"), ("quad", "quadruped")):
         arr = prep.arrays[name]
@@ -90,10 +91,10 @@ def synthetic(minutes: float, lr: float) -> None:
                   f"({', '.join(f'{counts[t] / counts.sum():.0%}' for t in top)})")
 
 
-def real(minutes: float, out: str) -> None:
+def real(minutes: float, out: str, model_config: VQPAEConfig) -> None:
     cfg = TrainConfig(characters={"dog": str(SHARED / "dog"), "human": str(SHARED / "human")},
                       out=out, epochs=1000, steps_per_epoch=1000, time_budget_min=minutes,
-                      progress=False)
+                      progress=False, model=model_config)
     ckpt = train(cfg)
     model = VQPAE.from_checkpoint_dict(ckpt)
     prep = prepare(cfg, log=lambda m: None)
@@ -131,17 +132,28 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--minutes", type=float, default=3.0)
     parser.add_argument("--lr", type=float, default=1e-4)
-    parser.add_argument("--out", default="runs/real.pt")
+    parser.add_argument("--out", default=None,
+                        help="checkpoint (default runs/real.pt; synthetic: /tmp/bench_synth/model.pt)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a VQPAEConfig field, e.g. --set share_weight=0")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    fields = {f.name: f.type for f in dataclasses.fields(VQPAEConfig)}
+    overrides = {"learning_rate": args.lr}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            parser.error(f"--set {item}: VQPAEConfig has no field {key!r}")
+        overrides[key] = type(getattr(VQPAEConfig(), key))(value)
+    model_config = VQPAEConfig(**overrides)
     if args.mode == "throughput":
         throughput(args.steps)
     elif args.mode == "synthetic":
-        synthetic(args.minutes, args.lr)
+        synthetic(args.minutes, model_config, args.out or "/tmp/bench_synth/model.pt")
     elif args.mode == "real":
-        real(args.minutes, args.out)
+        real(args.minutes, args.out or "runs/real.pt", model_config)
     else:
         dog2000()
 

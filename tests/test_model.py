@@ -183,7 +183,8 @@ def test_reinit_unused_codes(model):
     assert not torch.isclose(after[~used], before[~used]).all(dim=1).any()
     # reset entries are recent raw encoder outputs
     recent = model.quantizer.recent[:32]
-    d = torch.cdist(after[~used], recent).min(dim=1).values
+    # exact distances (cdist's matmul form leaves ~1e-4 of rounding on equal rows)
+    d = ((after[~used][:, None] - recent[None]) ** 2).sum(-1).min(dim=1).values
     assert (d < 1e-6).all()
     assert model.quantizer.usage.sum() == 0
 
@@ -260,3 +261,31 @@ def test_onnx_export_of_encode_matches_torch(model, tmp_path):
     np.testing.assert_array_equal(got["code"], want["code"].numpy())
     for n in ("frequency", "amplitude", "manifold"):
         np.testing.assert_allclose(got[n], want[n].numpy(), atol=1e-4, rtol=1e-4)
+
+
+def test_usage_divergence_pulls_characters_onto_shared_entries(model):
+    from phasematch.model import usage_divergence
+
+    same = torch.tensor([0.5, 0.5, 0.0, 0.0])
+    apart = torch.tensor([0.0, 0.0, 0.5, 0.5])
+    assert usage_divergence([same, same.clone()]) < 1e-6
+    assert usage_divergence([same, apart]) > 0.6  # ln 2 for disjoint supports
+    # as a loss its gradient reaches the encoders' raw amplitudes and the codebook
+    q = model.quantizer
+    z_dog = torch.randn(16, q.codebook.shape[1], requires_grad=True)
+    z_human = (torch.randn(16, q.codebook.shape[1]) + 3.0).requires_grad_()
+    loss = usage_divergence([q.soft_usage(z_dog, 10.0), q.soft_usage(z_human, 10.0)])
+    loss.backward()
+    assert z_dog.grad.abs().sum() > 0 and q.codebook.grad.abs().sum() > 0
+    assert torch.allclose(q.soft_usage(z_dog, 10.0).sum(), torch.tensor(1.0))
+
+
+def test_decoder_offset_is_constant_over_time(model):
+    """The offset reconstructs each channel's window mean; it cannot carry the stride's shape."""
+    dec = model.decoders["dog"]
+    amp, phase, freq = torch.randn(2, 10, 2), torch.rand(2), torch.full((2,), 1.5)
+    base = dec(amp, phase, freq, torch.zeros(2, 10))
+    moved = dec(amp, phase, freq, torch.randn(2, 10))
+    diff = moved - base  # (B, C, T)
+    assert diff.abs().max() > 1e-3
+    assert torch.allclose(diff, diff[:, :, :1].expand_as(diff), atol=1e-5)

@@ -172,6 +172,8 @@ class Encoder(nn.Module):
         nb = self.spectrum.n_bins
         self.freq_mlp = mlp(nb, nb, 1, config.freq_mlp_layers, config.leaky_slope)
         self.min_frequency = config.min_frequency
+        bins = torch.arange(1, nb + 1, dtype=torch.float32)  # (F,)
+        self.register_buffer("bin_weight", bins ** config.centroid_low_bias, persistent=False)
         with torch.no_grad():  # start as the plain spectral centroid (a residual of 0)
             last = self.freq_mlp[-1]
             last.weight.mul_(0.1)
@@ -190,7 +192,10 @@ class Encoder(nn.Module):
         power = self.spectrum(y)  # (B, F), sums to 1
         # The MLP corrects the spectrum's centroid rather than inventing a frequency from
         # nothing: training starts from a sensible estimate and f cannot collapse to 0.
-        peaked = power * power  # (B, F) squared: the centroid follows the peak, not the tail
+        # squared: the centroid follows the peak, not the tail; divided by bin^p: a stride's
+        # fundamental outweighs its second harmonic (left/right steps), so training starts
+        # on the stride frequency rather than the step frequency
+        peaked = power * power / self.bin_weight  # (B, F)
         peaked = peaked / (peaked.sum(dim=-1, keepdim=True) + 1e-12)  # (B, F)
         centroid = (peaked * self.spectrum.bin_cycles).sum(dim=-1) * self.fps  # (B,) Hz
         raw_f = self.freq_mlp(power)[:, 0]  # (B,)
@@ -217,6 +222,7 @@ class Decoder(nn.Module):
         c, l, k = spec.n_channels, config.latent_channels, config.kernel_size
         self.conv1 = nn.Conv1d(l, c // 3, k, padding=k // 2)
         self.conv2 = nn.Conv1d(c // 3, c, k, padding=k // 2)
+        self.offset_out = nn.Linear(l, c)
         n_frames = spec.window_frames(config.window_seconds)
         self.register_buffer("t", window_times(n_frames, spec.fps), persistent=False)  # (T,)
 
@@ -225,11 +231,15 @@ class Decoder(nn.Module):
         offset: torch.Tensor | None = None,
     ) -> torch.Tensor:
         z = manifold_curve(amplitude, phase, freq, self.t)  # (B, L, T)
+        recon = self.conv2(F.elu(self.conv1(z)))  # (B, C, T)
         if offset is not None:
-            # The window's mean latent (the PAE's offset B): without it the only way to
-            # reconstruct a window's mean velocity is a near-zero frequency, and f collapses.
-            z = z + offset[:, :, None]  # (B, L, T)
-        return self.conv2(F.elu(self.conv1(z)))  # (B, C, T)
+            # The window's mean latent (the PAE's offset B) gives each channel's mean over the
+            # window: without it the only way to reconstruct a mean velocity is f -> 0 (the
+            # collapse). It is added after the convolutions, as a constant over time: fed into
+            # them (as DeepPhase does) it carried the shape of the stride, and f settled on the
+            # step frequency (2x the stride on every synthetic gait).
+            recon = recon + self.offset_out(offset)[:, :, None]  # (B, C, T)
+        return recon
 
 
 # -----------------------------------------------------------------------------
@@ -275,6 +285,17 @@ class VectorQuantizer(nn.Module):
         z_q = z + (e - z).detach()  # (B, D) value of e, gradient of z
         return z_q, code, loss
 
+    def soft_usage(self, z: torch.Tensor, sharpness: float) -> torch.Tensor:
+        """Differentiable share of z (B, D) assigned to each entry: a (K,) distribution.
+
+        Soft nearest-entry assignment, softmax(-sharpness * d / mean d): the distance scale
+        is the batch's own (detached), so the sharpness does not depend on the latent scale.
+        """
+        e = self.codebook  # (K, D)
+        d = (z * z).sum(-1, keepdim=True) - 2 * z @ e.t() + (e * e).sum(-1)[None, :]  # (B, K)
+        logits = -sharpness * d / (d.detach().mean() + 1e-8)  # (B, K)
+        return torch.softmax(logits, dim=-1).mean(dim=0)  # (K,)
+
     @torch.no_grad()
     def _record(self, z: torch.Tensor, code: torch.Tensor) -> None:
         self.usage.index_add_(0, code, torch.ones_like(code))
@@ -301,6 +322,19 @@ class VectorQuantizer(nn.Module):
             self.codebook[dead] = self.recent[pick.to(self.recent.device)]
         self.usage.zero_()
         return int(dead.numel())
+
+
+def usage_divergence(usages: list[torch.Tensor]) -> torch.Tensor:
+    """Jensen-Shannon divergence of the characters' code-usage distributions (K,) each.
+
+    0 when every character spreads over the same entries in the same proportions. As a
+    loss it pulls the characters onto common entries: the shared curves that let a
+    human window match a dog segment (without it, training here shared 0 of 32 entries).
+    """
+    eps = 1e-8
+    mix = torch.stack(usages).mean(dim=0)  # (K,)
+    kl = [(u * ((u + eps).log() - (mix + eps).log())).sum() for u in usages]
+    return torch.stack(kl).mean()
 
 
 # -----------------------------------------------------------------------------
@@ -347,9 +381,14 @@ class VQPAEConfig:
     pose_mlp_layers: int = 8  # hidden width = pose_size
     leaky_slope: float = 0.2  # LeakyReLU negative slope in every MLP
     min_frequency: float = 0.5  # Hz, floor of f = min_frequency + softplus(.)
+    centroid_low_bias: float = 4.0  # p in the spectral centroid's 1/bin^p weighting (0: none)
     phase_least_squares: bool = True  # normalised equation 1 (see phase_from_signal)
     commitment: float = 0.25  # VQ commitment weight
     pose_weight: float = 1.0  # weight of the average-pose loss in the total
+    # Not in the paper: weight of usage_divergence (code sharing between characters)
+    # in the training loss, and the sharpness of the soft assignment it is measured on.
+    share_weight: float = 0.1
+    share_sharpness: float = 10.0
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
     batch_size: int = 32  # per character

@@ -23,7 +23,7 @@ from phasematch.database_builder.data import (
     load_character,
     split_clips,
 )
-from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig
+from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig, usage_divergence
 
 CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
 
@@ -241,8 +241,9 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
             bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
                        disable=not cfg.progress, leave=False, mininterval=0.5) if tqdm else None
             running = {n: 0.0 for n in names}
+            share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
             for i in range(steps_per_epoch):
-                losses = []
+                losses, usages = [], []
                 for n in names:
                     pivots = rng.choice(prep.train_pivots[n], B)
                     x, pose = _batch(prep.arrays[n], pivots, frame_clips[n], device)
@@ -253,9 +254,17 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                             f"step {step}, batch of pivots {pivots[:8].tolist()}...; "
                             f"the last good checkpoint is {out}")
                     losses.append(out_n.loss)
+                    if share_weight:
+                        usages.append(model.quantizer.soft_usage(
+                            out_n.raw_amplitude, cfg.model.share_sharpness))
                     recon = out_n.recon_loss.item()
                     running[n] = 0.98 * running[n] + 0.02 * recon if i else recon
                 loss = torch.stack(losses).mean()
+                if share_weight:
+                    divergence = usage_divergence(usages)
+                    loss = loss + share_weight * divergence
+                    running["share"] = (0.98 * running["share"] + 0.02 * divergence.item()
+                                        if i else divergence.item())
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -264,7 +273,8 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                     model.reinit_unused_codes()
                 if bar:
                     bar.update(1)
-                    bar.set_postfix({f"{n}_recon": f"{running[n]:.3f}" for n in names})
+                    bar.set_postfix({(f"{n}_recon" if n in names else n): f"{v:.3f}"
+                                     for n, v in running.items()})
                 if interrupted["flag"]:
                     stop_reason = "interrupted"
                     break
