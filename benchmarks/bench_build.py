@@ -6,8 +6,8 @@
 1. Builds a bundle from the checkpoint (dog + human from ../shared/data; the human database
    holds dataset-1 clips only, so dataset-2 clips are held apart as queries) and prints each
    database's embed + windows + index time and the process's peak memory.
-2. On random query frames of held-apart human clips (against the dog database) and of dog
-   clips (against the dog database), compares the indexed search with the brute-force oracle
+2. On random query frames of held-apart human clips (against the dog database) and of
+   held-apart dog clips (against the dog database reindexed without them), compares the indexed search with the brute-force oracle
    in the four modes (start pose yes/no x frequency scaling yes/no): agreement, worst cost
    excess, and single-query time (one thread) with the ratio to the oracle.
 """
@@ -40,6 +40,8 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument("--held-out", type=int, default=40, help="held-apart human clips to embed")
+    parser.add_argument("--dog-held-out", type=int, default=4,
+                        help="dog clips left out of a reindexed dog database for dog -> dog queries")
     parser.add_argument("--skip-build", action="store_true", help="reuse --out")
     args = parser.parse_args()
 
@@ -50,62 +52,87 @@ def main() -> None:
     from phasematch.matching import index_search, oracle_search, query_from_sequence
     from phasematch.motion import read_bvh
 
-    with tempfile.TemporaryDirectory() as tmp:
-        human_db, human_queries = human_split(SHARED / "human", Path(tmp))
-        if not args.skip_build:
-            start = time.perf_counter()
-            manifest = assemble_bundle(args.out, {"dog": str(SHARED / "dog"), "human": str(human_db)},
-                                       checkpoint=args.model, log=print)
-            print(f"\nbuild total {time.perf_counter() - start:.1f} s (export, both databases, verify)")
-            for name, d in manifest["databases"].items():
-                print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
-            print(f"  peak memory (max RSS) {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    tmp_dir = tempfile.TemporaryDirectory()  # symlinked clip folders, removed at exit
+    tmp = tmp_dir.name
+    human_db, human_queries = human_split(SHARED / "human", Path(tmp))
+    if not args.skip_build:
+        start = time.perf_counter()
+        manifest = assemble_bundle(args.out, {"dog": str(SHARED / "dog"), "human": str(human_db)},
+                                   checkpoint=args.model, log=print)
+        print(f"\nbuild total {time.perf_counter() - start:.1f} s (export, both databases, verify)")
+        for name, d in manifest["databases"].items():
+            print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
+        print(f"  peak memory (max RSS) {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
     faiss.omp_set_num_threads(1)
+    dog_clips = sorted((SHARED / "dog").glob("*.bvh"))
+    held_dog = dog_clips[:: max(1, len(dog_clips) // args.dog_held_out)][: args.dog_held_out]
     engine = Engine(args.out)
-    dog = engine.database("dog")
+    apart_bundle = Path(args.out).with_name(Path(args.out).name + "-dog-apart")
+    if held_dog:
+        # dog -> dog queries need dog clips the database does not hold: the same model,
+        # the dog database rebuilt without them (reindex, no training)
+        keep = Path(tmp) / "dog-apart"
+        keep.mkdir()
+        for f in dog_clips:
+            if f not in held_dog:
+                (keep / f.name).symlink_to(f)
+        t0 = time.perf_counter()
+        assemble_bundle(apart_bundle, {"dog": str(keep), "human": str(human_db)},
+                        source_bundle=args.out, log=lambda m: None)
+        print(f"\ndog database without {len(held_dog)} held-apart clips (for dog -> dog): "
+              f"reindexed in {time.perf_counter() - t0:.1f} s")
     rng = np.random.default_rng(0)
-    sources = {
-        "human->dog": ("human", [read_bvh(f) for f in human_queries[: args.held_out]]),
-        "dog->dog": ("dog", [read_bvh(f) for f in sorted((SHARED / "dog").glob("*.bvh"))[:10]]),
-    }
-    wc = dog.index.database.window_config
-    print(f"\ndog database: {len(dog.index.database.frequency)} frames; "
-          f"{dog.index.database.cycle.vectors.shape[1]} floats per window\n")
-    print("| queries | mode | agreement | worst excess | index median ms | oracle median ms | ratio |")
-    print("|---|---|---|---|---|---|---|")
-    for label, (character, motions) in sources.items():
-        fps = engine.character(character).fps
-        embeddings = [engine.embed_clip_frames(character, m.global_positions()) for m in motions]
-        picks = [(c, int(rng.integers(len(embeddings[c]["phase"])))) for c in rng.integers(len(motions), size=args.queries)]
+    sources = [("human->dog", engine, "human", [read_bvh(f) for f in human_queries[: args.held_out]])]
+    if held_dog:
+        sources.append(("dog->dog", Engine(apart_bundle), "dog", [read_bvh(f) for f in held_dog]))
+    policies = {"exact": {"exact": True}, "server": {"exact": False, "oracle_fallback": False}}
+    print(f"\ndog database: {len(engine.database('dog').index.database.frequency)} frames; "
+          f"{engine.database('dog').index.database.cycle.vectors.shape[1]} floats per window; "
+          f"{args.queries} queries per row, one thread")
+    print("policies: exact = index_search default (proof, else the oracle); server = "
+          "exact=False, oracle_fallback=False (what /v1/match runs)\n")
+    print("| queries | mode | policy | agreement | mismatches | worst excess | index median ms "
+          "| p99 ms | oracle median ms | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for label, eng, character, motions in sources:
+        dog = eng.database("dog")
+        fps = eng.character(character).fps
+        wc = dog.index.database.window_config
+        embeddings = [eng.embed_clip_frames(character, m.global_positions()) for m in motions]
+        picks = [(c, int(rng.integers(len(embeddings[c]["phase"]))))
+                 for c in rng.integers(len(motions), size=args.queries)]
         poses = dog.index.database.pose[rng.integers(len(dog.index.database.pose), size=args.queries)]
         for scaled in (True, False):
             queries = [query_from_sequence(embeddings[c]["phase"], embeddings[c]["frequency"],
                                            embeddings[c]["amplitude"], fps, f, wc, scaled=scaled)
                        for c, f in picks]
             for posed in (True, False):
-                same, worst, t_index, t_oracle = 0, 0.0, [], []
+                want, t_oracle = [], []
                 for i, q in enumerate(queries):
                     pose = poses[i] if posed else None
                     t0 = time.perf_counter()
-                    got = index_search(dog.index, q, pose)
-                    t1 = time.perf_counter()
-                    if i < 100:  # the oracle is slow: time it on the first 100
-                        want = oracle_search(dog.index.database, q, pose, dog.index.config)
-                        t_oracle.append(time.perf_counter() - t1)
-                    else:
-                        want = oracle_search(dog.index.database, q, pose, dog.index.config)
-                    t_index.append(t1 - t0)
-                    if got is None or want is None:
-                        same += got is None and want is None
-                        continue
-                    same += got.frame == want.frame
-                    worst = max(worst, (got.cost - want.cost) / max(abs(want.cost), 1e-12))
-                mi, mo = np.median(t_index) * 1e3, np.median(t_oracle) * 1e3
+                    want.append(oracle_search(dog.index.database, q, pose, dog.index.config))
+                    t_oracle.append(time.perf_counter() - t0)
                 mode = f"{'scaled' if scaled else 'fixed'}, {'pose' if posed else 'no pose'}"
-                print(f"| {label} | {mode} | {same / len(queries):.1%} | {worst:.2%} | "
-                      f"{mi:.3f} | {mo:.1f} | {mo / mi:.0f}x |")
-
+                for policy, kw in policies.items():
+                    same, worst, t_index = 0, 0.0, []
+                    for i, q in enumerate(queries):
+                        pose = poses[i] if posed else None
+                        t0 = time.perf_counter()
+                        got = index_search(dog.index, q, pose, **kw)
+                        t_index.append(time.perf_counter() - t0)
+                        w = want[i]
+                        if got is None or w is None:
+                            same += got is None and w is None
+                            continue
+                        same += got.frame == w.frame
+                        worst = max(worst, (got.cost - w.cost) / max(abs(w.cost), 1e-12))
+                    mi, mo = np.median(t_index) * 1e3, np.median(t_oracle) * 1e3
+                    p99 = np.percentile(t_index, 99) * 1e3
+                    print(f"| {label} | {mode} | {policy} | {same / len(queries):.1%} | "
+                          f"{len(queries) - same} | {worst:.2%} | {mi:.3f} | {p99:.2f} | {mo:.1f} | "
+                          f"{mo / mi:.0f}x |")
 
 if __name__ == "__main__":
     main()

@@ -280,12 +280,13 @@ def test_usage_divergence_pulls_characters_onto_shared_entries(model):
     assert torch.allclose(q.soft_usage(z_dog, 10.0).sum(), torch.tensor(1.0))
 
 
-def test_decoder_offset_is_constant_over_time(model):
-    """The offset reconstructs each channel's window mean; it cannot carry the stride's shape."""
+def test_decoder_adds_the_window_mean_to_a_centred_periodic_part(model):
+    """The manifold explains the motion around the window's mean; the mean itself is given
+    (no f -> 0 collapse to reconstruct it), and it carries no shape of the stride."""
     dec = model.decoders["dog"]
     amp, phase, freq = torch.randn(2, 10, 2), torch.rand(2), torch.full((2,), 1.5)
-    base = dec(amp, phase, freq, torch.zeros(2, 10))
-    moved = dec(amp, phase, freq, torch.randn(2, 10))
-    diff = moved - base  # (B, C, T)
-    assert diff.abs().max() > 1e-3
-    assert torch.allclose(diff, diff[:, :, :1].expand_as(diff), atol=1e-5)
+    periodic = dec(amp, phase, freq)
+    assert periodic.abs().max() > 1e-4
+    assert torch.allclose(periodic.mean(dim=-1), torch.zeros(2, 66), atol=1e-5)
+    mean = torch.randn(2, 66)
+    assert torch.allclose(dec(amp, phase, freq, mean), periodic + mean[:, :, None], atol=1e-6)

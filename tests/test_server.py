@@ -215,6 +215,38 @@ def test_streaming_with_the_token_continues_where_the_last_segment_ended(
     assert by_start.json()["results"] == answers[4]["results"] == by_index.json()["results"]
 
 
+def test_a_server_side_session_streams_like_the_token(api, biped_positions):
+    by_token = stream(lambda b: api.post("/v1/match", json=b), biped_positions)
+    r = api.post("/v1/sessions", json={"character": "biped", "database": "quad"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session"]
+    by_session = stream(lambda b: api.post("/v1/match", json={**b, "session": sid}),
+                        biped_positions, use_token=False)
+    assert [a["results"] for a in by_session] == [a["results"] for a in by_token]
+    body = match_body(window(biped_positions, 60))
+    assert_error(api.post("/v1/match", json={**body, "session": sid, "database": "biped"}),
+                 400, "session_mismatch")
+    assert_error(api.post("/v1/match", json={**body, "session": sid,
+                                             "continuation": by_token[0]["continuation"]}),
+                 422, "invalid_request")
+    assert api.delete(f"/v1/sessions/{sid}").status_code == 204
+    assert_error(api.post("/v1/match", json={**body, "session": sid}), 404, "unknown_session")
+    assert_error(api.delete(f"/v1/sessions/{sid}"), 404, "unknown_session")
+    assert_error(api.post("/v1/sessions", json={"character": "biped", "database": "nope"}),
+                 422, "unknown_database")
+
+
+def test_sessions_are_capped_and_expire(server_bundles, server_logs):
+    env = {"PHASEMATCH_MAX_SESSIONS": "2", "PHASEMATCH_SESSION_TTL_S": "1"}
+    with run_server(server_bundles["bundle"], server_logs, extra_env=env) as srv, srv.client() as c:
+        new = {"character": "biped", "database": "quad"}
+        assert c.post("/v1/sessions", json=new).status_code == 201
+        assert c.post("/v1/sessions", json=new).status_code == 201
+        assert_error(c.post("/v1/sessions", json=new), 429, "too_many_sessions")
+        time.sleep(1.2)  # both idle past their TTL: room again
+        assert c.post("/v1/sessions", json=new).status_code == 201
+
+
 def test_a_stream_alternated_over_two_processes_gives_the_same_answers(
         api, server_bundles, server_logs, biped_positions):
     one = stream(lambda b: api.post("/v1/match", json=b), biped_positions)
@@ -420,7 +452,9 @@ def test_match_rejects_an_unknown_start_clip_or_frame(api, good):
 
 
 def test_match_rejects_too_many_results(api, good):
-    assert_error(api.post("/v1/match", json=match_body(good, k=11)), 422, "invalid_request")
+    # above PHASEMATCH_MAX_K (default 10), and above the schema's hard cap of 100
+    assert_error(api.post("/v1/match", json=match_body(good, k=11)), 422, "k_too_large")
+    assert_error(api.post("/v1/match", json=match_body(good, k=101)), 422, "invalid_request")
 
 
 def test_unknown_routes_answer_in_the_error_shape(api):

@@ -248,10 +248,13 @@ class Engine:
                                                            + db.clips[start[0]].frames - 1)))])
 
     def match_query(self, db: Database, query: Query, start: tuple[int, float] | None,
-                    k: int = 1, exact: bool = False) -> list[Result]:
+                    k: int = 1, exact: bool = False, oracle_fallback: bool = True) -> list[Result]:
+        """exact=False, oracle_fallback=True: the oracle's answer but for rare near-ties;
+        oracle_fallback=False (the server): never a brute-force scan (see index_search)."""
         pose = self.start_pose(db, start)
         if k == 1:
-            found = index_search(db.index, query, pose, exact=exact)
+            found = index_search(db.index, query, pose, exact=exact,
+                                 oracle_fallback=oracle_fallback)
             matches = [found] if found is not None else []
         else:
             matches = top_k(db.index, query, pose, k)

@@ -222,23 +222,25 @@ class Decoder(nn.Module):
         c, l, k = spec.n_channels, config.latent_channels, config.kernel_size
         self.conv1 = nn.Conv1d(l, c // 3, k, padding=k // 2)
         self.conv2 = nn.Conv1d(c // 3, c, k, padding=k // 2)
-        self.offset_out = nn.Linear(l, c)
         n_frames = spec.window_frames(config.window_seconds)
         self.register_buffer("t", window_times(n_frames, spec.fps), persistent=False)  # (T,)
 
     def forward(
         self, amplitude: torch.Tensor, phase: torch.Tensor, freq: torch.Tensor,
-        offset: torch.Tensor | None = None,
+        mean: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """mean: (B, C) the input window's per-channel mean over time, added back.
+
+        The periodic path is centred over time and the window's mean added: the manifold
+        explains the motion around the window's mean. Without the mean the only way to
+        reconstruct a mean velocity is f -> 0 (the reference's collapse); fed into the
+        convolutions instead (DeepPhase's offset B) it carried the shape of the stride, and
+        f settled on the step frequency (2x the stride on every synthetic gait).
+        """
         z = manifold_curve(amplitude, phase, freq, self.t)  # (B, L, T)
-        recon = self.conv2(F.elu(self.conv1(z)))  # (B, C, T)
-        if offset is not None:
-            # The window's mean latent (the PAE's offset B) gives each channel's mean over the
-            # window: without it the only way to reconstruct a mean velocity is f -> 0 (the
-            # collapse). It is added after the convolutions, as a constant over time: fed into
-            # them (as DeepPhase does) it carried the shape of the stride, and f settled on the
-            # step frequency (2x the stride on every synthetic gait).
-            recon = recon + self.offset_out(offset)[:, :, None]  # (B, C, T)
+        recon = centre_time(self.conv2(F.elu(self.conv1(z))))  # (B, C, T)
+        if mean is not None:
+            recon = recon + mean[:, :, None]  # (B, C, T)
         return recon
 
 
@@ -511,7 +513,7 @@ class VQPAE(nn.Module):
         amplitude = z_q.view(B, L, 2)  # (B, L, 2)
         P = manifold_point(amplitude, enc["phase"])  # (B, L)
         recon = self.decoders[character](amplitude, enc["phase"], enc["frequency"],
-                                         enc["offset"])  # (B, C, T)
+                                         x.mean(dim=-1))  # (B, C, T)
         # P.detach(): the average-pose network reads the manifold, it does not shape it
         avg_pose = self.avg_pose[character](P.detach())  # (B, pose_size)
         recon_loss = F.mse_loss(recon, x)

@@ -431,6 +431,7 @@ def index_search(
     k_max: int = 1024,
     max_rounds: int = 8,
     check: int = 8,
+    oracle_fallback: bool = True,
     trace: dict | None = None,
 ) -> Match | None:
     """Best window through the mode's index; None when no window is eligible.
@@ -445,7 +446,9 @@ def index_search(
     can beat the best (queries near the data), after probing up to ``check``
     more lists whose bound is below it.  Otherwise (queries far from the data)
     the lists whose bound is below the best, a larger k, then the oracle.
-    Measured agreement with the oracle: benchmarks/bench_matching.py.
+    oracle_fallback=False (with exact=False: the server's latency bound) answers
+    the best window found instead of asking the oracle (a brute-force scan, tens
+    of ms on a large database).  Measured agreement with the oracle: benchmarks/bench_matching.py.
     ``trace`` (a dict) receives rounds, k, nprobe (lists probed), candidates,
     certified (proven optimal over the whole database), fallback (oracle).
     """
@@ -475,8 +478,9 @@ def index_search(
                                             lazy=not exact, check=check)
     if trace is not None:
         trace.update(rounds=rounds, k=k, nprobe=probed, candidates=search.candidates,
-                     certified=bounded and exact, fallback=not bounded)
-    if not bounded:
+                     certified=bounded and exact,
+                     fallback=not bounded and (exact or oracle_fallback))
+    if not bounded and (exact or oracle_fallback):
         return oracle_search(index.database, query, start_pose, index.config)
     return search.match()
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-MAX_K = 10
+MAX_K = 100  # hard cap; PHASEMATCH_MAX_K (default 10) sets the served limit
 MAX_FRAMES = 4096
 MAX_JOINTS = 512
 
@@ -38,8 +38,11 @@ class MatchOptions(BaseModel):
     continuation: str | None = Field(None, max_length=1024,
                                      description="token from the previous answer of this stream")
     start: StartRequest | None = Field(None, description="target frame playing now (instead of a token)")
+    session: str | None = Field(None, max_length=64,
+                                description="server-side stream from POST /v1/sessions (instead "
+                                            "of a token or start)")
     frequency_scaling: bool = True
-    k: int = Field(1, ge=1, le=MAX_K, description="number of results, best first")
+    k: int = Field(1, ge=1, le=MAX_K, description="number of results, best first (at most the server's PHASEMATCH_MAX_K, default 10)")
 
 
 class MatchRequest(MatchOptions):
@@ -119,6 +122,19 @@ class DatabasesPublic(BaseModel):
     format: str
     bundle: str
     phasematch_version: str | None = None
+
+
+class SessionRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    character: str = Field(min_length=1, max_length=128, description="source character")
+    database: str = Field(min_length=1, max_length=128, description="target database")
+
+
+class SessionPublic(BaseModel):
+    session: str = Field(description="pass it as `session` with each window of this stream")
+    character: str
+    database: str
+    ttl_s: float = Field(description="the session expires this long after its last use")
 
 
 class ReloadRequest(BaseModel):

@@ -32,8 +32,16 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tup
     engine = loaded.engine
     db = engine.database(opts.database)
     engine.character(opts.character)
-    if opts.continuation is not None and opts.start is not None:
-        raise ApiError(422, "invalid_request", "give either continuation or start, not both")
+    given = [n for n in ("continuation", "start", "session") if getattr(opts, n) is not None]
+    if len(given) > 1:
+        raise ApiError(422, "invalid_request", f"give one of continuation, start and session, "
+                       f"not {' and '.join(given)}")
+    if opts.session is not None:
+        session = state.sessions.get(opts.session, character=opts.character, database=opts.database)
+        if session.clip is None or session.bundle != loaded.version:
+            return None  # a new stream, or one whose bundle was swapped: start afresh
+        frame = min(max(session.frame, 0.0), db.clips[session.clip].frames - 1)
+        return session.clip, frame
     if opts.continuation is not None:
         c = state.signer.verify(opts.continuation, bundle=loaded.version, database=opts.database,
                                 character=opts.character)
@@ -58,6 +66,9 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
     """Mirrors Engine.match, timed per stage for the metrics."""
     loaded = state.current
     engine = loaded.engine
+    if opts.k > state.settings.max_k:
+        raise ApiError(422, "k_too_large", f"k = {opts.k} is above this server's limit of "
+                       f"{state.settings.max_k} results (PHASEMATCH_MAX_K)")
     start = resolve_start(state, loaded, opts)
     check_positions(loaded, opts.character, positions, opts.joints)
     db = engine.databases[opts.database]
@@ -70,7 +81,9 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
     query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
                                  db.index.database.window_config, scaled=opts.frequency_scaling)
     t1 = time.perf_counter()
-    results = engine.match_query(db, query, start, opts.k)
+    # the latency path: the index's best, never a brute-force fallback (bench_matching
+    # measures how often that differs from the exact optimum)
+    results = engine.match_query(db, query, start, opts.k, exact=False, oracle_fallback=False)
     t2 = time.perf_counter()
     m = state.metrics
     m.engine.labels(opts.database, "embed").observe(t1 - t0)
@@ -80,6 +93,9 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
                                 "frequency ratio of this query")
     m.cost.labels(opts.database).observe(results[0].cost["total"])
     best = results[0]
+    if opts.session is not None:
+        session = state.sessions.get(opts.session, character=opts.character, database=opts.database)
+        session.bundle, session.clip, session.frame = loaded.version, best.clip_index, best.next_frame
     token = state.signer.issue(Continuation(
         bundle=loaded.version, database=opts.database, character=opts.character,
         clip=best.clip_index, frame=best.next_frame, issued=time.time()))

@@ -8,6 +8,8 @@
                                several workers or replicas need one shared secret (`phasematch
                                serve --workers N` generates one and hands it to its workers).
     PHASEMATCH_TOKEN_TTL_S     lifetime of a continuation token (default 60 s)
+    PHASEMATCH_SESSION_TTL_S   idle lifetime of a server-side session (default 300 s)
+    PHASEMATCH_MAX_SESSIONS    sessions open at once per worker (default 10000)
     PHASEMATCH_ADMIN_TOKEN     bearer token of POST /v1/admin/reload (unset: reload disabled)
     PHASEMATCH_MAX_BODY_BYTES  request body limit (default 1 MiB)
     PHASEMATCH_ENVIRONMENT     "production" (default) or "development" (allows short secrets)
@@ -34,6 +36,8 @@ class Settings(BaseSettings):
     threads: int = Field(1, ge=1, le=64)
     secret: SecretStr | None = None
     token_ttl_s: float = Field(60.0, gt=0)
+    session_ttl_s: float = Field(300.0, gt=0)
+    max_sessions: int = Field(10_000, ge=1, le=10_000_000)
     admin_token: SecretStr | None = None
     max_body_bytes: int = Field(1 << 20, ge=1024)
     max_k: int = Field(10, ge=1, le=100)

@@ -16,6 +16,7 @@ from phasematch.bundle import BundleError
 from phasematch.engine import Engine
 from phasematch.matching import index_search, query_from_embedding
 from phasematch.server.metrics import Metrics
+from phasematch.server.sessions import SessionStore
 from phasematch.server.settings import Settings
 from phasematch.server.tokens import TokenSigner
 
@@ -82,6 +83,7 @@ class ServerState:
                         "random per-process key and work only on this process; set one shared "
                         "secret for several workers or replicas")
         self.signer = TokenSigner(key, settings.token_ttl_s)
+        self.sessions = SessionStore(settings.session_ttl_s, settings.max_sessions)
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
 

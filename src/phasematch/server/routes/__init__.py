@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from phasematch.server.routes import admin, databases, embed, match
+from phasematch.server.routes import admin, databases, embed, match, sessions
 
 api_router = APIRouter(prefix="/v1")
-for module in (match, embed, databases, admin):
+for module in (match, embed, sessions, databases, admin):
     api_router.include_router(module.router)
