@@ -17,7 +17,6 @@ dog2000:    2,000 steps on the dog alone; training reconstruction error at the e
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
@@ -140,14 +139,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    fields = {f.name: f.type for f in dataclasses.fields(VQPAEConfig)}
-    overrides = {"learning_rate": args.lr}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            parser.error(f"--set {item}: VQPAEConfig has no field {key!r}")
-        overrides[key] = type(getattr(VQPAEConfig(), key))(value)
-    model_config = VQPAEConfig(**overrides)
+    try:
+        model_config = VQPAEConfig(learning_rate=args.lr).with_overrides(args.set)
+    except ValueError as exc:
+        parser.error(str(exc))
     if args.mode == "throughput":
         throughput(args.steps)
     elif args.mode == "synthetic":

@@ -290,3 +290,14 @@ def test_decoder_adds_the_window_mean_to_a_centred_periodic_part(model):
     assert torch.allclose(periodic.mean(dim=-1), torch.zeros(2, 66), atol=1e-5)
     mean = torch.randn(2, 66)
     assert torch.allclose(dec(amp, phase, freq, mean), periodic + mean[:, :, None], atol=1e-6)
+
+
+def test_config_overrides_from_the_command_line():
+    cfg = VQPAEConfig().with_overrides(["share_weight=0", "batch_size=16",
+                                        "phase_least_squares=false"])
+    assert (cfg.share_weight, cfg.batch_size, cfg.phase_least_squares) == (0.0, 16, False)
+    assert VQPAEConfig().share_weight > 0  # the default is untouched
+    for bad, says in (("nope=1", "FIELD one of"), ("batch_size=1.5", "takes a int"),
+                      ("phase_least_squares=maybe", "takes a bool"), ("share_weight", "FIELD=VALUE")):
+        with pytest.raises(ValueError, match=says):
+            VQPAEConfig().with_overrides([bad])

@@ -409,6 +409,27 @@ class VQPAEConfig:
     def from_dict(cls, d: dict[str, Any]) -> VQPAEConfig:
         return cls(**_known_fields(cls, d))
 
+    def with_overrides(self, items: list[str]) -> VQPAEConfig:
+        """FIELD=VALUE strings (the command lines' --set) -> a new config; ValueError names
+        the bad item."""
+        values = self.asdict()
+        for item in items:
+            key, sep, text = item.partition("=")
+            if not sep or key not in values:
+                known = ", ".join(values)
+                raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
+            kind = type(values[key])
+            try:
+                if kind is bool:
+                    if text.lower() not in ("true", "false", "1", "0"):
+                        raise ValueError(text)
+                    values[key] = text.lower() in ("true", "1")
+                else:
+                    values[key] = kind(text)
+            except ValueError:
+                raise ValueError(f"--set {item!r}: {key} takes a {kind.__name__}") from None
+        return VQPAEConfig(**values)
+
 
 def _known_fields(cls: type, d: dict[str, Any]) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}

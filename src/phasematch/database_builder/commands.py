@@ -36,12 +36,20 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--no-mirror", action="store_true", help="do not add mirrored clips")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a model/training hyperparameter (phasematch.model.VQPAEConfig; "
+                        "defaults are the paper's), e.g. --set learning_rate=3e-4 (repeat)")
 
 
 def training_config(args: argparse.Namespace, out: str):
     from phasematch.database_builder.train import TrainConfig
+    from phasematch.model import VQPAEConfig
 
-    return TrainConfig(
+    try:
+        model = VQPAEConfig().with_overrides(getattr(args, "set", []))
+    except ValueError as exc:
+        raise SystemExit(f"phasematch: error: {exc}") from None
+    return TrainConfig(model=model,
         characters=_characters(args.character), out=out, epochs=args.epochs,
         steps_per_epoch=args.steps_per_epoch, time_budget_min=args.time_budget,
         device=args.device, seed=args.seed, threads=args.threads, mirror=not args.no_mirror,

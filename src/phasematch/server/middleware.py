@@ -65,8 +65,9 @@ class Guard:
 
             await self.app(scope, counted, send_status)
         finally:
-            # Every route is a static path, so the matched path is a bounded label.
-            path = scope["path"] if scope.get("route") is not None else "unmatched"
+            # The route's template (/v1/sessions/{session_id}), not the path: a bounded label.
+            route = scope.get("route")
+            path = getattr(route, "path", None) or ("unmatched" if route is None else scope["path"])
             self.metrics.observe_request(path, scope.get("method", ""), status,
                                          time.perf_counter() - t0)
 
