@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from phasematch.cli import main
-from phasematch.evaluation.cadence import footfall_frequency, leg_length
+from phasematch.evaluation.cadence import footfall_frequency
+from phasematch.motion.skeleton import leg_length
 from phasematch.evaluation.evaluate import check_thresholds, circular_difference, evaluate
 from phasematch.motion import compute_features, detect
 from phasematch.motion.synthetic import generate_clip, write_dataset

@@ -391,6 +391,11 @@ class VQPAEConfig:
     # in the training loss, and the sharpness of the soft assignment it is measured on.
     share_weight: float = 0.1
     share_sharpness: float = 10.0
+    # Not in the paper: weight of the speed anchor, a linear map shared by all characters
+    # from the per-channel amplitude |A| to log(1 + root speed in leg lengths per second).
+    # It orders the amplitude space by speed alike for every body, so a human walk lands
+    # near a dog walk rather than near whatever dog motion is most common. 0: off.
+    speed_weight: float = 0.1
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
     batch_size: int = 32  # per character
@@ -470,6 +475,7 @@ class VQPAEOutput:
     recon_loss: torch.Tensor  # ()
     vq_loss: torch.Tensor  # ()
     pose_loss: torch.Tensor | None  # () when pose is given
+    speed_loss: torch.Tensor | None  # () when speed is given (and the anchor is on)
     loss: torch.Tensor  # () recon + vq (+ pose_weight * pose)
 
 
@@ -495,6 +501,7 @@ class VQPAE(nn.Module):
         self.quantizer = VectorQuantizer(
             config.codebook_size, 2 * L, config.commitment, config.reinit_buffer
         )
+        self.speed_head = nn.Linear(L, 1) if config.speed_weight > 0 else None  # shared
 
     @property
     def codebook(self) -> torch.Tensor:
@@ -524,9 +531,11 @@ class VQPAE(nn.Module):
         return Encoding(enc["phase"], enc["frequency"], amplitude, code, P)
 
     def forward(
-        self, x: torch.Tensor, character: str, pose: torch.Tensor | None = None
+        self, x: torch.Tensor, character: str, pose: torch.Tensor | None = None,
+        speed: torch.Tensor | None = None,
     ) -> VQPAEOutput:
-        """x: (B, C, T); pose: (B, pose_size) normalised pivot-frame joint positions."""
+        """x: (B, C, T); pose: (B, pose_size) normalised pivot-frame joint positions;
+        speed: (B,) log(1 + root speed in leg lengths per second) (the speed anchor)."""
         self._check_input(x, character)
         enc = self.encoders[character](x)
         B, L = x.shape[0], self.config.latent_channels
@@ -543,6 +552,12 @@ class VQPAE(nn.Module):
         if pose is not None:
             pose_loss = F.mse_loss(avg_pose, pose)
             loss = loss + self.config.pose_weight * pose_loss
+        speed_loss = None
+        if speed is not None and self.speed_head is not None:
+            # |A| per latent channel: unchanged by a shift of phase (A rotates, |A| stays)
+            predicted = self.speed_head(amplitude.norm(dim=-1))[:, 0]  # (B,)
+            speed_loss = F.mse_loss(predicted, speed)
+            loss = loss + self.config.speed_weight * speed_loss
         return VQPAEOutput(
             recon=recon,
             latent=enc["latent"],
@@ -557,6 +572,7 @@ class VQPAE(nn.Module):
             recon_loss=recon_loss,
             vq_loss=vq_loss,
             pose_loss=pose_loss,
+            speed_loss=speed_loss,
             loss=loss,
         )
 
@@ -578,7 +594,8 @@ class VQPAE(nn.Module):
 
     @classmethod
     def from_checkpoint_dict(cls, checkpoint: dict[str, Any]) -> VQPAE:
-        config = VQPAEConfig.from_dict(checkpoint["model_config"])
+        # checkpoints from before a field existed ran without it (the anchor off)
+        config = VQPAEConfig.from_dict({"speed_weight": 0.0, **checkpoint["model_config"]})
         characters = [CharacterSpec.from_dict(c) for c in checkpoint["characters"]]
         model = cls(config, characters)
         model.load_state_dict(checkpoint["model"])

@@ -86,10 +86,12 @@ def character_specs(arrays: dict[str, CharacterArrays]) -> list[CharacterSpec]:
 
 
 def _batch(arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
-           device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+           device: torch.device, speed: np.ndarray | None = None):
+    """(B, C, T) windows, (B, D) poses, (B,) speed anchors (None without `speed`)."""
     x = torch.from_numpy(arr.windows(pivots, frame_clip=frame_clip)).to(device)  # (B, C, T)
     pose = torch.from_numpy(arr.poses[pivots]).to(device)  # (B, D)
-    return x, pose
+    s = torch.from_numpy(speed[pivots]).to(device) if speed is not None else None  # (B,)
+    return x, pose, s
 
 
 @torch.no_grad()
@@ -101,7 +103,7 @@ def evaluate(model: VQPAE, arr: CharacterArrays, pivots: np.ndarray, device: tor
     recon, vq, mean_base, n = 0.0, 0.0, 0.0, 0
     codes, freqs = [], []
     for i in range(0, len(pivots), batch):
-        x, pose = _batch(arr, pivots[i:i + batch], frame_clip, device)
+        x, pose, _ = _batch(arr, pivots[i:i + batch], frame_clip, device)
         out = model(x, arr.name, pose)
         b = x.shape[0]
         recon += float(out.recon_loss) * b
@@ -202,6 +204,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     B = cfg.model.batch_size
     names = list(prep.arrays)
     frame_clips = {n: prep.arrays[n].frame_clip() for n in names}
+    speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
     steps_per_epoch = cfg.steps_per_epoch or max(
         math.ceil(len(p) / B) for p in prep.train_pivots.values())
     eval_sets = {n: {
@@ -246,8 +249,9 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                 losses, usages = [], []
                 for n in names:
                     pivots = rng.choice(prep.train_pivots[n], B)
-                    x, pose = _batch(prep.arrays[n], pivots, frame_clips[n], device)
-                    out_n = model(x, n, pose)
+                    x, pose, speed = _batch(prep.arrays[n], pivots, frame_clips[n], device,
+                                            speeds[n])
+                    out_n = model(x, n, pose, speed)
                     if not torch.isfinite(out_n.loss):
                         raise TrainingError(
                             f"non-finite loss ({out_n.loss.item()}) for {n} at epoch {epoch + 1}, "

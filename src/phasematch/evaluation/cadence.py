@@ -107,13 +107,3 @@ def cadence_track(heights: np.ndarray, speeds: np.ndarray, fps: float, *, size: 
     return [footfall_frequency(heights[a:b], speeds[a:b], fps, size=size, **kwargs) for a, b in windows]
 
 
-def leg_length(skeleton, info) -> float:
-    """Mean bone-chain length from the character root to each foot (the body's size)."""
-    lengths = []
-    for foot in info.feet:
-        j, total = int(foot), 0.0
-        while j >= 0 and j != info.root:
-            total += float(np.linalg.norm(skeleton.offsets[j]))
-            j = int(skeleton.parents[j])
-        lengths.append(total)
-    return float(np.mean(lengths)) if lengths else 1.0

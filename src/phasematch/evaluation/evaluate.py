@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from phasematch.evaluation.cadence import cadence_track, leg_length
+from phasematch.evaluation.cadence import cadence_track
+from phasematch.motion.skeleton import leg_length
 
 NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5

@@ -227,10 +227,12 @@ def build_index(
     nlist: int | None = None,
     seed: int = 0,
     chunk: int = 16_384,
+    sample: int = 32_768,
 ) -> MatchIndex:
     """The four mode indices: d = dims explicit principal axes for the frequency-scaled
     modes, fixed_dims for the fixed-length ones (their windows span several cycles,
-    so they need more), then band norms at 1.5, 2, 3, 4 d and the rest.
+    so they need more), then band norms at 1.5, 2, 3, 4 d and the rest; the axes come
+    from the covariance of ``sample`` random windows.
     lambda_pose is baked into the pose indices; the index keeps ``config``."""
     modes = {}
     for scaled in (True, False):
@@ -241,14 +243,18 @@ def build_index(
         freq = database.frequency[valid]
         order = np.argsort(freq, kind="stable")
         frame, freq = valid[order], freq[order]
-        # One covariance of [Q, sqrt(l1) J]; the no-pose mode uses its Q block.
+        # One covariance of [Q, sqrt(l1) J]; the no-pose mode uses its Q block. From a
+        # random sample: any centre and any orthonormal basis keep the bounds exact (only
+        # their tightness depends on them), and the full Gram matrix was a fifth of the build.
+        rows = np.sort(np.random.default_rng(seed).choice(
+            frame.size, size=min(frame.size, sample), replace=False))
         total, gram = 0.0, 0.0
-        for s in range(0, frame.size, chunk):
-            x = _mode_rows(database, windows, frame[s : s + chunk], True, config)
+        for s in range(0, rows.size, chunk):
+            x = _mode_rows(database, windows, frame[rows[s : s + chunk]], True, config)
             total = total + x.sum(0)
             gram = gram + x.T @ x
-        mean = total / frame.size
-        cov = gram / frame.size - np.outer(mean, mean)
+        mean = total / rows.size
+        cov = gram / rows.size - np.outer(mean, mean)
         p = windows.vectors.shape[1]
         for posed in (True, False):
             m, c = (mean, cov) if posed else (mean[:p].copy(), cov[:p, :p].copy())

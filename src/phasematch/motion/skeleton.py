@@ -61,6 +61,18 @@ class SkeletonInfo:
                    feet=[int(f) for f in d["feet"]], up_axis=int(d.get("up_axis", 1)))
 
 
+def leg_length(skeleton: Skeleton, info: SkeletonInfo) -> float:
+    """Mean bone-chain length from the character root to each foot (the body's size)."""
+    lengths = []
+    for foot in info.feet:
+        j, total = int(foot), 0.0
+        while j >= 0 and j != info.root:
+            total += float(np.linalg.norm(skeleton.offsets[j]))
+            j = int(skeleton.parents[j])
+        lengths.append(total)
+    return float(np.mean(lengths)) if lengths else 1.0
+
+
 def find_pairs(names: list[str]) -> list[tuple[int, int]]:
     """Left/right joint pairs by name: Left/Right, _L/_R, .L/.R, l_/r_ and similar."""
     index = {n: i for i, n in enumerate(names)}
