@@ -301,3 +301,34 @@ def test_config_overrides_from_the_command_line():
                       ("phase_least_squares=maybe", "takes a bool"), ("share_weight", "FIELD=VALUE")):
         with pytest.raises(ValueError, match=says):
             VQPAEConfig().with_overrides([bad])
+
+
+def test_speed_anchor_is_in_leg_lengths_per_second_and_trains_the_amplitude(synth_dirs, model):
+    from phasematch.database_builder.data import character_arrays
+    from phasematch.motion import CharacterData, read_bvh
+    from phasematch.motion.skeleton import leg_length
+
+    files = sorted(synth_dirs["quadruped"].glob("*.bvh"))[:2]
+    arr = character_arrays(CharacterData.from_motions("quad", [read_bvh(f) for f in files],
+                                                      mirror=False))
+    speed = arr.body_speed()
+    assert speed.shape == (arr.n_frames,) and np.isfinite(speed).all() and (speed >= 0).all()
+    # a frame's anchor is log1p of the window's mean root speed over the leg length
+    s, n, half = arr.clip_starts[0], arr.clip_lengths[0], arr.window // 2
+    i = s + n // 2
+    want = np.log1p(arr.root_speed[i - half:i + half + 1].mean() / leg_length(arr.skeleton, arr.info))
+    assert speed[i] == pytest.approx(want, rel=1e-5)
+    # the loss reaches the encoder through the quantised amplitude (straight through)
+    model.zero_grad()
+    out = model(torch.randn(8, 63, 61), "human", speed=torch.rand(8))
+    assert out.speed_loss is not None
+    out.speed_loss.backward()
+    assert model.speed_head.weight.grad.abs().sum() > 0
+    assert model.encoders["human"].amp_mlp[0].weight.grad.abs().sum() > 0
+    # off: no head, no loss, and checkpoints from before the anchor load with it off
+    off = VQPAE(VQPAEConfig(speed_weight=0.0), [HUMAN, DOG])
+    assert off.speed_head is None
+    assert off(torch.randn(4, 63, 61), "human", speed=torch.rand(4)).speed_loss is None
+    old = off.checkpoint_dict()
+    del old["model_config"]["speed_weight"]
+    assert VQPAE.from_checkpoint_dict(old).speed_head is None

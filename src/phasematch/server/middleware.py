@@ -65,11 +65,25 @@ class Guard:
 
             await self.app(scope, counted, send_status)
         finally:
-            # The route's template (/v1/sessions/{session_id}), not the path: a bounded label.
-            route = scope.get("route")
-            path = getattr(route, "path", None) or ("unmatched" if route is None else scope["path"])
-            self.metrics.observe_request(path, scope.get("method", ""), status,
+            self.metrics.observe_request(_route_label(scope), scope.get("method", ""), status,
                                          time.perf_counter() - t0)
+
+
+def _route_label(scope) -> str:
+    """The matched route's template (/v1/sessions/{session_id}), never the raw path: a
+    bounded label. An included router's route knows its path without the prefix."""
+    route = scope.get("route")
+    if route is None:
+        return "unmatched"
+    path, params = scope["path"], scope.get("path_params") or {}
+    if params:
+        template = getattr(route, "path", "")
+        try:
+            concrete = template.format(**params)
+        except (KeyError, IndexError, ValueError):
+            return "unmatched"
+        path = path[: len(path) - len(concrete)] + template if path.endswith(concrete) else "unmatched"
+    return path
 
 
 async def _refuse(send, status: int, code: str, detail: str) -> None:
