@@ -21,6 +21,20 @@ Conventions (see DESIGN.md section 2 and the supplement, equation 1):
   DC bin dropped (y is not centred before the DFT, so the DC bin is its offset,
   not timing), normalised to sum 1 so the frequency depends on the spectrum's
   shape, not on the scale of y.
+
+Where this departs from the paper, and why (numbers in the session notes of issue 3):
+- The frequency starts from the spectral centroid of y's squared power weighted by
+  1/bin^centroid_low_bias: the stride's fundamental outweighs its second harmonic, so
+  training begins on the stride, not the step (synthetic trot and gallop: 2x before).
+- The decoder re-synthesises the motion AROUND the window's mean: its periodic part is
+  centred over time and the input's per-channel mean added back. Without the mean the
+  only way to reconstruct a mean velocity is f -> 0 (the reference's collapse).
+- share_weight: the Jensen-Shannon divergence between the characters' code-usage
+  distributions is added to the loss; without it the dog and the human used disjoint
+  entries (0 shared of 32) and a human window had no dog curve to land on.
+- speed_weight: a linear map shared by all characters predicts log(1 + root speed in leg
+  lengths per second) from |A|, so the amplitude space is ordered by speed alike for
+  every body (human walks played as idle dogs before).
 """
 
 from __future__ import annotations
