@@ -153,7 +153,7 @@ class Engine:
     def _load_database(self, name: str) -> Database:
         root = self.path / "databases" / name
         try:
-            index = index_load(root / "matching")
+            index = index_load(root / "matching", mmap=True)  # after verify_files: hashes checked
         except (OSError, ValueError, RuntimeError, KeyError) as exc:
             raise BundleError(f"{root / 'matching'}: cannot load the index ({exc})") from None
         n = index.database.frequency.shape[0]

@@ -538,6 +538,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
 
 
 def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
+    """mmap: map the arrays and the inverted lists instead of reading them (read-only; only
+    the pages a search touches become resident: the server's memory and start time)."""
     src = Path(directory)
     meta = json.loads((src / "matching.json").read_text())
     if meta.get("format") != "phasematch.matching" or meta.get("format_version") != FORMAT_VERSION:
@@ -556,7 +558,7 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
     )
     modes = {}
     for name, (scaled, posed) in _MODES.items():
-        ivf = faiss.read_index(str(src / f"{name}.faiss"))
+        ivf = faiss.read_index(str(src / f"{name}.faiss"), faiss.IO_FLAG_MMAP if mmap else 0)
         arrays = {key: np.load(src / f"{name}_{key}.npy", allow_pickle=False)
                   for key in _MODE_ARRAYS}
         info = meta["modes"][name]
