@@ -232,10 +232,12 @@ def test_config_and_checkpoint_round_trip(model, tmp_path):
         torch.testing.assert_close(u, v)
 
 
-def test_onnx_export_of_encode_matches_torch(model, tmp_path):
+@pytest.mark.parametrize("options", [{}, {"frequency_source": "hidden", "frequency_range": 1.5}])
+def test_onnx_export_of_encode_matches_torch(options, tmp_path):
     ort = pytest.importorskip("onnxruntime")
     onnx = pytest.importorskip("onnx")
-    model.eval()
+    torch.manual_seed(0)
+    model = VQPAE(VQPAEConfig(**options), [HUMAN, DOG]).eval()
     names = ["phase", "frequency", "amplitude", "code", "manifold"]
     path = tmp_path / "dog.onnx"
     with warnings.catch_warnings():
@@ -332,3 +334,24 @@ def test_speed_anchor_is_in_leg_lengths_per_second_and_trains_the_amplitude(synt
     old = off.checkpoint_dict()
     del old["model_config"]["speed_weight"]
     assert VQPAE.from_checkpoint_dict(old).speed_head is None
+
+
+def test_a_bounded_frequency_stays_within_its_range_of_the_centroid():
+    torch.manual_seed(0)
+    model = VQPAE(VQPAEConfig(frequency_source="hidden", frequency_range=1.5), [HUMAN, DOG])
+    enc = model.encoders["dog"]
+    x = torch.randn(16, 66, 31) * 2.0
+    with torch.no_grad():
+        enc.freq_mlp[-1].weight.zero_()
+        base = enc(x)["frequency"]  # the centroid alone (a correction of x1)
+        enc.freq_mlp[-1].bias.fill_(50.0)  # the MLP asks for far more: tanh saturates at 1.5x
+        high = enc(x)["frequency"]
+        enc.freq_mlp[-1].bias.fill_(-50.0)
+        low = enc(x)["frequency"]
+    assert (low > enc.min_frequency).all()
+    assert (high > base).all()
+    # (the softplus floor adds a little near the centroid: ~2%)
+    assert torch.allclose(high, 1.5 * base, rtol=0.05)  # no octave jump, whatever the MLP says
+    assert (low <= base / 1.5 + 0.02).all()
+    with pytest.raises(ValueError, match="frequency_source"):
+        VQPAEConfig(frequency_source="input")

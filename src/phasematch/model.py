@@ -186,6 +186,8 @@ class Encoder(nn.Module):
         nb = self.spectrum.n_bins
         self.freq_mlp = mlp(nb, nb, 1, config.freq_mlp_layers, config.leaky_slope)
         self.min_frequency = config.min_frequency
+        self.frequency_source = config.frequency_source
+        self.frequency_range = config.frequency_range
         bins = torch.arange(1, nb + 1, dtype=torch.float32)  # (F,)
         self.register_buffer("bin_weight", bins ** config.centroid_low_bias, persistent=False)
         with torch.no_grad():  # start as the plain spectral centroid (a residual of 0)
@@ -209,12 +211,25 @@ class Encoder(nn.Module):
         # squared: the centroid follows the peak, not the tail; divided by bin^p: a stride's
         # fundamental outweighs its second harmonic (left/right steps), so training starts
         # on the stride frequency rather than the step frequency
-        peaked = power * power / self.bin_weight  # (B, F)
+        if self.frequency_source == "hidden":
+            # the first layer's channels, summed: many joints, so the stride's fundamental
+            # stays visible where the single learned y keeps only the step (human walks)
+            re, im = h @ self.spectrum.dft_cos, h @ self.spectrum.dft_sin  # (B, C/3, F)
+            source = (re * re + im * im).sum(dim=1)  # (B, F)
+            source = source / (source.sum(dim=-1, keepdim=True) + 1e-8)  # (B, F)
+        else:
+            source = power
+        peaked = source * source / self.bin_weight  # (B, F)
         peaked = peaked / (peaked.sum(dim=-1, keepdim=True) + 1e-12)  # (B, F)
         centroid = (peaked * self.spectrum.bin_cycles).sum(dim=-1) * self.fps  # (B,) Hz
         raw_f = self.freq_mlp(power)[:, 0]  # (B,)
-        excess = centroid - self.min_frequency + raw_f  # (B,)
-        freq = self.min_frequency + F.softplus(excess, beta=4.0)  # (B,) Hz, > min_frequency
+        if self.frequency_range > 1.0:
+            # a bounded correction (x/÷ frequency_range < 2): it cannot jump an octave
+            ratio = torch.exp(math.log(self.frequency_range) * torch.tanh(raw_f))  # (B,)
+            freq = self.min_frequency + F.softplus(centroid * ratio - self.min_frequency, beta=4.0)
+        else:
+            excess = centroid - self.min_frequency + raw_f  # (B,)
+            freq = self.min_frequency + F.softplus(excess, beta=4.0)  # (B,) Hz, > min_frequency
         phase = phase_from_signal(y, freq, self.t, self.least_squares)  # (B,) cycles
         offset = latent.mean(dim=-1)  # (B, L)
         raw_amplitude = self.amp_mlp(offset)  # (B, 2L)
@@ -398,6 +413,8 @@ class VQPAEConfig:
     leaky_slope: float = 0.2  # LeakyReLU negative slope in every MLP
     min_frequency: float = 0.5  # Hz, floor of f = min_frequency + softplus(.)
     centroid_low_bias: float = 4.0  # p in the spectral centroid's 1/bin^p weighting (0: none)
+    frequency_source: str = "signal"  # centroid of: "signal" (y, the paper's) or "hidden"
+    frequency_range: float = 0.0  # > 1: f = centroid x/÷ at most this (the MLP bounded)
     phase_least_squares: bool = True  # normalised equation 1 (see phase_from_signal)
     commitment: float = 0.25  # VQ commitment weight
     pose_weight: float = 1.0  # weight of the average-pose loss in the total
@@ -420,6 +437,8 @@ class VQPAEConfig:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
         if not self.min_frequency > 0:
             raise ValueError("min_frequency must be positive")
+        if self.frequency_source not in ("signal", "hidden"):
+            raise ValueError(f"frequency_source must be 'signal' or 'hidden', got {self.frequency_source!r}")
 
     def asdict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
