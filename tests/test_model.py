@@ -352,6 +352,6 @@ def test_a_bounded_frequency_stays_within_its_range_of_the_centroid():
     assert (high > base).all()
     # (the softplus floor adds a little near the centroid: ~2%)
     assert torch.allclose(high, 1.5 * base, rtol=0.05)  # no octave jump, whatever the MLP says
-    assert (low <= base / 1.5 + 0.02).all()
+    assert (low < base).all() and (low >= base / 1.5 - 1e-4).all()  # and no octave down
     with pytest.raises(ValueError, match="frequency_source"):
         VQPAEConfig(frequency_source="input")
