@@ -35,11 +35,13 @@ def synth():
 
 @pytest.mark.parametrize("scaled", [True, False])
 @pytest.mark.parametrize("posed", [True, False])
-def test_index_answers_the_oracles_optimum_in_every_mode(synth, scaled, posed):
+@pytest.mark.parametrize(("exact", "seed"), [(True, 3), (False, 13)], ids=["exact", "server"])
+def test_index_answers_the_oracles_optimum_in_every_mode(synth, scaled, posed, exact, seed):
+    """exact=True is verify's proven path; exact=False the server's fast one."""
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
-                                       scaled=scaled, seed=3)
-    report = index_verify(index, queries, poses if posed else None)
+                                       scaled=scaled, seed=seed)
+    report = index_verify(index, queries, poses if posed else None, exact=exact)
     assert report["agreement"] >= 0.99
     assert report["worst_excess"] <= 0.01
 
@@ -120,17 +122,6 @@ def test_save_and_load_give_the_same_answers(synth, tmp_path):
 
 
 # ----------------------------------------------------------------------------- more
-
-
-@pytest.mark.parametrize("scaled", [True, False])
-@pytest.mark.parametrize("posed", [True, False])
-def test_the_servers_fast_search_agrees_with_the_oracle_in_every_mode(synth, scaled, posed):
-    s, db, index = synth
-    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
-                                       scaled=scaled, seed=13)
-    report = index_verify(index, queries, poses if posed else None, exact=False)
-    assert report["agreement"] >= 0.99
-    assert report["worst_excess"] <= 0.01
 
 
 def test_index_and_oracle_give_one_frame_the_same_cost_to_the_bit(synth):

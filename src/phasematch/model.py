@@ -163,10 +163,14 @@ class PowerSpectrum(nn.Module):
         # bin k holds k / T cycles per frame; times fps gives Hz
         self.register_buffer("bin_cycles", (k[0] / n_frames).float(), persistent=False)  # (F,)
 
+    def power(self, y: torch.Tensor) -> torch.Tensor:
+        """Unnormalised power over the last axis: (..., T) -> (..., F)."""
+        re = y @ self.dft_cos  # (..., F)
+        im = y @ self.dft_sin  # (..., F)
+        return re * re + im * im  # (..., F)
+
     def forward(self, y: torch.Tensor) -> torch.Tensor:
-        re = y @ self.dft_cos  # (B, F)
-        im = y @ self.dft_sin  # (B, F)
-        power = re * re + im * im  # (B, F)
+        power = self.power(y)  # (B, F)
         return power / (power.sum(dim=-1, keepdim=True) + 1e-8)  # (B, F)
 
 
@@ -214,8 +218,7 @@ class Encoder(nn.Module):
         if self.frequency_source == "hidden":
             # the first layer's channels, summed: many joints, so the stride's fundamental
             # stays visible where the single learned y keeps only the step (human walks)
-            re, im = h @ self.spectrum.dft_cos, h @ self.spectrum.dft_sin  # (B, C/3, F)
-            source = (re * re + im * im).sum(dim=1)  # (B, F)
+            source = self.spectrum.power(h).sum(dim=1)  # (B, F)
             source = source / (source.sum(dim=-1, keepdim=True) + 1e-8)  # (B, F)
         else:
             source = power
@@ -234,7 +237,6 @@ class Encoder(nn.Module):
         offset = latent.mean(dim=-1)  # (B, L)
         raw_amplitude = self.amp_mlp(offset)  # (B, 2L)
         return {
-            "offset": offset,
             "latent": latent,
             "signal": y,
             "frequency": freq,
@@ -294,12 +296,15 @@ class VectorQuantizer(nn.Module):
         self._recent_pos = 0  # next row of `recent` to write
         self._recent_count = 0  # rows of `recent` holding data
 
+    def distances(self, z: torch.Tensor) -> torch.Tensor:
+        """Squared distances of z (B, D) to every entry: (B, K)."""
+        e = self.codebook  # (K, D)
+        return (z * z).sum(-1, keepdim=True) - 2 * z @ e.t() + (e * e).sum(-1)[None, :]
+
     def quantize(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Nearest codebook entry. z: (B, D) -> entries (B, D), indices (B,). No gradient."""
-        e = self.codebook  # (K, D)
-        d = (z * z).sum(-1, keepdim=True) - 2 * z @ e.t() + (e * e).sum(-1)[None, :]  # (B, K)
-        code = d.argmin(dim=-1)  # (B,)
-        return e[code], code
+        code = self.distances(z).argmin(dim=-1)  # (B,)
+        return self.codebook[code], code
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """z: (B, D) -> straight-through quantised (B, D), code (B,), vq loss ()."""
@@ -322,8 +327,7 @@ class VectorQuantizer(nn.Module):
         Soft nearest-entry assignment, softmax(-sharpness * d / mean d): the distance scale
         is the batch's own (detached), so the sharpness does not depend on the latent scale.
         """
-        e = self.codebook  # (K, D)
-        d = (z * z).sum(-1, keepdim=True) - 2 * z @ e.t() + (e * e).sum(-1)[None, :]  # (B, K)
+        d = self.distances(z)  # (B, K)
         logits = -sharpness * d / (d.detach().mean() + 1e-8)  # (B, K)
         return torch.softmax(logits, dim=-1).mean(dim=0)  # (K,)
 

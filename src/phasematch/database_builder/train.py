@@ -205,6 +205,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     names = list(prep.arrays)
     frame_clips = {n: prep.arrays[n].frame_clip() for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
+    share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
     steps_per_epoch = cfg.steps_per_epoch or max(
         math.ceil(len(p) / B) for p in prep.train_pivots.values())
     eval_sets = {n: {
@@ -244,7 +245,6 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
             bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
                        disable=not cfg.progress, leave=False, mininterval=0.5) if tqdm else None
             running = {n: 0.0 for n in names}
-            share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
             for i in range(steps_per_epoch):
                 losses, usages = [], []
                 for n in names:

@@ -11,6 +11,7 @@ from phasematch.engine import MatchRequestError
 from phasematch.matching import query_from_embedding
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchOptions
+from phasematch.server.sessions import Session
 from phasematch.server.state import Loaded, ServerState
 from phasematch.server.tokens import Continuation
 
@@ -28,7 +29,9 @@ def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
         raise MatchRequestError("out_of_range", f"positions exceed {MAX_ABS_POSITION:g} in magnitude")
 
 
-def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tuple[int, float] | None:
+def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions
+                  ) -> tuple[tuple[int, float] | None, Session | None]:
+    """The target frame to continue from (None: a new stream), and the request's session."""
     engine = loaded.engine
     db = engine.database(opts.database)
     engine.character(opts.character)
@@ -39,9 +42,9 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tup
     if opts.session is not None:
         session = state.sessions.get(opts.session, character=opts.character, database=opts.database)
         if session.clip is None or session.bundle != loaded.version:
-            return None  # a new stream, or one whose bundle was swapped: start afresh
+            return None, session  # a new stream, or one whose bundle was swapped: start afresh
         frame = min(max(session.frame, 0.0), db.clips[session.clip].frames - 1)
-        return session.clip, frame
+        return (session.clip, frame), session
     if opts.continuation is not None:
         c = state.signer.verify(opts.continuation, bundle=loaded.version, database=opts.database,
                                 character=opts.character)
@@ -49,9 +52,9 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tup
             raise ApiError(400, "bad_token", "the continuation token names a clip outside the database")
         clip = c.clip
         frame = min(max(c.frame, 0.0), db.clips[clip].frames - 1)  # the stream may end on the last frame
-        return clip, frame
+        return (clip, frame), None
     if opts.start is None:
-        return None
+        return None, None
     clip = opts.start.clip
     if isinstance(clip, str):
         try:
@@ -59,7 +62,7 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions) -> tup
         except KeyError:
             raise MatchRequestError("unknown_clip", f"no clip {opts.start.clip!r} in database "
                                     f"{opts.database!r}") from None
-    return clip, float(opts.start.frame)
+    return (clip, float(opts.start.frame)), None
 
 
 def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict:
@@ -69,7 +72,7 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
     if opts.k > state.settings.max_k:
         raise ApiError(422, "k_too_large", f"k = {opts.k} is above this server's limit of "
                        f"{state.settings.max_k} results (PHASEMATCH_MAX_K)")
-    start = resolve_start(state, loaded, opts)
+    start, session = resolve_start(state, loaded, opts)
     check_positions(loaded, opts.character, positions, opts.joints)
     db = engine.databases[opts.database]
     ch = engine.characters[opts.character]
@@ -93,8 +96,7 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
                                 "frequency ratio of this query")
     m.cost.labels(opts.database).observe(results[0].cost["total"])
     best = results[0]
-    if opts.session is not None:
-        session = state.sessions.get(opts.session, character=opts.character, database=opts.database)
+    if session is not None:
         session.bundle, session.clip, session.frame = loaded.version, best.clip_index, best.next_frame
     token = state.signer.issue(Continuation(
         bundle=loaded.version, database=opts.database, character=opts.character,
