@@ -5,7 +5,9 @@
 
 1. Builds a bundle from the checkpoint (dog + human from ../shared/data; the human database
    holds dataset-1 clips only, so dataset-2 clips are held apart as queries) and prints each
-   database's embed + windows + index time and the process's peak memory.
+   database's embed + windows + index time and the process's peak memory; then the dog
+   database alone in a fresh process (a dog-only reindex with the bundle's model: BVH
+   reading, embedding, windows, index, verify; no torch) with that process's peak memory.
 2. On random query frames of held-apart human clips (against the dog database) and of
    held-apart dog clips (against the dog database reindexed without them), compares the indexed search with the brute-force oracle
    in the four modes (start pose yes/no x frequency scaling yes/no): agreement, worst cost
@@ -15,7 +17,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +37,20 @@ def human_split(folder: Path, tmp: Path) -> tuple[Path, list[Path]]:
     for f in sorted(folder.glob("dataset-1_*.bvh")):
         (db / f.name).symlink_to(f)
     return db, sorted(folder.glob("dataset-2_*.bvh"))
+
+
+def dog_alone(bundle: str, out: Path) -> None:
+    """The dog database built by itself in a child process: its wall time and peak RSS."""
+    t0 = time.perf_counter()
+    code = ("import sys; from phasematch.database_builder.build import assemble_bundle; "
+            "assemble_bundle(sys.argv[1], {'dog': sys.argv[2]}, source_bundle=sys.argv[3], "
+            "log=lambda m: None)")
+    subprocess.run([sys.executable, "-c", code, str(out), str(SHARED / "dog"), bundle], check=True)
+    wall = time.perf_counter() - t0
+    seconds = json.loads((out / "manifest.json").read_text())["databases"]["dog"]["build_seconds"]
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"  dog database alone (fresh process, dog-only reindex): embed + windows + index {seconds:.1f} s, "
+          f"whole command {wall:.1f} s, peak memory (max RSS) {peak:.0f} MB")
 
 
 def main() -> None:
@@ -63,6 +82,8 @@ def main() -> None:
         for name, d in manifest["databases"].items():
             print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
         print(f"  peak memory (max RSS) {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+        dog_alone(args.out, Path(tmp) / "dog-alone")
 
     faiss.omp_set_num_threads(1)
     dog_clips = sorted((SHARED / "dog").glob("*.bvh"))

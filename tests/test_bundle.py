@@ -106,6 +106,26 @@ def test_reindex_removes_clips_without_training(tiny_bundle, synth_dirs, tmp_pat
     Engine(out)
 
 
+def test_reindex_changes_the_cost_weights_and_keeps_them(tiny_bundle, synth_dirs, tmp_path):
+    chars = ["--character", f"quad={synth_dirs['quadruped']}",
+             "--character", f"biped={synth_dirs['biped']}", "--quiet"]
+    light = tmp_path / "light"
+    result = _cli("reindex", str(tiny_bundle), *chars, "--out", str(light), "--lambda-pose", "0.1")
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(light)["match_config"]["lambda_pose"] == 0.1
+    assert Engine(light).databases["quad"].index.config.lambda_pose == 0.1
+    assert read_manifest(tiny_bundle)["match_config"]["lambda_pose"] == 0.5
+    # a reindex without the flag keeps the source bundle's weights, not the paper's
+    again = tmp_path / "again"
+    result = _cli("reindex", str(light), *chars, "--out", str(again))
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(again)["match_config"]["lambda_pose"] == 0.1
+    result = _cli("reindex", str(light), *chars, "--out", str(tmp_path / "bad"),
+                  "--max-frequency-ratio", "0.8")
+    assert result.returncode != 0 and "--max-frequency-ratio" in result.stderr
+    assert not (tmp_path / "bad").exists()
+
+
 def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):
     result = _cli("reindex", str(tiny_bundle), "--character", f"quad={synth_dirs['quadruped']}",
                   "--out", str(tmp_path / "x"))

@@ -1,4 +1,4 @@
-"""Subcommands of the database builder: train (build, verify and reindex join later)."""
+"""Subcommands of the database builder: train, build, verify, reindex."""
 
 from __future__ import annotations
 
@@ -39,6 +39,38 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a model/training hyperparameter (phasematch.model.VQPAEConfig; "
                         "defaults are the paper's), e.g. --set learning_rate=3e-4 (repeat)")
+
+
+COST_FLAGS = {"lambda_pose": "--lambda-pose", "lambda_frequency": "--lambda-frequency",
+              "max_frequency_ratio": "--max-frequency-ratio"}
+
+
+def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
+    g = p.add_argument_group("matching cost (docs/configuration.md)",
+                             f"Each defaults to {default}. The pose weight is baked into the "
+                             "indices: changing it needs a reindex, not a retraining.")
+    g.add_argument("--lambda-pose", type=float, metavar="W",
+                   help="weight of the start-pose term lambda1 (paper: 0.5)")
+    g.add_argument("--lambda-frequency", type=float, metavar="W",
+                   help="weight of the frequency-ratio term lambda2 (paper: 1)")
+    g.add_argument("--max-frequency-ratio", type=float, metavar="R",
+                   help="windows whose frequency differs by more than this factor are never "
+                        "candidates (paper: 1.5)")
+
+
+def match_config(args: argparse.Namespace, base: dict | None = None):
+    """MatchConfig from base (a bundle's, or the paper's) and the cost flags given."""
+    import dataclasses
+
+    from phasematch.matching import MatchConfig
+
+    config = MatchConfig(**base) if base else MatchConfig()
+    changes = {k: getattr(args, k) for k in COST_FLAGS if getattr(args, k, None) is not None}
+    try:
+        return dataclasses.replace(config, **changes)
+    except ValueError as exc:
+        name = next((f for f in COST_FLAGS if f in str(exc)), None)
+        raise SystemExit(f"phasematch: error: {COST_FLAGS.get(name, 'cost')}: {exc}") from None
 
 
 def training_config(args: argparse.Namespace, out: str):
@@ -89,6 +121,7 @@ def _build(args: argparse.Namespace) -> int:
 
     characters = _characters(args.character)
     out = Path(args.out)
+    costs = match_config(args)
     try:
         if args.model:
             checkpoint = args.model
@@ -97,7 +130,7 @@ def _build(args: argparse.Namespace) -> int:
             print(f"training the VQ-PAE into {checkpoint}")
             train(training_config(args, checkpoint))
         assemble_bundle(out, characters, checkpoint=checkpoint, progress=not args.quiet,
-                        on_error="skip" if args.skip_bad_files else "raise")
+                        on_error="skip" if args.skip_bad_files else "raise", match_config=costs)
     except (TrainingError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {exc}", file=sys.stderr)
         return 1
@@ -130,7 +163,8 @@ def _reindex(args: argparse.Namespace) -> int:
         if missing:
             raise BundleError(f"--character {missing[0]}=DIR is needed: reindex rebuilds every "
                               f"database of the bundle ({', '.join(manifest['databases'])})")
-        assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet)
+        assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet,
+                        match_config=match_config(args, manifest.get("match_config")))
     except (BundleError, ValueError) as exc:
         print(f"phasematch reindex: error: {exc}", file=sys.stderr)
         return 1
@@ -148,6 +182,7 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--model", metavar="CKPT", help="reuse a trained checkpoint (no training)")
     p.add_argument("--skip-bad-files", action="store_true",
                    help="leave out BVH files that fail to load (each is reported) instead of stopping")
+    add_cost_args(p, "the paper's value")
     p.set_defaults(func=_build)
 
     p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")
@@ -157,11 +192,12 @@ def register_bundle_commands(sub) -> None:
 
     p = sub.add_parser(
         "reindex", help="rebuild a bundle's databases from new clip folders, same model",
-        description="Adds or removes clips: embeds the given folders with the bundle's model and "
-        "rebuilds windows and indices, without training.")
+        description="Adds or removes clips, or changes the matching cost: embeds the given "
+        "folders with the bundle's model and rebuilds windows and indices, without training.")
     p.add_argument("bundle")
     p.add_argument("--character", action="append", type=character_arg, required=True,
                    metavar="NAME=DIR")
     p.add_argument("--out", required=True, metavar="NEW_BUNDLE")
     p.add_argument("--quiet", action="store_true")
+    add_cost_args(p, "the source bundle's value")
     p.set_defaults(func=_reindex)

@@ -33,6 +33,15 @@ class MatchConfig:
     lambda_frequency: float = 1.0  # lambda2
     max_frequency_ratio: float = 1.5
 
+    def __post_init__(self) -> None:
+        for name in ("lambda_pose", "lambda_frequency"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not (np.isfinite(self.max_frequency_ratio) and self.max_frequency_ratio >= 1):
+            raise ValueError(f"max_frequency_ratio must be a finite number >= 1, got "
+                             f"{self.max_frequency_ratio!r}")
+
 
 @dataclass(eq=False)
 class MatchDatabase:
