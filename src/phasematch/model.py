@@ -417,7 +417,11 @@ class VQPAEConfig:
     leaky_slope: float = 0.2  # LeakyReLU negative slope in every MLP
     min_frequency: float = 0.5  # Hz, floor of f = min_frequency + softplus(.)
     centroid_low_bias: float = 4.0  # p in the spectral centroid's 1/bin^p weighting (0: none)
-    frequency_source: str = "signal"  # centroid of: "signal" (y, the paper's) or "hidden"
+    # centroid of: "signal" (y, the paper's) or "hidden" (the first layer's summed spectrum).
+    # "hidden" keeps the synthetic quadruped on its stride (3-min run: 100% of steady frames
+    # within 10%, "signal": 0%, all at ~2x), but on the real data human walks flip octave
+    # (cadence IQR 0.50-1.01, label accuracy 0.80 against 0.85): the default stays "signal".
+    frequency_source: str = "signal"
     frequency_range: float = 0.0  # > 1: f = centroid x/÷ at most this (the MLP bounded)
     phase_least_squares: bool = True  # normalised equation 1 (see phase_from_signal)
     commitment: float = 0.25  # VQ commitment weight

@@ -464,16 +464,14 @@ def index_search(
     if search.lo >= search.hi:
         return None
     nlist = mi.ivf.nlist
-    # Lists by centroid distance, in numpy: faiss's quantizer search costs more per call
-    # than this whole scan of a thousand centroids.
-    d2 = np.square(mi.centroids - search.y).sum(1)  # (nlist,)
     lists = count = None
     if not exact:
-        want = min(nlist, max(near, nprobe))
-        found = np.argpartition(d2, want - 1)[:want] if want < nlist else np.arange(nlist)
-        lists, count = search.lists_eligible(found[np.argsort(d2[found], kind="stable")])
+        _, found = mi.ivf.quantizer.search(search.y32[None], min(nlist, max(near, nprobe)))
+        lists, count = search.lists_eligible(found[0][found[0] >= 0])
     if exact or lists.size == 0:  # (or none of the nearest lists holds an eligible window)
-        lists, count = search.lists_eligible(np.argsort(d2, kind="stable"))
+        lists, count = search.lists_eligible(np.arange(nlist))
+        order = np.argsort(np.square(mi.centroids[lists] - search.y).sum(1), kind="stable")
+        lists, count = lists[order], count[order]
         if not exact:
             lists, count = lists[:near], count[:near]
     if lists.size == 0:
