@@ -143,3 +143,17 @@ def test_plot_writes_four_pngs(tiny_bundle, synth_dirs, tmp_path):
         img = mpimg.imread(path)
         assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
         assert float(np.ptp(img[..., :3])) > 0  # not a blank canvas
+
+
+def test_phase_plot_shows_cyclic_gaits_first():
+    from types import SimpleNamespace as NS
+
+    from phasematch.evaluation.plots import _clip_order
+
+    contents = ["bow", "walk", "bow", "run", "walk", "jump"]
+    clips = [NS(mirrored=False, labels={"content": c}) for c in contents]
+    clips.insert(1, NS(mirrored=True, labels={"content": "walk"}))  # a mirror is never shown
+    order = _clip_order(NS(clips=clips))
+    # one clip per label, walk and run first, then the other labels, then the remaining clips
+    assert order[:4] == [2, 4, 0, 6]
+    assert sorted(order) == [0, 2, 3, 4, 5, 6]

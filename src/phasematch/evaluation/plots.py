@@ -72,10 +72,31 @@ def plot_manifold(engine, out: Path, *, per_character: int = 4000, seed: int = 0
     return path
 
 
+CYCLIC_CONTENT = ("walk", "run", "jog", "trot", "gallop", "dash")  # shown first, in this order
+
+
+def _clip_order(db) -> list[int]:
+    """A database's clips worth showing first: not mirrored, one per content label, the
+    cyclic gaits before the rest (a bow says little about the phase), then file order."""
+    idx = [i for i, c in enumerate(db.clips) if not c.mirrored] or list(range(len(db.clips)))
+
+    def rank(i: int) -> int:
+        content = db.clips[i].labels.get("content")
+        return CYCLIC_CONTENT.index(content) if content in CYCLIC_CONTENT else len(CYCLIC_CONTENT)
+
+    first, seen = [], set()
+    for i in sorted(idx, key=rank):
+        content = db.clips[i].labels.get("content")
+        if content is not None and content not in seen:
+            first.append(i)
+            seen.add(content)
+    chosen = set(first)
+    return first + [i for i in idx if i not in chosen]
+
+
 def _pick_clips(engine, n: int) -> list[tuple[str, int]]:
-    """n database clips, not mirrored, taken in turn from each database."""
-    lists = {name: [i for i, c in enumerate(db.clips) if not c.mirrored] or list(range(len(db.clips)))
-             for name, db in engine.databases.items()}
+    """n database clips taken in turn from each database, in `_clip_order`."""
+    lists = {name: _clip_order(db) for name, db in engine.databases.items()}
     out, k = [], 0
     while len(out) < n and any(k < len(v) for v in lists.values()):
         for name, idx in lists.items():
