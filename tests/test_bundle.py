@@ -121,7 +121,7 @@ def test_reindex_changes_the_cost_weights_and_keeps_them(tiny_bundle, synth_dirs
     assert result.returncode == 0, result.stderr
     assert read_manifest(again)["match_config"]["lambda_pose"] == 0.1
     result = _cli("reindex", str(light), *chars, "--out", str(tmp_path / "bad"),
-                  "--max-frequency-ratio", "0.8")
+                  "--max-frequency-ratio", "1")
     assert result.returncode != 0 and "--max-frequency-ratio" in result.stderr
     assert not (tmp_path / "bad").exists()
 

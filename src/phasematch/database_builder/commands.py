@@ -54,8 +54,8 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g.add_argument("--lambda-frequency", type=float, metavar="W",
                    help="weight of the frequency-ratio term lambda2 (paper: 1)")
     g.add_argument("--max-frequency-ratio", type=float, metavar="R",
-                   help="windows whose frequency differs by more than this factor are never "
-                        "candidates (paper: 1.5)")
+                   help="windows whose frequency differs by more than this factor (> 1) are "
+                        "never candidates (paper: 1.5)")
 
 
 def match_config(args: argparse.Namespace, base: dict | None = None):

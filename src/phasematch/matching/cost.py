@@ -38,8 +38,10 @@ class MatchConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        if not (np.isfinite(self.max_frequency_ratio) and self.max_frequency_ratio >= 1):
-            raise ValueError(f"max_frequency_ratio must be a finite number >= 1, got "
+        # > 1: at exactly 1 only windows of the query's own frequency are eligible, and the
+        # index's id range (a relative 1e-9 wide) no longer bounds the oracle's set
+        if not (np.isfinite(self.max_frequency_ratio) and self.max_frequency_ratio > 1):
+            raise ValueError(f"max_frequency_ratio must be a finite number above 1, got "
                              f"{self.max_frequency_ratio!r}")
 
 
