@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 
@@ -41,19 +42,42 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
                         "defaults are the paper's), e.g. --set learning_rate=3e-4 (repeat)")
 
 
-COST_FLAGS = {"lambda_pose": "--lambda-pose", "lambda_frequency": "--lambda-frequency",
-              "max_frequency_ratio": "--max-frequency-ratio"}
+COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")
+
+
+def _weight(text: str) -> float:
+    value = _number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _ratio_cap(text: str) -> float:
+    value = _number(text)
+    if value <= 1:
+        raise argparse.ArgumentTypeError(f"must be above 1, got {text!r}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
 
 
 def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group("matching cost (docs/configuration.md)",
                              f"Each defaults to {default}. The pose weight is baked into the "
                              "indices: changing it needs a reindex, not a retraining.")
-    g.add_argument("--lambda-pose", type=float, metavar="W",
+    g.add_argument("--lambda-pose", type=_weight, metavar="W",
                    help="weight of the start-pose term lambda1 (paper: 0.5)")
-    g.add_argument("--lambda-frequency", type=float, metavar="W",
+    g.add_argument("--lambda-frequency", type=_weight, metavar="W",
                    help="weight of the frequency-ratio term lambda2 (paper: 1)")
-    g.add_argument("--max-frequency-ratio", type=float, metavar="R",
+    g.add_argument("--max-frequency-ratio", type=_ratio_cap, metavar="R",
                    help="windows whose frequency differs by more than this factor (> 1) are "
                         "never candidates (paper: 1.5)")
 
@@ -65,12 +89,8 @@ def match_config(args: argparse.Namespace, base: dict | None = None):
     from phasematch.matching import MatchConfig
 
     config = MatchConfig(**base) if base else MatchConfig()
-    changes = {k: getattr(args, k) for k in COST_FLAGS if getattr(args, k, None) is not None}
-    try:
-        return dataclasses.replace(config, **changes)
-    except ValueError as exc:
-        name = next((f for f in COST_FLAGS if f in str(exc)), None)
-        raise SystemExit(f"phasematch: error: {COST_FLAGS.get(name, 'cost')}: {exc}") from None
+    changes = {k: getattr(args, k) for k in COST_FIELDS if getattr(args, k, None) is not None}
+    return dataclasses.replace(config, **changes)
 
 
 def training_config(args: argparse.Namespace, out: str):
