@@ -61,6 +61,7 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
     prep = prepare(cfg, log=lambda m: None)
     print(f"trained {ckpt['step']} steps in {minutes} min; model config {model_config}")
     codes_by_gait: dict[str, dict[str, np.ndarray]] = {}
+    freq_by_gait: dict[tuple[str, str], list[np.ndarray]] = {}  # (true, predicted) Hz per frame
     for name, folder in (("biped", "biped"), ("quad", "quadruped")):
         arr = prep.arrays[name]
         emb = embed_frames(model, arr)
@@ -80,14 +81,18 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
             for g in set(gait[steady]):
                 codes_by_gait.setdefault(name, {}).setdefault(g, [])
                 codes_by_gait[name][g].extend(emb["code"][s:s + n][steady & (gait == g)].tolist())
+                pick = steady & (gait == g)
+                freq_by_gait.setdefault((name, g), []).append(np.stack([f_true[pick], f_pred[pick]], 1))
         f_err, adv_err = np.concatenate(f_err), np.concatenate(adv_err)
         print(f"{name:>6}: frequency within 10% on {np.mean(f_err < 0.1):.1%} of steady frames; "
               f"phase advance error <= 0.02 cycles on {np.mean(adv_err <= 0.02):.1%}")
         for g, codes in sorted(codes_by_gait[name].items()):
             counts = np.bincount(codes, minlength=32)
             top = np.argsort(-counts)[:3]
-            print(f"        {g:>7}: top codes {top.tolist()} "
-                  f"({', '.join(f'{counts[t] / counts.sum():.0%}' for t in top)})")
+            f = np.concatenate(freq_by_gait[name, g])  # (frames, 2): true, predicted
+            print(f"        {g:>7}: f true {np.median(f[:, 0]):.2f} Hz, predicted "
+                  f"{np.median(f[:, 1]):.2f} (within 10% on {np.mean(abs(f[:, 1] / f[:, 0] - 1) < 0.1):.0%}); "
+                  f"top codes {top.tolist()} ({', '.join(f'{counts[t] / counts.sum():.0%}' for t in top)})")
 
 
 def real(minutes: float, out: str, model_config: VQPAEConfig) -> None:
