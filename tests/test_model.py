@@ -355,3 +355,36 @@ def test_a_bounded_frequency_stays_within_its_range_of_the_centroid():
     assert (low < base).all() and (low >= base / 1.5 - 1e-4).all()  # and no octave down
     with pytest.raises(ValueError, match="frequency_source"):
         VQPAEConfig(frequency_source="input")
+
+
+def test_phase_advance_loss_is_the_circular_error_and_trains_the_frequency(synth_dirs):
+    from types import SimpleNamespace
+
+    from phasematch.database_builder.data import character_arrays
+    from phasematch.database_builder.train import _advance_loss
+    from phasematch.motion import CharacterData, read_bvh
+
+    files = sorted(synth_dirs["quadruped"].glob("*.bvh"))[:2]
+    arr = character_arrays(CharacterData.from_motions("quad", [read_bvh(f) for f in files],
+                                                      mirror=False))
+    torch.manual_seed(0)
+    config = VQPAEConfig()
+    model = VQPAE(config, [CharacterSpec("quad", arr.n_channels, arr.fps, arr.pose_size)])
+    clip = arr.frame_clip()
+    last = (arr.clip_starts + arr.clip_lengths - 1)[clip]
+    pivots = np.array([arr.clip_starts[0] + 40, arr.clip_starts[1] + 80, last[0]])  # last: no later frame
+    shift = round(arr.fps * config.advance_seconds)
+    later = np.minimum(pivots + shift, last[pivots])
+    with torch.no_grad():
+        phase2 = model.encoders["quad"](torch.from_numpy(arr.windows(later, frame_clip=clip)))["phase"]
+    f = torch.tensor([1.0, 2.0, 3.0])
+    dt = torch.from_numpy((later - pivots) / arr.fps).float()
+    for offset, want in ((0.0, 0.0), (0.25, 1 / (2 * math.pi ** 2)), (1.0, 0.0)):
+        out = SimpleNamespace(phase=phase2 - f * dt - offset, frequency=f)
+        got = _advance_loss(model, "quad", arr, pivots, clip, last, out, "cpu")
+        assert got.item() == pytest.approx(want, abs=1e-5)  # circular: a whole cycle costs 0
+    # through the real encoder, the loss reaches the frequency branch
+    x = torch.from_numpy(arr.windows(pivots, frame_clip=clip))
+    out = model(x, "quad")
+    _advance_loss(model, "quad", arr, pivots, clip, last, out, "cpu").backward()
+    assert model.encoders["quad"].freq_mlp[0].weight.grad.abs().sum() > 0

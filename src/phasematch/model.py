@@ -35,6 +35,10 @@ Where this departs from the paper, and why (numbers in the session notes of issu
 - speed_weight: a linear map shared by all characters predicts log(1 + root speed in leg
   lengths per second) from |A|, so the amplitude space is ordered by speed alike for
   every body (human walks played as idle dogs before).
+- advance_weight: training also encodes the window advance_seconds later and penalises
+  the circular error between its phase and phi + f dt (database_builder.train). The
+  reconstruction alone fixes f only loosely inside a 1 s window: synthetic quadruped gaits
+  drifted to 2x their stride and biped walks settled 16% low.
 """
 
 from __future__ import annotations
@@ -435,6 +439,12 @@ class VQPAEConfig:
     # It orders the amplitude space by speed alike for every body, so a human walk lands
     # near a dog walk rather than near whatever dog motion is most common. 0: off.
     speed_weight: float = 0.1
+    # Not in the paper: weight of the phase-advance consistency loss, the circular error
+    # between the phase of the window advance_seconds later and phi + f dt (0: off). The
+    # reconstruction alone lets f drift: synthetic quadruped gaits to 2x, biped walks 16%
+    # low; with it, 100% and 98% of steady frames within 10% (numbers: issue 3 notes).
+    advance_weight: float = 30.0
+    advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
     batch_size: int = 32  # per character

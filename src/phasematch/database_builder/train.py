@@ -94,6 +94,19 @@ def _batch(arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
     return x, pose, s
 
 
+def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
+                  frame_last: np.ndarray, out, device: torch.device) -> torch.Tensor:
+    """Mean 1 - cos(2 pi (phi(t + dt) - phi(t) - f(t) dt)) / (2 pi^2) (about the squared
+    circular error in cycles), dt = advance_seconds: f must agree with the phase's own advance."""
+    shift = max(1, round(arr.fps * model.config.advance_seconds))
+    later = np.minimum(pivots + shift, frame_last[pivots])  # (B,)
+    x2 = torch.from_numpy(arr.windows(later, frame_clip=frame_clip)).to(device)  # (B, C, T)
+    phase2 = model.encoders[name](x2)["phase"]  # (B,)
+    dt = torch.from_numpy((later - pivots) / arr.fps).float().to(device)  # (B,) s
+    d = phase2 - out.phase - out.frequency * dt  # (B,) cycles
+    return (1 - torch.cos(2 * math.pi * d)).mean() / (2 * math.pi ** 2)
+
+
 @torch.no_grad()
 def evaluate(model: VQPAE, arr: CharacterArrays, pivots: np.ndarray, device: torch.device,
              batch: int = 512) -> dict[str, float]:
@@ -204,6 +217,9 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     B = cfg.model.batch_size
     names = list(prep.arrays)
     frame_clips = {n: prep.arrays[n].frame_clip() for n in names}
+    # each frame's clip's last frame: the later window of the phase-advance pair stays in it
+    frame_last = {n: (prep.arrays[n].clip_starts + prep.arrays[n].clip_lengths - 1)[frame_clips[n]]
+                  for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
     share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
     steps_per_epoch = cfg.steps_per_epoch or max(
@@ -257,7 +273,12 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                             f"non-finite loss ({out_n.loss.item()}) for {n} at epoch {epoch + 1}, "
                             f"step {step}, batch of pivots {pivots[:8].tolist()}...; "
                             f"the last good checkpoint is {out}")
-                    losses.append(out_n.loss)
+                    loss_n = out_n.loss
+                    if cfg.model.advance_weight:
+                        loss_n = loss_n + cfg.model.advance_weight * _advance_loss(
+                            model, n, prep.arrays[n], pivots, frame_clips[n], frame_last[n],
+                            out_n, device)
+                    losses.append(loss_n)
                     if share_weight:
                         usages.append(model.quantizer.soft_usage(
                             out_n.raw_amplitude, cfg.model.share_sharpness))
