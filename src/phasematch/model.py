@@ -35,10 +35,10 @@ Where this departs from the paper, and why (numbers in the session notes of issu
 - speed_weight: a linear map shared by all characters predicts log(1 + root speed in leg
   lengths per second) from |A|, so the amplitude space is ordered by speed alike for
   every body (human walks played as idle dogs before).
-- advance_weight: training also encodes the window advance_seconds later and penalises
-  the circular error between its phase and phi + f dt (database_builder.train). The
-  reconstruction alone fixes f only loosely inside a 1 s window: synthetic quadruped gaits
-  drifted to 2x their stride and biped walks settled 16% low.
+- advance_weight (off by default, see the field): training also encodes the window
+  advance_seconds later and penalises the circular error between its phase and phi + f dt
+  (database_builder.train). The reconstruction alone fixes f only loosely inside a 1 s
+  window: synthetic quadruped gaits drift to 2x their stride, biped walks settle 16% low.
 """
 
 from __future__ import annotations
@@ -442,8 +442,10 @@ class VQPAEConfig:
     # Not in the paper: weight of the phase-advance consistency loss, the circular error
     # between the phase of the window advance_seconds later and phi + f dt (0: off). The
     # reconstruction alone lets f drift: synthetic quadruped gaits to 2x, biped walks 16%
-    # low; with it, 100% and 98% of steady frames within 10% (numbers: issue 3 notes).
-    advance_weight: float = 30.0
+    # low; at 30, 100% and 98% of steady frames within 10%. Off by default: on the real
+    # data at 30 the human's f moves to its step rate (median 1.9 Hz) and human -> dog
+    # cadence spreads (median 1.25, IQR 0.99-1.98; off: 0.99, 0.97-1.01).
+    advance_weight: float = 0.0
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
