@@ -79,9 +79,9 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
             err = np.abs((adv - f_true[:-1] / arr.fps + 0.5) % 1 - 0.5)
             adv_err.append(err[steady[:-1] & steady[1:]])
             for g in set(gait[steady]):
-                codes_by_gait.setdefault(name, {}).setdefault(g, [])
-                codes_by_gait[name][g].extend(emb["code"][s:s + n][steady & (gait == g)].tolist())
                 pick = steady & (gait == g)
+                codes_by_gait.setdefault(name, {}).setdefault(g, [])
+                codes_by_gait[name][g].extend(emb["code"][s:s + n][pick].tolist())
                 freq_by_gait.setdefault((name, g), []).append(np.stack([f_true[pick], f_pred[pick]], 1))
         f_err, adv_err = np.concatenate(f_err), np.concatenate(adv_err)
         print(f"{name:>6}: frequency within 10% on {np.mean(f_err < 0.1):.1%} of steady frames; "

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 
@@ -45,39 +44,30 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
 COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")
 
 
-def _weight(text: str) -> float:
-    value = _number(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
+def _cost_value(field: str):
+    """An argparse type for one MatchConfig field, checked by MatchConfig itself (one rule)."""
+    def parse(text: str) -> float:
+        from phasematch.matching import MatchConfig
 
+        try:
+            value = float(text)
+            MatchConfig(**{field: value})
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return value
 
-def _ratio_cap(text: str) -> float:
-    value = _number(text)
-    if value <= 1:
-        raise argparse.ArgumentTypeError(f"must be above 1, got {text!r}")
-    return value
-
-
-def _number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
+    return parse
 
 
 def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group("matching cost (docs/configuration.md)",
                              f"Each defaults to {default}. The pose weight is baked into the "
                              "indices: changing it needs a reindex, not a retraining.")
-    g.add_argument("--lambda-pose", type=_weight, metavar="W",
+    g.add_argument("--lambda-pose", type=_cost_value("lambda_pose"), metavar="W",
                    help="weight of the start-pose term lambda1 (paper: 0.5)")
-    g.add_argument("--lambda-frequency", type=_weight, metavar="W",
+    g.add_argument("--lambda-frequency", type=_cost_value("lambda_frequency"), metavar="W",
                    help="weight of the frequency-ratio term lambda2 (paper: 1)")
-    g.add_argument("--max-frequency-ratio", type=_ratio_cap, metavar="R",
+    g.add_argument("--max-frequency-ratio", type=_cost_value("max_frequency_ratio"), metavar="R",
                    help="windows whose frequency differs by more than this factor (> 1) are "
                         "never candidates (paper: 1.5)")
 

@@ -219,7 +219,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     frame_clips = {n: prep.arrays[n].frame_clip() for n in names}
     # each frame's clip's last frame: the later window of the phase-advance pair stays in it
     frame_last = {n: (prep.arrays[n].clip_starts + prep.arrays[n].clip_lengths - 1)[frame_clips[n]]
-                  for n in names}
+                  if cfg.model.advance_weight else None for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
     share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
     steps_per_epoch = cfg.steps_per_epoch or max(
