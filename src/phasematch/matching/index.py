@@ -80,12 +80,15 @@ class ModeIndex:
     norm_max: float  # max |y| over the database, sets the rounding tolerance
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
     _blocks: np.ndarray = field(init=False, repr=False)  # (d + m + 1, B) block indicator
+    _sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
 
     def __post_init__(self) -> None:
         dim, nb = int(self.edges[-1]), self.edges.size - 1
         self._blocks = np.zeros((dim, nb))
         for b in range(nb):
             self._blocks[self.edges[b] : self.edges[b + 1], b] = 1.0
+        n = max(self.frame.size, 1)
+        self._sizes = np.bincount(np.asarray(self.keys) // n, minlength=self.ivf.nlist)
 
 
 @dataclass(eq=False)
@@ -266,21 +269,17 @@ def build_index(
     return MatchIndex(database=database, config=config, modes=modes)
 
 
-def _faiss_search(ivf, y32, k, lists, lo, hi, everything):
-    params = faiss.SearchParametersIVF()
-    params.nprobe = int(lists.size)
-    sel = None
-    if not everything:
-        sel = faiss.IDSelectorRange(int(lo), int(hi))
-        params.sel = sel
+def _faiss_search(ivf, y32, k, lists, params):
+    """The k nearest of the given lists' members; params: the query's SearchParametersIVF.
+    The lists are padded with -1 (skipped by faiss) to params.nprobe columns."""
+    assign = np.full((1, params.nprobe), -1, dtype=np.int64)
+    assign[0, : lists.size] = lists
+    coarse = np.zeros(assign.shape, dtype=np.float32)
     dist = np.empty((1, k), dtype=np.float32)
     ids = np.empty((1, k), dtype=np.int64)
-    assign = np.ascontiguousarray(lists[None], dtype=np.int64)
-    coarse = np.zeros(assign.shape, dtype=np.float32)
     ivf.search_preassigned_c(1, faiss.swig_ptr(y32), k, faiss.swig_ptr(assign),
                              faiss.swig_ptr(coarse), faiss.swig_ptr(dist), faiss.swig_ptr(ids),
                              False, params)
-    del sel
     return dist[0], ids[0]
 
 
@@ -326,12 +325,33 @@ class _Search:
             self.floor = cfg.lambda_frequency
         self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
         self.candidates = 0
+        self._params: dict[int, faiss.SearchParametersIVF] = {}  # by probe width
+        self._selector = None if self.everything else faiss.IDSelectorRange(self.lo, self.hi)
+
+    def params(self, width: int) -> faiss.SearchParametersIVF:
+        """Search parameters for up to width lists (rounded up to a power of two, so a
+        query builds one or two: each setattr through faiss's wrapper costs microseconds)."""
+        width = min(1 << max(0, int(width) - 1).bit_length(), self.mi.ivf.nlist)
+        params = self._params.get(width)
+        if params is None:
+            params = faiss.SearchParametersIVF()
+            params.nprobe = width
+            if self._selector is not None:
+                params.sel = self._selector  # the wrapper keeps the selector alive
+            self._params[width] = params
+        return params
 
     def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The lists holding eligible windows (ids in [lo, hi)), and how many each."""
         mi, n = self.mi, self.mi.frame.size
-        count = (np.searchsorted(mi.keys, lists * n + self.hi)
-                 - np.searchsorted(mi.keys, lists * n + self.lo))
+        if self.everything:
+            count = mi._sizes[lists]
+        else:  # needles in ascending order: numpy's binary search reuses the last position
+            order = np.argsort(lists)
+            ends = np.searchsorted(mi.keys, np.concatenate([lists[order] * n + self.lo,
+                                                            lists[order] * n + self.hi]))
+            count = np.empty(lists.size, dtype=np.int64)
+            count[order] = ends[lists.size :] - ends[: lists.size]
         keep = count > 0
         return lists[keep], count[keep]
 
@@ -350,7 +370,7 @@ class _Search:
         """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
         mi, db, cfg = self.mi, self.index.database, self.index.config
         k = max(1, min(k, self.hi - self.lo))
-        dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.lo, self.hi, self.everything)
+        dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.params(lists.size))
         got = ids >= 0
         frames = mi.frame[ids[got]]
         self.candidates += frames.size
