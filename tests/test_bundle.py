@@ -126,6 +126,40 @@ def test_reindex_changes_the_cost_weights_and_keeps_them(tiny_bundle, synth_dirs
     assert not (tmp_path / "bad").exists()
 
 
+def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundle, synth_dirs,
+                                                                       tmp_path):
+    from phasematch.motion import read_bvh
+
+    chars = ["--character", f"quad={synth_dirs['quadruped']}",
+             "--character", f"biped={synth_dirs['biped']}", "--quiet"]
+    fast = tmp_path / "fast"
+    result = _cli("reindex", str(tiny_bundle), *chars, "--out", str(fast), "--lambda-speed", "3")
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(fast)["window_config"]["speed_weight"] == 3.0
+    engine = Engine(fast)
+    quad = engine.databases["quad"]
+    assert quad.index.database.cycle.vectors.shape[1] == Engine(tiny_bundle).databases[
+        "quad"].index.database.cycle.vectors.shape[1] + 1
+    # the last coordinate is sqrt(3) times each frame's body speed
+    np.testing.assert_allclose(quad.index.database.cycle.vectors[:, -1],
+                               np.sqrt(3.0) * quad.body_speed, rtol=1e-5, atol=1e-6)
+    clip = read_bvh(sorted(synth_dirs["biped"].glob("*walk*.bvh"))[0])
+    positions = clip.global_positions()[:90]
+    answer = engine.match("biped", "quad", positions, clip.fps)
+    cost = answer.results[0].cost
+    assert cost["total"] == pytest.approx(cost["phase"] + cost["pose"] + cost["frequency"]
+                                          + cost["speed"])
+    assert cost["speed"] >= 0 and Engine(tiny_bundle).match(
+        "biped", "quad", positions, clip.fps).results[0].cost["speed"] == 0.0
+    again = tmp_path / "again"
+    result = _cli("reindex", str(fast), *chars, "--out", str(again))
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(again)["window_config"]["speed_weight"] == 3.0
+    result = _cli("reindex", str(fast), *chars, "--out", str(tmp_path / "bad"),
+                  "--lambda-speed", "-1")
+    assert result.returncode != 0 and "--lambda-speed" in result.stderr
+
+
 def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):
     result = _cli("reindex", str(tiny_bundle), "--character", f"quad={synth_dirs['quadruped']}",
                   "--out", str(tmp_path / "x"))

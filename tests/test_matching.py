@@ -69,6 +69,52 @@ def test_invalid_windows_and_far_frequencies_are_never_returned(synth):
         assert m.frame + db.cycle.frames[m.frame] <= db.clip_starts[c] + db.clip_lengths[c] - 1
 
 
+@pytest.fixture(scope="module")
+def synth_speed(synth):
+    """The same database with a speed coordinate (lambda_speed 4) on a speed that is not
+    a function of the phase manifold: frames of equal windows differ in speed."""
+    s = synth[0]
+    speed = np.random.default_rng(2).uniform(0.0, 1.5, s.frequency.size).astype(np.float32)
+    config = WindowConfig(speed_weight=4.0)
+    db = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths, s.fps,
+                        config, speed=speed)
+    return s, speed, db, build_index(db, MatchConfig())
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+def test_the_speed_term_is_its_weighted_square_and_the_index_finds_its_optimum(
+        synth, synth_speed, scaled):
+    s, speed, db, index = synth_speed
+    config = db.window_config
+    assert db.windows(scaled).vectors.shape[1] == config.count(scaled) * 10 + 1
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0,
+                                       config=config, scaled=scaled, seed=21, speed=speed)
+    for q, pose in zip(queries, poses):
+        want = oracle_search(db, q, pose)
+        s_q = float(q.window[-1]) / 2.0  # sqrt(4) * s_i
+        assert want.speed_cost == pytest.approx(4.0 * (s_q - speed[want.frame]) ** 2, rel=1e-5,
+                                                abs=1e-6)
+        assert want.cost == pytest.approx(want.phase_cost + want.pose_cost
+                                          + want.frequency_cost + want.speed_cost)
+    report = index_verify(index, queries, poses, exact=False)
+    assert report["agreement"] >= 0.99 and report["worst_excess"] <= 0.01
+    # with the term, the played speed follows the query's more closely than without it
+    plain = synth[1]
+    off = [type(q)(window=q.window[:-1], frequency=q.frequency, frames=q.frames,
+                   scaled=q.scaled, extrapolated=q.extrapolated) for q in queries]
+    s_q = np.array([float(q.window[-1]) / 2.0 for q in queries])
+    err_on = np.abs(speed[[oracle_search(db, q, None).frame for q in queries]] - s_q)
+    err_off = np.abs(speed[[oracle_search(plain, q, None).frame for q in off]] - s_q)
+    assert err_on.mean() < 0.75 * err_off.mean()
+
+
+def test_windows_with_a_speed_coordinate_refuse_a_query_without_a_speed(synth):
+    with pytest.raises(ValueError, match="needs its speed"):
+        query_from_embedding(0.1, 1.0, synth[0].amplitude[0], 30.0, WindowConfig(speed_weight=1.0))
+    with pytest.raises(ValueError, match="speed_weight"):
+        WindowConfig(speed_weight=-1.0)
+
+
 def test_cost_terms_add_up_and_follow_the_weights(synth):
     s, db, index = synth
     q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=9)

@@ -27,7 +27,8 @@ from phasematch.matching import (
     query_from_sequence,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
-from phasematch.motion.features import local_velocities
+from phasematch.motion.features import body_speed, local_velocities, root_speed
+from phasematch.motion.skeleton import leg_length
 
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
 
@@ -49,6 +50,7 @@ class Embedding:
     code: int
     manifold: np.ndarray  # (L,) P at the pivot
     phase_now: float  # advanced to the window's last frame
+    speed: float = 0.0  # log(1 + mean root speed over the window in leg lengths per second)
 
 
 @dataclass
@@ -61,6 +63,7 @@ class Character:
     encoder: object  # exporter.runtime.OnnxEncoder
     avgpose: object
     pose_norm: Normalizer
+    leg: float = 1.0  # leg length (units): the body size speeds are measured in
 
 
 @dataclass
@@ -83,6 +86,7 @@ class Database:
     rotations: np.ndarray  # (F, J, 4) float32, memory-mapped
     translations: np.ndarray  # (F, J, 3) float32, memory-mapped
     root_speed: np.ndarray  # (F,)
+    body_speed: np.ndarray  # (F,) motion.features.body_speed of every frame
 
     @property
     def fps(self) -> float:
@@ -142,10 +146,11 @@ class Engine:
             except Exception as exc:
                 raise BundleError(f"{self.path}: cannot load the ONNX files of {name!r} ({exc})") from None
             skeleton = Skeleton.from_dict(meta["skeleton"])
+            info = SkeletonInfo.from_dict(meta["skeleton_info"])
             self.characters[name] = Character(
                 name=name, fps=float(meta["fps"]), window=int(meta["window"]), skeleton=skeleton,
-                info=SkeletonInfo.from_dict(meta["skeleton_info"]), encoder=encoder,
-                avgpose=avgpose, pose_norm=Normalizer.from_dict(meta["pose_norm"]))
+                info=info, encoder=encoder, avgpose=avgpose,
+                pose_norm=Normalizer.from_dict(meta["pose_norm"]), leg=leg_length(skeleton, info))
         self.databases: dict[str, Database] = {}
         for name in self.manifest["databases"]:
             self.databases[name] = self._load_database(name)
@@ -183,8 +188,11 @@ class Engine:
             if mi.ivf.ntotal != int(valid.sum()):
                 raise BundleError(f"{root}: index {mode} has {mi.ivf.ntotal} rows, "
                                   f"{int(valid.sum())} candidate windows")
-        return Database(name, index, clips, np.array([c.start for c in clips]), embedding,
-                        rotations, translations, root_speed)
+        starts = np.array([c.start for c in clips])
+        ch = self.characters[name]
+        speeds = body_speed(root_speed, ch.leg, ch.window, starts, [c.frames for c in clips])
+        return Database(name, index, clips, starts, embedding, rotations, translations,
+                        root_speed, speeds)
 
     # ------------------------------------------------------------ embedding
 
@@ -202,8 +210,9 @@ class Engine:
             raise MatchRequestError("unknown_database", f"unknown database {name!r}; "
                                     f"known: {', '.join(self.databases)}") from None
 
-    def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
-        """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
+    def _window_positions(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
+        """Checked global positions (F, J, 3) -> the last frames at the character's fps: the
+        window and up to two more, which make its edge velocities central differences."""
         ch = self.character(character)
         positions = np.asarray(positions, dtype=np.float64)
         J = ch.skeleton.n_joints
@@ -221,21 +230,28 @@ class Engine:
                                     f"at {fps:g} fps), got {positions.shape[0]}")
         if abs(fps - ch.fps) > 1e-6:
             positions = resample_positions(positions, fps, ch.fps)
-        # Two extra frames where available make the edge velocities central differences.
-        tail = positions[-min(len(positions), ch.window + 2):]
+        return positions[-min(len(positions), ch.window + 2):]
+
+    def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
+        """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
+        ch = self.character(character)
+        tail = self._window_positions(character, positions, fps)
         vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
         vel = vel.reshape(len(tail), -1)[-ch.window:]  # (T, C)
         return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
 
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
         ch = self.character(character)
-        window = self.velocity_window(character, positions, fps)
+        tail = self._window_positions(character, positions, fps)
+        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
+        window = np.ascontiguousarray(vel.reshape(len(tail), -1)[-ch.window:].T, dtype=np.float32)
         out = ch.encoder.encode(window[None])
         phase, freq = float(out["phase"][0]), float(out["frequency"][0])
         half = ch.window // 2
+        speed = float(np.log1p(root_speed(tail, ch.info, ch.fps)[-ch.window:].mean() / ch.leg))
         return Embedding(phase=phase, frequency=freq, amplitude=out["amplitude"][0],
                          code=int(out["code"][0]), manifold=out["manifold"][0],
-                         phase_now=float((phase + freq * half / ch.fps) % 1.0))
+                         phase_now=float((phase + freq * half / ch.fps) % 1.0), speed=speed)
 
     # ------------------------------------------------------------ matching
 
@@ -267,7 +283,7 @@ class Engine:
             clip=db.clips[clip].name, clip_index=clip, frame=local,
             frames=np.asarray(m.frames) - start, playback_rate=float(m.rate),
             cost={"total": float(m.cost), "phase": float(m.phase_cost), "pose": float(m.pose_cost),
-                  "frequency": float(m.frequency_cost)},
+                  "frequency": float(m.frequency_cost), "speed": float(m.speed_cost)},
             next_frame=float(m.frame + len(m.frames) * m.rate - start))
 
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
@@ -278,14 +294,16 @@ class Engine:
         emb = self.embed(character, positions, fps)
         ch = self.character(character)
         query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
-                                     db.index.database.window_config, scaled=frequency_scaling)
+                                     db.index.database.window_config, scaled=frequency_scaling,
+                                     speed=emb.speed)
         results = self.match_query(db, query, start, k)
         return MatchAnswer(results=results, scaled=frequency_scaling, pose_used=start is not None,
                            query={"phase": emb.phase_now, "frequency": query.frequency,
                                   "code": emb.code, "cycle_frames": query.frames})
 
     def embed_clip_frames(self, character: str, positions: np.ndarray, batch: int = 1024) -> dict:
-        """Centred-window embedding of every frame of a whole clip (offline, Algorithm 1)."""
+        """Centred-window embedding of every frame of a whole clip (offline, Algorithm 1),
+        with each frame's body speed ("speed")."""
         ch = self.character(character)
         feats = compute_features(positions, ch.info, ch.skeleton.parents, ch.fps)
         vel = feats.velocities.reshape(len(positions), -1).astype(np.float32)  # (F, C)
@@ -294,13 +312,16 @@ class Engine:
         parts = []
         for s in range(0, len(vel), batch):
             parts.append(ch.encoder.encode(np.ascontiguousarray(vel[idx[s:s + batch]].transpose(0, 2, 1))))
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        out["speed"] = body_speed(feats.root_speed, ch.leg, ch.window)
+        return out
 
     def offline_query(self, character: str, database: str, emb: dict, frame: int,
                       scaled: bool = True) -> Query:
         ch = self.character(character)
         return query_from_sequence(emb["phase"], emb["frequency"], emb["amplitude"], ch.fps, frame,
-                                   self.database(database).index.database.window_config, scaled=scaled)
+                                   self.database(database).index.database.window_config,
+                                   scaled=scaled, speed=float(emb["speed"][frame]))
 
 
 def top_k(index: MatchIndex, query: Query, pose: np.ndarray | None, k: int) -> list[Match]:
@@ -343,7 +364,7 @@ def verify_bundle(path: str | Path, *, sample: int = 50, seed: int = 0) -> dict:
             scaled = bool(i % 2 == 0)
             query = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
                                          emb["amplitude"][f], fps, db.index.database.window_config,
-                                         scaled=scaled)
+                                         scaled=scaled, speed=float(db.body_speed[f]))
             pose = db.index.database.pose[rng.integers(len(emb["phase"]))] if i % 4 < 2 else None
             got = index_search(db.index, query, pose)
             want = oracle_search(db.index.database, query, pose, db.index.config)

@@ -90,7 +90,8 @@ def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
                np.concatenate([c.motion.translations for c in data.clips]).astype(np.float32))
     save_array(out / "motion" / "root_speed.npy", arr.root_speed.astype(np.float32))
     db = build_database(emb["manifold"], emb["frequency"], arr.poses, arr.clip_starts,
-                        arr.clip_lengths, arr.fps, window_config)
+                        arr.clip_lengths, arr.fps, window_config,
+                        speed=arr.body_speed() if window_config.speed_weight > 0 else None)
     index = build_index(db, match_config)
     index_save(index, out / "matching")
     clips = [{"name": n, "start": int(s), "frames": int(l), "fps": arr.fps, "mirrored": bool(m),

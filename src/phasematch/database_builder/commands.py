@@ -44,14 +44,15 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
 COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")
 
 
-def _cost_value(field: str):
-    """An argparse type for one MatchConfig field, checked by MatchConfig itself (one rule)."""
+def _cost_value(field: str, owner: str = "MatchConfig"):
+    """An argparse type for one MatchConfig (or WindowConfig) field, checked by that class
+    itself (one rule)."""
     def parse(text: str) -> float:
-        from phasematch.matching import MatchConfig
+        from phasematch import matching
 
         try:
             value = float(text)
-            MatchConfig(**{field: value})
+            getattr(matching, owner)(**{field: value})
         except ValueError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
         return value
@@ -61,8 +62,8 @@ def _cost_value(field: str):
 
 def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group("matching cost (docs/configuration.md)",
-                             f"Each defaults to {default}. The pose weight is baked into the "
-                             "indices: changing it needs a reindex, not a retraining.")
+                             f"Each defaults to {default}. The pose and speed weights are baked "
+                             "into the indices: changing them needs a reindex, not a retraining.")
     g.add_argument("--lambda-pose", type=_cost_value("lambda_pose"), metavar="W",
                    help="weight of the start-pose term lambda1 (paper: 0.5)")
     g.add_argument("--lambda-frequency", type=_cost_value("lambda_frequency"), metavar="W",
@@ -70,6 +71,9 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g.add_argument("--max-frequency-ratio", type=_cost_value("max_frequency_ratio"), metavar="R",
                    help="windows whose frequency differs by more than this factor (> 1) are "
                         "never candidates (paper: 1.5)")
+    g.add_argument("--lambda-speed", type=_cost_value("speed_weight", "WindowConfig"),
+                   metavar="W", help="weight of the body-speed term lambda_speed (s_i - s_k)^2, "
+                   "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off")
 
 
 def match_config(args: argparse.Namespace, base: dict | None = None):
@@ -81,6 +85,18 @@ def match_config(args: argparse.Namespace, base: dict | None = None):
     config = MatchConfig(**base) if base else MatchConfig()
     changes = {k: getattr(args, k) for k in COST_FIELDS if getattr(args, k, None) is not None}
     return dataclasses.replace(config, **changes)
+
+
+def window_config(args: argparse.Namespace, base: dict | None = None):
+    """WindowConfig from base (a bundle's, or the defaults) and --lambda-speed."""
+    import dataclasses
+
+    from phasematch.matching import WindowConfig
+
+    config = WindowConfig(**base) if base else WindowConfig()
+    if getattr(args, "lambda_speed", None) is None:
+        return config
+    return dataclasses.replace(config, speed_weight=args.lambda_speed)
 
 
 def training_config(args: argparse.Namespace, out: str):
@@ -140,7 +156,8 @@ def _build(args: argparse.Namespace) -> int:
             print(f"training the VQ-PAE into {checkpoint}")
             train(training_config(args, checkpoint))
         assemble_bundle(out, characters, checkpoint=checkpoint, progress=not args.quiet,
-                        on_error="skip" if args.skip_bad_files else "raise", match_config=costs)
+                        on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
+                        window_config=window_config(args))
     except (TrainingError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {exc}", file=sys.stderr)
         return 1
@@ -174,7 +191,8 @@ def _reindex(args: argparse.Namespace) -> int:
             raise BundleError(f"--character {missing[0]}=DIR is needed: reindex rebuilds every "
                               f"database of the bundle ({', '.join(manifest['databases'])})")
         assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet,
-                        match_config=match_config(args, manifest.get("match_config")))
+                        match_config=match_config(args, manifest.get("match_config")),
+                        window_config=window_config(args, manifest.get("window_config")))
     except (BundleError, ValueError) as exc:
         print(f"phasematch reindex: error: {exc}", file=sys.stderr)
         return 1

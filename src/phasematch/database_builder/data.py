@@ -55,20 +55,14 @@ class CharacterArrays:
         return np.repeat(np.arange(len(self.clip_starts)), self.clip_lengths)
 
     def body_speed(self) -> np.ndarray:
-        """(N,) log(1 + root speed in leg lengths per second), averaged over each frame's
-        window within its clip: the training's cross-character speed anchor (a dog's and a
-        human's walk both near 1.5 leg lengths per second)."""
+        """(N,) log(1 + root speed in leg lengths per second) over each frame's window
+        (``motion.features.body_speed``): the training's cross-character speed anchor and
+        the matching cost's speed coordinate."""
+        from phasematch.motion.features import body_speed
         from phasematch.motion.skeleton import leg_length
 
-        per_leg = self.root_speed / leg_length(self.skeleton, self.info)  # (N,)
-        out = np.empty(self.n_frames)
-        half = self.window // 2
-        for s, n in zip(self.clip_starts, self.clip_lengths):
-            c = np.concatenate([[0.0], np.cumsum(per_leg[s:s + n])])  # (n + 1,)
-            i = np.arange(n)
-            lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, n)
-            out[s:s + n] = (c[hi] - c[lo]) / (hi - lo)
-        return np.log1p(out).astype(np.float32)
+        return body_speed(self.root_speed, leg_length(self.skeleton, self.info), self.window,
+                          self.clip_starts, self.clip_lengths)
 
     def interior_pivots(self, clips: np.ndarray | None = None) -> np.ndarray:
         """Global indices of pivots whose whole window lies inside their clip."""

@@ -5,7 +5,9 @@ cost_k = ||P_i - Q_k||^2 + lambda_pose ||J_start - J_k||^2
 over valid windows k with max(f_i / f_k, f_k / f_i) <= max_frequency_ratio.
 Without a start pose the pose term is 0; without frequency scaling the
 windows are fixed-length and there is neither a frequency term nor an
-exclusion.  Ties go to the lowest frame index.
+exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
++ lambda_speed (s_i - s_k)^2 on body speeds, a coordinate of the windows themselves
+(WindowConfig.speed_weight), reported apart from the phase term.
 """
 
 from __future__ import annotations
@@ -84,6 +86,7 @@ class Match:
     cycle_frames: float  # L_k
     query_frames: float  # L_i
     frames: np.ndarray  # (round(L_i),) fractional database frames to play, k .. < k + L_k
+    speed_cost: float = 0.0  # lambda_speed (s_i - s_k)^2, not part of phase_cost
 
 
 def build_database(
@@ -94,8 +97,12 @@ def build_database(
     clip_lengths: np.ndarray,
     fps: float,
     config: WindowConfig = WindowConfig(),
+    *,
+    speed: np.ndarray | None = None,
 ) -> MatchDatabase:
-    cycle, fixed = build_windows(manifold, frequency, clip_starts, clip_lengths, fps, config)
+    """speed (F,): body speeds, needed when config.speed_weight > 0 (see build_windows)."""
+    cycle, fixed = build_windows(manifold, frequency, clip_starts, clip_lengths, fps, config,
+                                 speed=speed)
     return MatchDatabase(
         cycle=cycle,
         fixed=fixed,
@@ -147,11 +154,15 @@ def match_playback(frame: int, cycle_frames: float, query_frames: float) -> tupl
 
 def _match_make(database: MatchDatabase, query: Query, frame: int, phase: float, pose: float,
                 freq: float) -> Match:
-    cycle_frames = float(database.windows(query.scaled).frames[frame])
+    windows = database.windows(query.scaled)
+    cycle_frames = float(windows.frames[frame])
     rate, frames = match_playback(frame, cycle_frames, query.frames)
-    return Match(frame=int(frame), cost=phase + pose + freq, phase_cost=phase, pose_cost=pose,
-                 frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
-                 query_frames=query.frames, frames=frames)
+    speed = 0.0
+    if database.window_config.speed_weight > 0:  # the windows' last coordinate
+        speed = (float(windows.vectors[frame, -1]) - float(query.window[-1])) ** 2
+    return Match(frame=int(frame), cost=phase + pose + freq, phase_cost=phase - speed,
+                 pose_cost=pose, frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
+                 query_frames=query.frames, frames=frames, speed_cost=speed)
 
 
 def _query_check(database: MatchDatabase, query: Query, start_pose) -> None:

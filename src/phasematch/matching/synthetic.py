@@ -143,18 +143,22 @@ def synthetic_queries(
     config: WindowConfig = WindowConfig(),
     scaled: bool = True,
     seed: int = 0,
+    speed: np.ndarray | None = None,
 ) -> tuple[list[Query], np.ndarray]:
     """Online-style queries: a random frame's amplitude (a codebook entry), a
     uniform phase, that frame's frequency times a factor in [0.8, 1.25], and as
-    start pose the J of another random frame.  Works for real arrays too."""
+    start pose the J of another random frame.  Works for real arrays too.
+    speed (per frame; for windows with a speed coordinate): that frame's speed plus
+    a uniform offset in [-0.2, 0.2]."""
     rng = np.random.default_rng(seed)
     a = rng.integers(amplitude.shape[0], size=n)
     b = rng.integers(pose.shape[0], size=n)
     factor = np.exp(rng.uniform(np.log(0.8), np.log(1.25), size=n))
     phi = rng.uniform(size=n)
+    s = None if speed is None else np.maximum(0.0, speed[a] + rng.uniform(-0.2, 0.2, size=n))
     queries = [
         query_from_embedding(phi[i], frequency[a[i]] * factor[i], amplitude[a[i]], fps, config,
-                             scaled=scaled)
+                             scaled=scaled, speed=None if s is None else s[i])
         for i in range(n)
     ]
     return queries, np.asarray(pose[b], dtype=np.float64)

@@ -49,9 +49,29 @@ class WindowConfig:
     max_hz: float = 8.0
     cycle_ratio_cap: float = 1.5  # within a cycle from k, f is clamped to f_k / cap .. f_k * cap
     fixed_seconds: float = 1.0  # T0 of the no-frequency-scaling mode
+    # lambda_speed, not in the paper (0: off, the paper's cost): every window ends with
+    # sqrt(speed_weight) * s, s = log(1 + root speed in leg lengths per second) over the
+    # frame's 1 s window (motion.features.body_speed), so the squared L2 between windows
+    # adds speed_weight * (s_i - s_k)^2 to the cost: the played motion's speed, measured
+    # in body sizes, follows the query's. It is a coordinate of the vectors, so the oracle
+    # and the index take it as they are.
+    speed_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.speed_weight) and self.speed_weight >= 0):
+            raise ValueError(f"speed_weight must be a finite number >= 0, got {self.speed_weight!r}")
 
     def count(self, scaled: bool) -> int:
         return self.samples if scaled else self.fixed_samples
+
+    def speed_coordinate(self, speed) -> np.ndarray | None:
+        """sqrt(speed_weight) * speed, float32 (None without a speed term)."""
+        if self.speed_weight == 0:
+            return None
+        if speed is None:
+            raise ValueError("these windows carry a speed coordinate (speed_weight "
+                             f"{self.speed_weight:g}): the query needs its speed")
+        return (np.sqrt(self.speed_weight) * np.asarray(speed, dtype=np.float64)).astype(np.float32)
 
     def scale(self, scaled: bool) -> float:
         """Factor on P so that squared L2 over the window is a reference_samples sum."""
@@ -62,7 +82,8 @@ class WindowConfig:
 class Windows:
     """Per-frame windows of one mode (parallel arrays over database frames)."""
 
-    vectors: np.ndarray  # (F, N*L) float32, scaled by WindowConfig.scale(scaled)
+    vectors: np.ndarray  # (F, N*L [+ 1]) float32, scaled by WindowConfig.scale(scaled); the
+    # last column is the speed coordinate when WindowConfig.speed_weight > 0
     frames: np.ndarray  # (F,) float64, window length in frames (L_k, or T0 * fps)
     valid: np.ndarray  # (F,) bool, window ends inside its clip
     scaled: bool  # True: frequency-scaled cycle windows; False: fixed T0 windows
@@ -148,21 +169,26 @@ def build_windows(
     fps: float,
     config: WindowConfig = WindowConfig(),
     *,
+    speed: np.ndarray | None = None,
     chunk: int = 32_768,
 ) -> tuple[Windows, Windows]:
     """Windows of every frame for both modes: (frequency-scaled, fixed-length).
 
     manifold (F, L) and frequency (F,) over all clips concatenated; a window
     is valid when its span k .. k + L_k ends at or before its clip's last frame.
+    speed (F,): each frame's body speed, needed when config.speed_weight > 0.
     """
     manifold = np.asarray(manifold, dtype=np.float64)
     n_frames, latent = manifold.shape
     last = _clip_last(clip_starts, clip_lengths, n_frames)
     freq = frequency_clamp(frequency, config)
+    extra = config.speed_coordinate(speed)
+    if extra is not None and extra.shape != (n_frames,):
+        raise ValueError(f"speed has shape {extra.shape}, expected ({n_frames},)")
     out = {}
     for scaled in (True, False):
         n = config.count(scaled)
-        vectors = np.empty((n_frames, n * latent), dtype=np.float32)
+        vectors = np.empty((n_frames, n * latent + (extra is not None)), dtype=np.float32)
         frames = np.empty(n_frames)
         for s in range(0, n_frames, chunk):
             starts = np.arange(s, min(s + chunk, n_frames))
@@ -171,10 +197,18 @@ def build_windows(
             else:
                 fr = np.full(starts.size, config.fixed_seconds * fps)
             frames[starts] = fr
-            vectors[starts] = _sample(manifold, last, starts, fr, n, config.scale(scaled))
+            vectors[starts, : n * latent] = _sample(manifold, last, starts, fr, n,
+                                                    config.scale(scaled))
+        if extra is not None:
+            vectors[:, -1] = extra
         valid = np.arange(n_frames) + frames <= last
         out[scaled] = Windows(vectors=vectors, frames=frames, valid=valid, scaled=scaled)
     return out[True], out[False]
+
+
+def _with_speed(window: np.ndarray, speed, config: WindowConfig) -> np.ndarray:
+    extra = config.speed_coordinate(speed)
+    return window if extra is None else np.append(window, extra.reshape(1))
 
 
 def query_from_embedding(
@@ -185,11 +219,14 @@ def query_from_embedding(
     config: WindowConfig = WindowConfig(),
     *,
     scaled: bool = True,
+    speed: float | None = None,
 ) -> Query:
     """Online control from one embedding (phase now, f, A (L, 2)) at the query's fps.
 
     Scaled: P(phi + s), s = j / N over one cycle, L_i = fps / f.
     Fixed: P(phi + f T0 s), L_i = T0 * fps.
+    speed: the query's body speed (see WindowConfig.speed_weight), when the windows
+    carry one.
     """
     f = float(frequency_clamp(frequency, config))
     n = config.count(scaled)
@@ -197,7 +234,7 @@ def query_from_embedding(
     span = 1.0 if scaled else f * config.fixed_seconds
     p = manifold_point(phase + span * s, np.broadcast_to(amplitude, (s.size, *np.shape(amplitude))))
     frames = fps / f if scaled else config.fixed_seconds * fps
-    window = (p * config.scale(scaled)).reshape(-1).astype(np.float32)
+    window = _with_speed((p * config.scale(scaled)).reshape(-1).astype(np.float32), speed, config)
     return Query(window=window, frequency=f, frames=float(frames), scaled=scaled, extrapolated=True)
 
 
@@ -210,12 +247,14 @@ def query_from_sequence(
     config: WindowConfig = WindowConfig(),
     *,
     scaled: bool = True,
+    speed: float | None = None,
 ) -> Query:
     """Offline control at ``frame`` of a query clip embedded with centred windows.
 
     Exactly a database window of that clip (Algorithm 1); where the span runs
     past the clip's end, the control falls back to extrapolating that frame's
-    embedding (``extrapolated=True``).
+    embedding (``extrapolated=True``).  speed: the body speed at ``frame``, when the
+    windows carry one.
     """
     phase = np.asarray(phase, dtype=np.float64)
     n_frames = phase.size
@@ -229,7 +268,8 @@ def query_from_sequence(
         fr = np.array([config.fixed_seconds * fps])
     if frame + fr[0] > n_frames - 1:
         return query_from_embedding(phase[frame], freq[frame], np.asarray(amplitude)[frame], fps,
-                                    config, scaled=scaled)
+                                    config, scaled=scaled, speed=speed)
     n = config.count(scaled)
-    window = _sample(manifold, last, starts, fr, n, config.scale(scaled))[0]
+    window = _with_speed(_sample(manifold, last, starts, fr, n, config.scale(scaled))[0], speed,
+                         config)
     return Query(window=window, frequency=float(freq[frame]), frames=float(fr[0]), scaled=scaled)

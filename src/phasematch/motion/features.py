@@ -143,11 +143,37 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
         facing=facing,
         velocities=local_vel.astype(np.float32),
         local_positions=local_pos.astype(np.float32),
-        root_speed=np.linalg.norm(root_vel, axis=-1),
+        root_speed=np.linalg.norm(root_vel, axis=-1),  # = root_speed(positions, info, fps)
         turning_rate=time_derivative(angle, fps),
         foot_heights=positions[:, feet, up],
         foot_speeds=np.linalg.norm(velocity[:, feet], axis=-1),
     )
+
+
+def root_speed(positions: np.ndarray, info: SkeletonInfo, fps: float) -> np.ndarray:
+    """(F,) ground speed of the root from global positions (F, J, 3), units/s."""
+    root = np.asarray(positions, dtype=np.float64)[:, info.root].copy()
+    root[:, info.up_axis] = 0.0
+    return np.linalg.norm(time_derivative(root, fps), axis=-1)
+
+
+def body_speed(speed: np.ndarray, leg: float, window: int, clip_starts=None,
+               clip_lengths=None) -> np.ndarray:
+    """(F,) log(1 + root speed in leg lengths per second), averaged over each frame's
+    centred window of ``window`` frames within its clip: a speed comparable across
+    bodies (a dog's and a human's walk both near 1.5 leg lengths per second).
+    speed: (F,) root speed in units/s; without a clip table, one clip."""
+    per_leg = np.asarray(speed, dtype=np.float64) / leg
+    if clip_starts is None:
+        clip_starts, clip_lengths = [0], [per_leg.size]
+    out = np.empty(per_leg.size)
+    half = window // 2
+    for s, n in zip(clip_starts, clip_lengths):
+        c = np.concatenate([[0.0], np.cumsum(per_leg[s:s + n])])  # (n + 1,)
+        i = np.arange(n)
+        lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, n)
+        out[s:s + n] = (c[hi] - c[lo]) / (hi - lo)
+    return np.log1p(out).astype(np.float32)
 
 
 @dataclass

@@ -59,6 +59,9 @@ class CostPublic(BaseModel):
     phase: float
     pose: float
     frequency: float
+    speed: float = Field(0.0, description="lambda_speed (s_query - s_target)^2, body speeds in "
+                         "log(1 + leg lengths per second); 0 unless the bundle's windows carry "
+                         "a speed coordinate")
 
 
 class ResultPublic(BaseModel):

@@ -82,7 +82,8 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
         raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
                                 "embedding)")
     query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
-                                 db.index.database.window_config, scaled=opts.frequency_scaling)
+                                 db.index.database.window_config, scaled=opts.frequency_scaling,
+                                 speed=emb.speed)
     t1 = time.perf_counter()
     # the latency path: the index's best, never a brute-force fallback (bench_matching
     # measures how often that differs from the exact optimum)

@@ -52,7 +52,8 @@ def load(path: str | Path, threads: int = 1) -> Loaded:
         f = len(emb["phase"]) // 2
         probes[name] = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
                                             np.asarray(emb["amplitude"][f]), db.fps,
-                                            db.index.database.window_config, scaled=True)
+                                            db.index.database.window_config, scaled=True,
+                                            speed=float(db.body_speed[f]))
     loaded = Loaded(engine=engine, path=Path(path), clip_ids=clip_ids, probes=probes)
     problem = self_test(loaded)
     if problem:
