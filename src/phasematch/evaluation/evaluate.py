@@ -407,8 +407,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
 
     # cost terms of the matched segments
     segs = [s for _, p in items for s in p.segments]
-    out["cost"] = {k: _r(np.median([s.cost[k] for s in segs])) if segs else None
-                   for k in ("total", "phase", "pose", "frequency")}
+    out["cost"] = {k: _r(np.median([s.cost.get(k, 0.0) for s in segs])) if segs else None
+                   for k in ("total", "phase", "pose", "frequency", "speed")}
     out["cost"]["segments"] = len(segs)
     rates = [s.playback_rate for s in segs]
     out["cost"]["median_playback_rate"] = _r(np.median(rates)) if rates else None
@@ -590,8 +590,9 @@ def markdown(report: dict) -> str:
     row("top source clip share", lambda m, s, mode: _f(m["gait"]["top_clip_share"]))
     row("phase error, cycles (raw / aligned)", lambda m, s, mode:
         f"{_f(m['phase']['median_error'])} / {_f(m['phase']['median_error_aligned'])}")
-    row("median cost (phase / pose / freq)", lambda m, s, mode:
-        f"{_f(m['cost']['phase'])} / {_f(m['cost']['pose'])} / {_f(m['cost']['frequency'])}")
+    row("median cost (phase / pose / freq / speed)", lambda m, s, mode:
+        f"{_f(m['cost']['phase'])} / {_f(m['cost']['pose'])} / {_f(m['cost']['frequency'])} / "
+        f"{_f(m['cost']['speed'])}")
     row("transition jump / elsewhere (inertialized)", lambda m, s, mode: "" if mode != "scaled" else
         f"{_f(s['jump'], '{:.2f}')} / {_f(s['motion_elsewhere'], '{:.2f}')} (x{_f(s['ratio'], '{:.2f}')})")
     row("transition jump, no inertialization", lambda m, s, mode: "" if mode != "scaled" else

@@ -221,9 +221,11 @@ def plot_costs(engine, out: Path, *, clips: int = 2) -> Path:
     plt = _pyplot()
     costs = replay_costs(engine, clips)
     terms = ["total", "phase", "pose", "frequency"]
-    fig, axes = plt.subplots(1, 4, figsize=(15, 4.4), dpi=100)
+    if any(c.get("speed", 0.0) > 0 for v in costs.values() for c in v["costs"]):
+        terms.append("speed")  # the bundle's windows carry a speed coordinate
+    fig, axes = plt.subplots(1, len(terms), figsize=(3.75 * len(terms), 4.4), dpi=100)
     for ax, term in zip(axes, terms):
-        allv = np.array([c[term] for v in costs.values() for c in v["costs"]])
+        allv = np.array([c.get(term, 0.0) for v in costs.values() for c in v["costs"]])
         hi = float(np.percentile(allv, 99)) if len(allv) else 1.0
         bins = np.linspace(0, max(hi, 1e-6) * 1.05, 30)
         for (src, tgt), v in costs.items():
@@ -231,7 +233,7 @@ def plot_costs(engine, out: Path, *, clips: int = 2) -> Path:
             if not v["costs"]:
                 ax.plot([], [], ls=":", color="0.5", label=f"{src} -> {tgt} (no segments{note})")
                 continue
-            vals = np.clip([c[term] for c in v["costs"]], 0, bins[-1])
+            vals = np.clip([c.get(term, 0.0) for c in v["costs"]], 0, bins[-1])
             ax.hist(vals, bins=bins, histtype="step", lw=1.8 if src != tgt else 1.0,
                     ls="-" if src != tgt else "--",
                     label=f"{src} -> {tgt} ({len(v['costs'])} segments{note})")

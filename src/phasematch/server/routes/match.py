@@ -10,7 +10,6 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 from phasematch.server import binary, service
-from phasematch.server.deps import StateDep
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchPublic, MatchRequest
 
@@ -42,10 +41,13 @@ def as_positions(rows) -> np.ndarray:
 @router.post("", response_model=MatchPublic, responses=ERRORS,
              openapi_extra={"requestBody": REQUEST_BODY},
              summary="Match a window of the source character against a target database")
-async def post_match(request: Request, state: StateDep) -> Response:
+async def post_match(request: Request) -> Response:
     """JSON body (`MatchRequest`) or the binary body (see the octet-stream description).
     Pass the returned `continuation` with the next window of the stream so the target
     keeps playing from where the last segment ended."""
+    # No Depends: FastAPI runs a plain-def dependency in its thread pool, one thread hop
+    # (about 0.25 ms) per request on the route that has to be fastest.
+    state = request.app.state.server
     kind = request.headers.get("content-type", "application/json").split(";", 1)[0].strip().lower()
     try:
         body = await request.body()
