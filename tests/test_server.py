@@ -87,7 +87,7 @@ def test_biped_window_returns_a_quadruped_segment(api, info, biped_positions):
     (best,) = answer["results"]
     assert best["clip"] in info["databases"]["quad"]["clip_names"]
     assert info["databases"]["quad"]["clip_names"][best["clip_index"]] == best["clip"]
-    assert set(best["cost"]) == {"total", "phase", "pose", "frequency"}
+    assert set(best["cost"]) == {"total", "phase", "pose", "frequency", "speed"}
     assert best["playback_rate"] > 0
     frames = np.array(best["frames"])
     assert len(frames) >= 2 and np.all(np.diff(frames) > 0)

@@ -34,9 +34,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         loop = asyncio.get_running_loop()
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(_sighup(state)))
-        yield
-        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
-            loop.remove_signal_handler(signal.SIGHUP)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):
+                loop.remove_signal_handler(signal.SIGHUP)
+            state.close()
 
     state = ServerState(settings, metrics)
     app = FastAPI(title="phasematch", version="1", lifespan=lifespan,

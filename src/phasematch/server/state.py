@@ -7,6 +7,7 @@ import logging
 import secrets
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,7 +66,10 @@ def self_test(loaded: Loaded) -> str | None:
     """None when every database answers its probe query, else what went wrong."""
     try:
         for name, query in loaded.probes.items():
-            if index_search(loaded.engine.databases[name].index, query, None) is None:
+            # the server's own search path (a proof could fall back to the brute-force
+            # oracle, whose first call also computes the database's norms: 0.3 s)
+            if index_search(loaded.engine.databases[name].index, query, None, exact=False,
+                            oracle_fallback=False) is None:
                 return f"database {name!r} found no window for its probe query"
     except Exception as exc:  # readiness reports, never raises
         return f"{type(exc).__name__}: {exc}"
@@ -87,6 +91,12 @@ class ServerState:
         self.sessions = SessionStore(settings.session_ttl_s, settings.max_sessions)
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
+        # POST /v1/match parses and matches here: one thread (the work holds the GIL
+        # anyway), so requests are answered in arrival order
+        self.match_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="phasematch-match")
+
+    def close(self) -> None:
+        self.match_thread.shutdown(wait=True, cancel_futures=True)
 
     def start(self) -> None:
         if self.settings.bundle is None:
