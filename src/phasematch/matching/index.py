@@ -566,7 +566,10 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
         raise ValueError(f"{src}: not a phasematch matching index of version {FORMAT_VERSION}")
 
     def load(name: str) -> np.ndarray:
-        return np.load(src / f"{name}.npy", allow_pickle=False, mmap_mode="r" if mmap else None)
+        a = np.load(src / f"{name}.npy", allow_pickle=False, mmap_mode="r" if mmap else None)
+        # a plain ndarray view of the map: np.memmap's Python __getitem__ cost about 60 us
+        # per server request (the searches index these arrays a few times each)
+        return a.view(np.ndarray) if mmap else a
 
     a = {name: load(name) for name in _DB_ARRAYS}
     db = MatchDatabase(
