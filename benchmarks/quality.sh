@@ -3,16 +3,16 @@
 # time budget, build a bundle whose human database holds the dataset-1 clips only, then
 # evaluate with held-apart dataset-2 clips as queries (walk and run takes).
 #
-#     bash benchmarks/quality.sh [OUT_DIR=runs/quality] [MINUTES=25] [QUERY_CLIPS=80] [LAMBDA_SPEED=150]
+#     bash benchmarks/quality.sh [OUT_DIR=runs/quality] [MINUTES=25] [QUERY_CLIPS=80] [LAMBDA_SPEED=90]
 #
-# LAMBDA_SPEED 0 is the paper's cost; 150 meets the human -> dog gait goals on this split (docs/configuration.md).
+# LAMBDA_SPEED 0 is the paper's cost; 90 meets the human -> dog gait goals on this split (docs/configuration.md).
 # About 25 min of training, 1-2 min of build and 7 min of evaluation on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/quality}
 MINUTES=${2:-25}
 CLIPS=${3:-80}
-SPEED=${4:-150}
+SPEED=${4:-90}
 SHARED=$(realpath ../shared/data)
 mkdir -p "$OUT/human-db" "$OUT/human-q"
 ln -sf "$SHARED"/human/dataset-1_*.bvh "$OUT/human-db/"
