@@ -95,10 +95,10 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
                   f"top codes {top.tolist()} ({', '.join(f'{counts[t] / counts.sum():.0%}' for t in top)})")
 
 
-def real(minutes: float, out: str, model_config: VQPAEConfig) -> None:
+def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0) -> None:
     cfg = TrainConfig(characters={"dog": str(SHARED / "dog"), "human": str(SHARED / "human")},
                       out=out, epochs=1000, steps_per_epoch=1000, time_budget_min=minutes,
-                      progress=False, model=model_config)
+                      progress=False, model=model_config, seed=seed)
     ckpt = train(cfg)
     model = VQPAE.from_checkpoint_dict(ckpt)
     prep = prepare(cfg, log=lambda m: None)
@@ -141,6 +141,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a VQPAEConfig field, e.g. --set share_weight=0")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0, help="real: training seed (init, batches, split)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -153,7 +154,7 @@ def main() -> None:
     elif args.mode == "synthetic":
         synthetic(args.minutes, model_config, args.out or "/tmp/bench_synth/model.pt")
     elif args.mode == "real":
-        real(args.minutes, args.out or "runs/real.pt", model_config)
+        real(args.minutes, args.out or "runs/real.pt", model_config, args.seed)
     else:
         dog2000()
 
