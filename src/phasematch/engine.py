@@ -234,8 +234,11 @@ class Engine:
 
     def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
         """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
-        ch = self.character(character)
-        tail = self._window_positions(character, positions, fps)
+        return self._velocities(self.character(character),
+                                self._window_positions(character, positions, fps))
+
+    @staticmethod
+    def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
         vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
         vel = vel.reshape(len(tail), -1)[-ch.window:]  # (T, C)
         return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
@@ -243,9 +246,7 @@ class Engine:
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
         ch = self.character(character)
         tail = self._window_positions(character, positions, fps)
-        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
-        window = np.ascontiguousarray(vel.reshape(len(tail), -1)[-ch.window:].T, dtype=np.float32)
-        out = ch.encoder.encode(window[None])
+        out = ch.encoder.encode(self._velocities(ch, tail)[None])
         phase, freq = float(out["phase"][0]), float(out["frequency"][0])
         half = ch.window // 2
         speed = float(np.log1p(root_speed(tail, ch.info, ch.fps)[-ch.window:].mean() / ch.leg))
