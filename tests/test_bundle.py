@@ -143,7 +143,7 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
     # the last coordinate is sqrt(3) times each frame's body speed
     np.testing.assert_allclose(quad.index.database.cycle.vectors[:, -1],
                                np.sqrt(3.0) * quad.body_speed, rtol=1e-5, atol=1e-6)
-    clip = read_bvh(sorted(synth_dirs["biped"].glob("*_walk-*.bvh"))[0])  # starts walking
+    clip = read_bvh(min(synth_dirs["biped"].glob("*_walk-*.bvh")))  # starts walking
     positions = clip.global_positions()[:90]
     # the online query's speed is the clip's body speed at the window's pivot (the last
     # frame differs: one-sided here, central in the whole clip)
