@@ -106,22 +106,26 @@ def test_reindex_removes_clips_without_training(tiny_bundle, synth_dirs, tmp_pat
     Engine(out)
 
 
+def _reindex_synth(source, out, synth_dirs, *flags) -> subprocess.CompletedProcess:
+    """`phasematch reindex` of both synthetic databases from source into out."""
+    return _cli("reindex", str(source), "--character", f"quad={synth_dirs['quadruped']}",
+                "--character", f"biped={synth_dirs['biped']}", "--quiet", "--out", str(out),
+                *flags)
+
+
 def test_reindex_changes_the_cost_weights_and_keeps_them(tiny_bundle, synth_dirs, tmp_path):
-    chars = ["--character", f"quad={synth_dirs['quadruped']}",
-             "--character", f"biped={synth_dirs['biped']}", "--quiet"]
     light = tmp_path / "light"
-    result = _cli("reindex", str(tiny_bundle), *chars, "--out", str(light), "--lambda-pose", "0.1")
+    result = _reindex_synth(tiny_bundle, light, synth_dirs, "--lambda-pose", "0.1")
     assert result.returncode == 0, result.stderr
     assert read_manifest(light)["match_config"]["lambda_pose"] == 0.1
     assert Engine(light).databases["quad"].index.config.lambda_pose == 0.1
     assert read_manifest(tiny_bundle)["match_config"]["lambda_pose"] == 0.5
     # a reindex without the flag keeps the source bundle's weights, not the paper's
     again = tmp_path / "again"
-    result = _cli("reindex", str(light), *chars, "--out", str(again))
+    result = _reindex_synth(light, again, synth_dirs)
     assert result.returncode == 0, result.stderr
     assert read_manifest(again)["match_config"]["lambda_pose"] == 0.1
-    result = _cli("reindex", str(light), *chars, "--out", str(tmp_path / "bad"),
-                  "--max-frequency-ratio", "1")
+    result = _reindex_synth(light, tmp_path / "bad", synth_dirs, "--max-frequency-ratio", "1")
     assert result.returncode != 0 and "--max-frequency-ratio" in result.stderr
     assert not (tmp_path / "bad").exists()
 
@@ -130,10 +134,8 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
                                                                        tmp_path):
     from phasematch.motion import read_bvh
 
-    chars = ["--character", f"quad={synth_dirs['quadruped']}",
-             "--character", f"biped={synth_dirs['biped']}", "--quiet"]
     fast = tmp_path / "fast"
-    result = _cli("reindex", str(tiny_bundle), *chars, "--out", str(fast), "--lambda-speed", "3")
+    result = _reindex_synth(tiny_bundle, fast, synth_dirs, "--lambda-speed", "3")
     assert result.returncode == 0, result.stderr
     assert read_manifest(fast)["window_config"]["speed_weight"] == 3.0
     engine = Engine(fast)
@@ -158,11 +160,10 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
     assert cost["speed"] >= 0 and Engine(tiny_bundle).match(
         "biped", "quad", positions, clip.fps).results[0].cost["speed"] == 0.0
     again = tmp_path / "again"
-    result = _cli("reindex", str(fast), *chars, "--out", str(again))
+    result = _reindex_synth(fast, again, synth_dirs)
     assert result.returncode == 0, result.stderr
     assert read_manifest(again)["window_config"]["speed_weight"] == 3.0
-    result = _cli("reindex", str(fast), *chars, "--out", str(tmp_path / "bad"),
-                  "--lambda-speed", "-1")
+    result = _reindex_synth(fast, tmp_path / "bad", synth_dirs, "--lambda-speed", "-1")
     assert result.returncode != 0 and "--lambda-speed" in result.stderr
 
 

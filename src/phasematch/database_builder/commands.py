@@ -76,27 +76,26 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
                    "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off")
 
 
-def match_config(args: argparse.Namespace, base: dict | None = None):
-    """MatchConfig from base (a bundle's, or the paper's) and the cost flags given."""
+def _config(cls, base: dict | None, changes: dict):
+    """cls from base (a bundle's, or the defaults) with the flags given (not None)."""
     import dataclasses
 
+    config = cls(**base) if base else cls()
+    return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+
+
+def match_config(args: argparse.Namespace, base: dict | None = None):
+    """MatchConfig from base (a bundle's, or the paper's) and the cost flags given."""
     from phasematch.matching import MatchConfig
 
-    config = MatchConfig(**base) if base else MatchConfig()
-    changes = {k: getattr(args, k) for k in COST_FIELDS if getattr(args, k, None) is not None}
-    return dataclasses.replace(config, **changes)
+    return _config(MatchConfig, base, {k: getattr(args, k, None) for k in COST_FIELDS})
 
 
 def window_config(args: argparse.Namespace, base: dict | None = None):
     """WindowConfig from base (a bundle's, or the defaults) and --lambda-speed."""
-    import dataclasses
-
     from phasematch.matching import WindowConfig
 
-    config = WindowConfig(**base) if base else WindowConfig()
-    if getattr(args, "lambda_speed", None) is None:
-        return config
-    return dataclasses.replace(config, speed_weight=args.lambda_speed)
+    return _config(WindowConfig, base, {"speed_weight": getattr(args, "lambda_speed", None)})
 
 
 def training_config(args: argparse.Namespace, out: str):

@@ -127,8 +127,7 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     if positions.shape[0] < 2:
         raise ValueError("need at least two frames to compute velocities")
     up = info.up_axis
-    root = positions[:, info.root].copy()
-    root[:, up] = 0.0
+    root = _ground_root(positions, info)
     facing = facing_directions(positions, info, parents, fps=fps)
     velocity = time_derivative(positions, fps)  # (F, J, 3)
     local_vel = to_character_frame(velocity, facing, up)
@@ -143,18 +142,24 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
         facing=facing,
         velocities=local_vel.astype(np.float32),
         local_positions=local_pos.astype(np.float32),
-        root_speed=np.linalg.norm(root_vel, axis=-1),  # = root_speed(positions, info, fps)
+        root_speed=np.linalg.norm(root_vel, axis=-1),
         turning_rate=time_derivative(angle, fps),
         foot_heights=positions[:, feet, up],
         foot_speeds=np.linalg.norm(velocity[:, feet], axis=-1),
     )
 
 
-def root_speed(positions: np.ndarray, info: SkeletonInfo, fps: float) -> np.ndarray:
-    """(F,) ground speed of the root from global positions (F, J, 3), units/s."""
+def _ground_root(positions: np.ndarray, info: SkeletonInfo) -> np.ndarray:
+    """(F, 3) the root's position projected on the ground (up coordinate 0)."""
     root = np.asarray(positions, dtype=np.float64)[:, info.root].copy()
     root[:, info.up_axis] = 0.0
-    return np.linalg.norm(time_derivative(root, fps), axis=-1)
+    return root
+
+
+def root_speed(positions: np.ndarray, info: SkeletonInfo, fps: float) -> np.ndarray:
+    """(F,) ground speed of the root from global positions (F, J, 3), units/s: the
+    ``root_speed`` of compute_features."""
+    return np.linalg.norm(time_derivative(_ground_root(positions, info), fps), axis=-1)
 
 
 def body_speed(speed: np.ndarray, leg: float, window: int, clip_starts=None,
