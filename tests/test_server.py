@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -110,6 +111,38 @@ def test_binary_body_gives_the_same_answer_as_json(api, biped_positions):
     assert as_binary.status_code == 200, as_binary.text
     assert as_binary.json()["results"] == as_json["results"]
     assert as_binary.json()["query"] == as_json["query"]
+
+
+def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_positions):
+    """The match thread embeds the requests waiting together: each answer must still be
+    its own (and a bad request among them gets its own error, the others their answers).
+    A batch runs other encoder kernels than a single window: equal to float32 rounding."""
+    ends = list(range(40, 160, 10))
+    bodies = [match_body(window(biped_positions, e)) for e in ends]
+    bodies.insert(5, match_body(window(biped_positions, 60)[:, :3]))  # wrong joint count
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        alone = [c.post("/v1/match", json=b) for b in bodies]
+    barrier = threading.Barrier(len(bodies))
+
+    def post(body):
+        with httpx.Client(base_url=server.url, timeout=30) as c:
+            barrier.wait()
+            return c.post("/v1/match", json=body)
+
+    with ThreadPoolExecutor(len(bodies)) as pool:
+        together = list(pool.map(post, bodies))
+    for a, t in zip(alone, together):
+        assert a.status_code == t.status_code
+        if a.status_code == 200:
+            (ra,), (rt,) = a.json()["results"], t.json()["results"]
+            assert (rt["clip"], rt["frame"]) == (ra["clip"], ra["frame"])
+            assert rt["cost"] == pytest.approx(ra["cost"], rel=1e-4, abs=1e-6)
+            assert t.json()["query"] == pytest.approx(a.json()["query"], rel=1e-5, abs=1e-6)
+        else:
+            assert t.json() == a.json()
+    assert_error(together[5], 422, "bad_shape")
+    with httpx.Client(base_url=server.url) as c:
+        assert "phasematch_match_batch_size_count" in c.get("/metrics").text
 
 
 def test_embed_returns_phase_frequency_code_amplitude_and_manifold(api, biped_positions):
@@ -536,3 +569,45 @@ def test_no_client_input_produces_a_server_error(case):
     if response.status_code >= 400:
         body = response.json()
         assert set(body) == {"error", "detail"}, body
+
+
+# ------------------------------------------------------------------ the match thread
+
+
+def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order():
+    import asyncio
+
+    from phasematch.server.matcher import MatchQueue
+
+    first_parsed, release = threading.Event(), threading.Event()
+    rounds = []
+
+    def parse(kind, body):
+        if body == b"0":
+            first_parsed.set()
+            release.wait(10)  # the others queue up meanwhile
+        if body == b"bad":
+            raise ValueError("refused")
+        return int(body)
+
+    def answer_batch(items):
+        rounds.append(list(items))
+        return [RuntimeError("odd") if i % 2 else {"n": i} for i in items]
+
+    async def main():
+        q = MatchQueue(parse, answer_batch, max_batch=8)
+        try:
+            head = asyncio.ensure_future(q.submit("k", b"0"))
+            await asyncio.to_thread(first_parsed.wait, 10)
+            rest = [asyncio.ensure_future(q.submit("k", b)) for b in (b"1", b"bad", b"2", b"4")]
+            await asyncio.sleep(0.05)  # all four are in the queue before the first round ends
+            release.set()
+            return await asyncio.gather(head, *rest, return_exceptions=True)
+        finally:
+            q.close()
+
+    out = asyncio.run(main())
+    assert rounds == [[0], [1, 2, 4]]  # one round for everything that waited; "bad" never got there
+    assert out[0] == {"n": 0} and out[3] == {"n": 2} and out[4] == {"n": 4}
+    assert isinstance(out[1], RuntimeError) and str(out[1]) == "odd"
+    assert isinstance(out[2], ValueError) and str(out[2]) == "refused"

@@ -210,9 +210,10 @@ class Engine:
             raise MatchRequestError("unknown_database", f"unknown database {name!r}; "
                                     f"known: {', '.join(self.databases)}") from None
 
-    def _window_positions(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
+    def window_tail(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
         """Checked global positions (F, J, 3) -> the last frames at the character's fps: the
-        window and up to two more, which make its edge velocities central differences."""
+        window and up to two more, which make its edge velocities central differences.
+        Raises MatchRequestError naming what is wrong with the window."""
         ch = self.character(character)
         positions = np.asarray(positions, dtype=np.float64)
         J = ch.skeleton.n_joints
@@ -235,7 +236,7 @@ class Engine:
     def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
         """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
         return self._velocities(self.character(character),
-                                self._window_positions(character, positions, fps))
+                                self.window_tail(character, positions, fps))
 
     @staticmethod
     def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
@@ -244,15 +245,23 @@ class Engine:
         return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
 
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
+        return self.embed_tails(character, [self.window_tail(character, positions, fps)])[0]
+
+    def embed_tails(self, character: str, tails: list[np.ndarray]) -> list[Embedding]:
+        """Windows checked by `window_tail` -> their embeddings, in one encoder call (the
+        server embeds the requests waiting together: one call costs about what a batch does)."""
         ch = self.character(character)
-        tail = self._window_positions(character, positions, fps)
-        out = ch.encoder.encode(self._velocities(ch, tail)[None])
-        phase, freq = float(out["phase"][0]), float(out["frequency"][0])
+        out = ch.encoder.encode(np.stack([self._velocities(ch, t) for t in tails]))
         half = ch.window // 2
-        speed = float(np.log1p(root_speed(tail, ch.info, ch.fps)[-ch.window:].mean() / ch.leg))
-        return Embedding(phase=phase, frequency=freq, amplitude=out["amplitude"][0],
-                         code=int(out["code"][0]), manifold=out["manifold"][0],
-                         phase_now=float((phase + freq * half / ch.fps) % 1.0), speed=speed)
+        found = []
+        for i, tail in enumerate(tails):
+            phase, freq = float(out["phase"][i]), float(out["frequency"][i])
+            speed = float(np.log1p(root_speed(tail, ch.info, ch.fps)[-ch.window:].mean() / ch.leg))
+            found.append(Embedding(phase=phase, frequency=freq, amplitude=out["amplitude"][i],
+                                   code=int(out["code"][i]), manifold=out["manifold"][i],
+                                   phase_now=float((phase + freq * half / ch.fps) % 1.0),
+                                   speed=speed))
+        return found
 
     # ------------------------------------------------------------ matching
 

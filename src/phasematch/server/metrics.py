@@ -4,6 +4,7 @@
     phasematch_request_seconds{route,method,status}       histogram
     phasematch_engine_seconds{database,stage}             histogram, stage = embed | search
     phasematch_match_cost{database}                        histogram of the winner's total cost
+    phasematch_match_batch_size                            histogram: requests embedded together
     phasematch_bundle_info{hash,format,phasematch_version} info, plus phasematch_bundle_loaded_timestamp
     phasematch_reloads_total{outcome}
 
@@ -19,6 +20,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 
 LATENCY_BUCKETS = (0.0002, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25,
                    0.5, 1.0, 2.5)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 COST_BUCKETS = (0.01, 0.03, 0.1, 0.3, 1.0, 2.0, 3.0, 5.0, 10.0, 30.0, 100.0)
 
 
@@ -35,6 +37,8 @@ class Metrics:
                                 ["database", "stage"], buckets=LATENCY_BUCKETS, registry=r)
         self.cost = Histogram("phasematch_match_cost", "total cost of the best match",
                               ["database"], buckets=COST_BUCKETS, registry=r)
+        self.batch = Histogram("phasematch_match_batch_size", "match requests embedded in one "
+                               "encoder call", buckets=BATCH_BUCKETS, registry=r)
         self.bundle_info = Info("phasematch_bundle", "the bundle being served", registry=r)
         self.bundle_loaded = Gauge("phasematch_bundle_loaded_timestamp_seconds",
                                    "when the served bundle was loaded", registry=r)

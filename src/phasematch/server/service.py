@@ -4,10 +4,11 @@ plain dicts out (serialised once, by the route)."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from phasematch.engine import MatchRequestError
+from phasematch.engine import Embedding, MatchRequestError
 from phasematch.matching import query_from_embedding
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchOptions
@@ -65,38 +66,76 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions
     return (clip, float(opts.start.frame)), None
 
 
-def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict:
-    """Mirrors Engine.match, timed per stage for the metrics."""
+@dataclass
+class Pending:
+    """A checked match request waiting for its embedding."""
+
+    loaded: Loaded
+    opts: MatchOptions
+    tail: np.ndarray  # Engine.window_tail of its positions
+    start: tuple[int, float] | None
+    session: Session | None
+
+
+def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> Pending:
+    """Every check that needs no embedding; raises ApiError / MatchRequestError."""
     loaded = state.current
-    engine = loaded.engine
     if opts.k > state.settings.max_k:
         raise ApiError(422, "k_too_large", f"k = {opts.k} is above this server's limit of "
                        f"{state.settings.max_k} results (PHASEMATCH_MAX_K)")
     start, session = resolve_start(state, loaded, opts)
     check_positions(loaded, opts.character, positions, opts.joints)
-    db = engine.databases[opts.database]
-    ch = engine.characters[opts.character]
-    t0 = time.perf_counter()
-    emb = engine.embed(opts.character, positions, opts.fps)
+    tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
+    return Pending(loaded, opts, tail, start, session)
+
+
+def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
+    """Answers (or the exception each raised), in order: one encoder call per bundle and
+    character, then one search per request. Mirrors Engine.match, timed for the metrics."""
+    answers: list[dict | Exception | None] = [None] * len(requests)
+    groups: dict[tuple[int, str], list[int]] = {}
+    for i, r in enumerate(requests):
+        groups.setdefault((id(r.loaded), r.opts.character), []).append(i)
+    m = state.metrics
+    for (_, character), members in groups.items():
+        engine = requests[members[0]].loaded.engine
+        t0 = time.perf_counter()
+        embeddings = engine.embed_tails(character, [requests[i].tail for i in members])
+        m.batch.observe(len(members))
+        seconds = time.perf_counter() - t0
+        for i, emb in zip(members, embeddings):
+            m.engine.labels(requests[i].opts.database, "embed").observe(seconds)
+            try:
+                answers[i] = match_finish(state, requests[i], emb)
+            except Exception as exc:  # one request's failure is its own answer
+                answers[i] = exc
+    return answers
+
+
+def match_finish(state: ServerState, pending: Pending, emb: Embedding) -> dict:
+    loaded, opts = pending.loaded, pending.opts
+    engine = loaded.engine
     if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
         raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
                                 "embedding)")
+    db = engine.databases[opts.database]
+    ch = engine.characters[opts.character]
     query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
                                  db.index.database.window_config, scaled=opts.frequency_scaling,
                                  speed=emb.speed)
     t1 = time.perf_counter()
     # the latency path: the index's best, never a brute-force fallback (bench_matching
     # measures how often that differs from the exact optimum)
-    results = engine.match_query(db, query, start, opts.k, exact=False, oracle_fallback=False)
-    t2 = time.perf_counter()
+    results = engine.match_query(db, query, pending.start, opts.k, exact=False,
+                                 oracle_fallback=False)
     m = state.metrics
-    m.engine.labels(opts.database, "embed").observe(t1 - t0)
-    m.engine.labels(opts.database, "search").observe(t2 - t1)
+    m.engine.labels(opts.database, "search").observe(time.perf_counter() - t1)
     if not results:
         raise MatchRequestError("no_match", f"no window of {opts.database!r} is within the "
                                 "frequency ratio of this query")
     m.cost.labels(opts.database).observe(results[0].cost["total"])
     best = results[0]
+    session = pending.session
     if session is not None:
         session.bundle, session.clip, session.frame = loaded.version, best.clip_index, best.next_frame
     token = state.signer.issue(Continuation(
@@ -112,6 +151,14 @@ def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict
         "continuation": token,
         "bundle": loaded.version,
     }
+
+
+def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict:
+    """One request alone (match_prepare, then match_batch of one)."""
+    answer = match_batch(state, [match_prepare(state, opts, positions)])[0]
+    if isinstance(answer, Exception):
+        raise answer
+    return answer
 
 
 def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,

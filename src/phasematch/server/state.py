@@ -7,7 +7,6 @@ import logging
 import secrets
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,12 +90,23 @@ class ServerState:
         self.sessions = SessionStore(settings.session_ttl_s, settings.max_sessions)
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
-        # POST /v1/match parses and matches here: one thread (the work holds the GIL
-        # anyway), so requests are answered in arrival order
-        self.match_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="phasematch-match")
+        self._matcher = None  # started with the app (see matcher)
+
+    @property
+    def matcher(self):
+        """The match thread (server.matcher.MatchQueue), started on first use."""
+        if self._matcher is None:
+            from phasematch.server import service
+            from phasematch.server.matcher import MatchQueue
+            from phasematch.server.routes.match import parse
+
+            self._matcher = MatchQueue(lambda kind, body: parse(self, kind, body),
+                                       lambda pending: service.match_batch(self, pending))
+        return self._matcher
 
     def close(self) -> None:
-        self.match_thread.shutdown(wait=True, cancel_futures=True)
+        if self._matcher is not None:
+            self._matcher.close()
 
     def start(self) -> None:
         if self.settings.bundle is None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-
 import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.exceptions import RequestValidationError
@@ -48,21 +46,20 @@ async def post_match(request: Request) -> Response:
     Pass the returned `continuation` with the next window of the stream so the target
     keeps playing from where the last segment ended."""
     # No Depends (FastAPI runs a plain-def dependency in its thread pool: one more hop).
-    # Parsing and matching run in the server's one match thread, in arrival order: the
-    # event loop keeps reading requests meanwhile, and under load every connection waits
-    # its turn (run inline, the 64-connection p99 was 1.4 s with wrk timeouts; here 0.19 s).
+    # Parsing and matching run in the server's one match thread (server.matcher), in
+    # arrival order, the requests waiting together embedded in one encoder call: the event
+    # loop keeps reading requests meanwhile (run inline, the 64-connection p99 was 1.4 s).
     state = request.app.state.server
     kind = request.headers.get("content-type", "application/json").split(";", 1)[0].strip().lower()
     try:
         body = await request.body()
     except ClientDisconnect:  # nobody is left to answer; not a server error
         return Response(status_code=400)
-    loop = asyncio.get_running_loop()
-    return JSONResponse(await loop.run_in_executor(state.match_thread, answer, state, kind, body))
+    return JSONResponse(await state.matcher.submit(kind, body))
 
 
-def answer(state, kind: str, body: bytes) -> dict:
-    """The body (binary or JSON) -> the match answer; raises ApiError on bad input."""
+def parse(state, kind: str, body: bytes) -> service.Pending:
+    """The body (binary or JSON) -> a checked request; raises ApiError on bad input."""
     if kind == binary.MEDIA_TYPE:
         opts, positions = binary.decode_match(body)
     elif kind == "application/json" or kind.endswith("+json"):
@@ -74,4 +71,4 @@ def answer(state, kind: str, body: bytes) -> dict:
     else:
         raise ApiError(415, "unsupported_media_type", f"send application/json or "
                        f"{binary.MEDIA_TYPE}, not {kind!r}")
-    return service.match(state, opts, positions)
+    return service.match_prepare(state, opts, positions)

@@ -1,0 +1,100 @@
+"""The server's one match thread: POST /v1/match bodies in, answers (or errors) out.
+
+Requests are answered in arrival order. Each round takes every request waiting (up to
+`max_batch`), parses and checks each, embeds them together (one encoder call per
+character: a batch of 16 costs about four single calls) and then searches one by one.
+The event loop keeps reading requests meanwhile; under load the rounds grow and the
+per-request cost falls, at one connection a round is one request.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+from collections.abc import Callable
+
+log = logging.getLogger("phasematch.server")
+
+_STOP = object()
+
+
+class MatchQueue:
+    def __init__(self, parse: Callable, answer_batch: Callable, max_batch: int = 32):
+        """parse(kind, body) -> a prepared request (raises to refuse it);
+        answer_batch(list of prepared) -> list of answers or exceptions, in order."""
+        self._parse, self._answer_batch = parse, answer_batch
+        self.max_batch = int(max_batch)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name="phasematch-match", daemon=True)
+        self._thread.start()
+
+    async def submit(self, kind: str, body: bytes) -> dict:
+        """The answer to one body; raises what parsing or matching raised."""
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        self._queue.put((loop, future, kind, body))
+        return await future
+
+    def close(self) -> None:
+        self._queue.put(_STOP)
+        self._thread.join(timeout=10)
+
+    def _serve(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            batch, stop = [item], False
+            while len(batch) < self.max_batch:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stop = True
+                    break
+                batch.append(item)
+            try:
+                self._round(batch)
+            except Exception as exc:  # a bug: every request of the round gets it (a 500)
+                log.exception("match round failed")
+                self._deliver(batch, [exc] * len(batch))
+            if stop:
+                return
+
+    def _round(self, batch: list) -> None:
+        outcomes: list = [None] * len(batch)
+        ready, where = [], []
+        for i, (_, _, kind, body) in enumerate(batch):
+            try:
+                ready.append(self._parse(kind, body))
+                where.append(i)
+            except Exception as exc:  # a refused request: its error is its answer
+                outcomes[i] = exc
+        if ready:
+            for i, outcome in zip(where, self._answer_batch(ready)):
+                outcomes[i] = outcome
+        self._deliver(batch, outcomes)
+
+    @staticmethod
+    def _deliver(batch: list, outcomes: list) -> None:
+        by_loop: dict = {}
+        for (loop, future, _, _), outcome in zip(batch, outcomes):
+            by_loop.setdefault(loop, []).append((future, outcome))
+        for loop, pairs in by_loop.items():  # one wake-up of the event loop per round
+            try:
+                loop.call_soon_threadsafe(_settle, pairs)
+            except RuntimeError:  # the loop has closed: nobody is waiting any more
+                pass
+
+
+def _settle(pairs: list) -> None:
+    for future, outcome in pairs:
+        if future.done():  # the client went away and the request was cancelled
+            continue
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
