@@ -217,7 +217,10 @@ def test_async_client_answers_like_the_client(server, client, positions):
 
     answers, info, health = asyncio.run(go())
     expected = client.match(w, character="biped", database="quad", fps=30, payload="binary")
-    assert all(a.results == expected.results for a in answers)
+    # concurrent requests may be embedded in one batch: equal to float32 rounding
+    for a in answers:
+        assert [(r.clip, r.frame) for r in a.results] == [(r.clip, r.frame) for r in expected.results]
+        assert a.best.cost.total == pytest.approx(expected.best.cost.total, rel=1e-4)
     assert info == client.databases() and health.ready
 
 
