@@ -405,6 +405,19 @@ def test_match_rejects_positions_that_are_not_frames_joints_xyz(api, good):
     assert_error(api.post("/v1/match", json=match_body(good[:, 0])), 422, "invalid_request")
 
 
+def test_match_rejects_positions_that_are_not_numbers_and_bodies_that_are_not_objects(api, good):
+    rows = good.tolist()
+    rows[2][1][0] = None  # numpy reads null as NaN
+    assert_error(api.post("/v1/match", json=match_body(rows)), 422, "not_finite")
+    rows[2][1][0] = {"x": 1}
+    assert_error(api.post("/v1/match", json=match_body(rows)), 422, "bad_shape")
+    assert_error(api.post("/v1/match", json=[match_body(good)]), 422, "invalid_request")
+    assert_error(api.post("/v1/match", json=match_body([])), 422, "invalid_request")
+    body = match_body(good)
+    del body["positions"]
+    assert_error(api.post("/v1/match", json=body), 422, "invalid_request")
+
+
 def test_match_rejects_fewer_frames_than_one_window(api, good):
     assert_error(api.post("/v1/match", json=match_body(good[-10:])), 422, "too_few_frames")
 

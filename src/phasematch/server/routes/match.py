@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import orjson
 from fastapi import APIRouter, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -11,7 +14,7 @@ from starlette.requests import ClientDisconnect
 
 from phasematch.server import binary, service
 from phasematch.server.errors import ApiError
-from phasematch.server.schemas import MatchPublic, MatchRequest
+from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, MatchPublic
 
 router = APIRouter(prefix="/match", tags=["match"])
 
@@ -31,11 +34,40 @@ REQUEST_BODY = {
 
 
 def as_positions(rows) -> np.ndarray:
+    """Parsed JSON positions -> (frames, joints, 3) float64; raises ApiError naming the problem."""
     try:
-        return np.asarray(rows, dtype=np.float64)
-    except ValueError:
-        raise ApiError(422, "bad_shape", "positions must be a frames x joints x 3 array with "
-                       "the same number of joints in every frame") from None
+        positions = np.asarray(rows, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise ApiError(422, "bad_shape", "positions must be a frames x joints x 3 array of "
+                       "numbers with the same number of joints in every frame") from None
+    shape = positions.shape
+    if (positions.ndim != 3 or shape[2] != 3 or not 1 <= shape[0] <= MAX_FRAMES
+            or not 1 <= shape[1] <= MAX_JOINTS):
+        raise ApiError(422, "invalid_request", f"positions: expected frames (1 to {MAX_FRAMES}) "
+                       f"x joints (1 to {MAX_JOINTS}) x 3, got {'x'.join(map(str, shape))}")
+    return positions
+
+
+def decode_json(body: bytes) -> tuple[MatchOptions, np.ndarray]:
+    """A JSON match body. orjson parses it, pydantic checks every field but `positions`, numpy
+    takes those (pydantic over a window's 2,000 floats cost 0.3 ms a request; this, 0.17)."""
+    try:
+        data = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        try:  # NaN and Infinity as Python writes them: refused below as not finite, by name
+            data = json.loads(body)
+        except (ValueError, RecursionError) as exc:
+            raise ApiError(422, "invalid_request", f"the body is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ApiError(422, "invalid_request", "the body must be a JSON object")
+    if "positions" not in data:
+        raise ApiError(422, "invalid_request", "positions: Field required")
+    rows = data.pop("positions")
+    try:
+        opts = MatchOptions.model_validate(data)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors()) from None
+    return opts, as_positions(rows)
 
 
 @router.post("", response_model=MatchPublic, responses=ERRORS,
@@ -63,11 +95,7 @@ def parse(state, kind: str, body: bytes) -> service.Pending:
     if kind == binary.MEDIA_TYPE:
         opts, positions = binary.decode_match(body)
     elif kind == "application/json" or kind.endswith("+json"):
-        try:
-            opts = MatchRequest.model_validate_json(body)
-        except ValidationError as exc:
-            raise RequestValidationError(exc.errors()) from None
-        positions = as_positions(opts.positions)
+        opts, positions = decode_json(body)
     else:
         raise ApiError(415, "unsupported_media_type", f"send application/json or "
                        f"{binary.MEDIA_TYPE}, not {kind!r}")
