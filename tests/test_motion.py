@@ -363,3 +363,24 @@ def test_inspect_bad_file_exits_with_message(tmp_path):
     path.write_text(SMALL_BVH.replace("Frames: 3", "Frames: 0"))
     result = _run_cli("inspect", str(path))
     assert result.returncode == 2 and "broken.bvh" in result.stderr and "zero frames" in result.stderr
+
+
+def test_window_features_of_a_batch_equal_those_of_each_window(synth_dirs):
+    """The server computes the velocities of the requests waiting together, frames first
+    and the batch second: each must equal its window's own (and compute_features')."""
+    from phasematch.motion.features import compute_features, local_velocities, root_speed
+
+    data = CharacterData.load("biped", synth_dirs["biped"])
+    motion = read_bvh(sorted(synth_dirs["biped"].glob("*.bvh"))[0])
+    pos, info, parents = motion.global_positions(), data.info, data.skeleton.parents
+    windows = [pos[s:s + 33] for s in range(0, 200, 20)]
+    batch = np.stack(windows, axis=1)  # (F, B, J, 3)
+    vel, speed = local_velocities(batch, info, parents, 30.0), root_speed(batch, info, 30.0)
+    assert vel.shape == batch.shape and speed.shape == batch.shape[:2]
+    for b, w in enumerate(windows):
+        np.testing.assert_allclose(vel[:, b], local_velocities(w, info, parents, 30.0),
+                                   rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(speed[:, b], root_speed(w, info, 30.0), rtol=1e-12)
+    whole = compute_features(pos[:33], info, parents, 30.0)
+    np.testing.assert_array_equal(local_velocities(pos[:33], info, parents, 30.0)
+                                  .astype(np.float32), whole.velocities)

@@ -240,27 +240,41 @@ class Engine:
 
     @staticmethod
     def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
-        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)
-        vel = vel.reshape(len(tail), -1)[-ch.window:]  # (T, C)
-        return np.ascontiguousarray(vel.T, dtype=np.float32)  # (C, T)
+        """(F, ..., J, 3) positions -> (..., C, T) raw velocity windows (float32)."""
+        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)[-ch.window:]
+        vel = vel.reshape(vel.shape[:-2] + (-1,))  # (T, ..., C)
+        return np.ascontiguousarray(np.moveaxis(vel, 0, -1), dtype=np.float32)
 
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
         return self.embed_tails(character, [self.window_tail(character, positions, fps)])[0]
 
     def embed_tails(self, character: str, tails: list[np.ndarray]) -> list[Embedding]:
-        """Windows checked by `window_tail` -> their embeddings, in one encoder call (the
-        server embeds the requests waiting together: one call costs about what a batch does)."""
+        """Windows checked by `window_tail` -> their embeddings: the features of the tails of
+        one length at once (frames first, the batch second), one encoder call (the server
+        embeds the requests waiting together; a batch costs about what two single calls do)."""
         ch = self.character(character)
-        out = ch.encoder.encode(np.stack([self._velocities(ch, t) for t in tails]))
+        by_length: dict[int, list[int]] = {}
+        for i, tail in enumerate(tails):
+            by_length.setdefault(len(tail), []).append(i)
+        windows = np.empty((len(tails), ch.skeleton.n_joints * 3, ch.window), dtype=np.float32)
+        speeds = np.empty(len(tails))
+        for members in by_length.values():
+            if len(members) == 1:  # (F, J, 3) as it is: stacking costs a single window 10%
+                stacked = tails[members[0]]
+            else:
+                stacked = np.stack([tails[i] for i in members], axis=1)  # (F, B, J, 3)
+            windows[members] = self._velocities(ch, stacked)
+            speed = root_speed(stacked, ch.info, ch.fps)[-ch.window:].mean(axis=0)  # (B,) or ()
+            speeds[members] = np.log1p(speed / ch.leg)
+        out = ch.encoder.encode(windows)
         half = ch.window // 2
         found = []
-        for i, tail in enumerate(tails):
+        for i in range(len(tails)):
             phase, freq = float(out["phase"][i]), float(out["frequency"][i])
-            speed = float(np.log1p(root_speed(tail, ch.info, ch.fps)[-ch.window:].mean() / ch.leg))
             found.append(Embedding(phase=phase, frequency=freq, amplitude=out["amplitude"][i],
                                    code=int(out["code"][i]), manifold=out["manifold"][i],
                                    phase_now=float((phase + freq * half / ch.fps) % 1.0),
-                                   speed=speed))
+                                   speed=float(speeds[i])))
         return found
 
     # ------------------------------------------------------------ matching

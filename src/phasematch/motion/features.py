@@ -55,18 +55,25 @@ def time_derivative(x: np.ndarray, fps: float) -> np.ndarray:
 
 
 def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
-    """Gaussian smoothing along axis 0 with edge padding (keeps the length)."""
+    """Gaussian smoothing along axis 0 with edge padding (keeps the length); any trailing
+    axes (the server smooths a batch of windows at once)."""
     if sigma_frames <= 0 or x.shape[0] < 2:
         return x
     radius = int(np.ceil(3 * sigma_frames))
     kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
     kernel /= kernel.sum()
     padded = np.concatenate([np.repeat(x[:1], radius, 0), x, np.repeat(x[-1:], radius, 0)], 0)
+    n = x.shape[0]
     flat = padded.reshape(padded.shape[0], -1)
-    out = np.empty((x.shape[0], flat.shape[1]))
-    for c in range(flat.shape[1]):
-        out[:, c] = np.convolve(flat[:, c], kernel, mode="valid")
-    return out.reshape(x.shape)
+    if flat.shape[1] <= 8:  # a clip or one window: one convolution per channel
+        out = np.empty((n, flat.shape[1]))
+        for c in range(flat.shape[1]):
+            out[:, c] = np.convolve(flat[:, c], kernel, mode="valid")
+        return out.reshape(x.shape)
+    out = kernel[0] * padded[:n]  # a batch of windows: one pass per tap over all channels
+    for i in range(1, kernel.size):
+        out += kernel[i] * padded[i : i + n]
+    return out
 
 
 def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
@@ -75,15 +82,16 @@ def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.nda
 
     Uses the first paired joint of each limb chain (upper legs, shoulders), so it
     works for bipeds and quadrupeds alike: forward = across x up, across = left - right.
+    positions (F, ..., J, 3) -> (F, ..., 3): frames first, then any batch axes.
     """
     paired = {j for p in info.pairs for j in p}
     limb_roots = [(a, b) for a, b in info.pairs if int(parents[a]) not in paired]
     if not limb_roots:
         limb_roots = info.pairs
-    across = np.zeros(positions.shape[:1] + (3,))
+    across = np.zeros(positions.shape[:-2] + (3,))
     for a, b in limb_roots:
-        across += positions[:, a] - positions[:, b]
-    across[:, info.up_axis] = 0.0
+        across += positions[..., a, :] - positions[..., b, :]
+    across[..., info.up_axis] = 0.0
     across = smooth(across, smooth_seconds * fps)
     up = np.zeros(3)
     up[info.up_axis] = 1.0
@@ -95,7 +103,8 @@ def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.nda
 
 
 def to_character_frame(vectors: np.ndarray, facing: np.ndarray, up_axis: int) -> np.ndarray:
-    """Express global vectors (F, J, 3) in the per-frame character frame (F, 3 facing).
+    """Express global vectors (F, ..., J, 3) in the per-frame character frame (F, ..., 3
+    facing).
 
     Output axes keep the file's convention: the up axis stays, the facing direction
     maps onto the second horizontal axis (Z for a Y-up file) and the character's left
@@ -103,18 +112,19 @@ def to_character_frame(vectors: np.ndarray, facing: np.ndarray, up_axis: int) ->
     """
     up = np.zeros(3)
     up[up_axis] = 1.0
-    side = _cross(up, facing)  # (F, 3), the character's left for a right-handed frame
+    side = _cross(up, facing)  # (F, ..., 3), the character's left for a right-handed frame
     h0, h1 = _horizontal_axes(up_axis)
     out = np.empty_like(vectors)
-    out[..., h0] = np.einsum("fjc,fc->fj", vectors, side)
+    out[..., h0] = np.einsum("...jc,...c->...j", vectors, side)
     out[..., up_axis] = vectors[..., up_axis]
-    out[..., h1] = np.einsum("fjc,fc->fj", vectors, facing)
+    out[..., h1] = np.einsum("...jc,...c->...j", vectors, facing)
     return out
 
 
 def local_velocities(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
                      fps: float) -> np.ndarray:
-    """Only the network input: joint velocities (F, J, 3) in the character frame, units/s."""
+    """Only the network input: joint velocities (F, ..., J, 3) in the character frame,
+    units/s, from positions (F, ..., J, 3) (frames first, then any batch axes)."""
     positions = np.asarray(positions, dtype=np.float64)
     facing = facing_directions(positions, info, parents, fps=fps)
     return to_character_frame(time_derivative(positions, fps), facing, info.up_axis)
@@ -150,14 +160,14 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
 
 
 def _ground_root(positions: np.ndarray, info: SkeletonInfo) -> np.ndarray:
-    """(F, 3) the root's position projected on the ground (up coordinate 0)."""
-    root = np.asarray(positions, dtype=np.float64)[:, info.root].copy()
-    root[:, info.up_axis] = 0.0
+    """(F, ..., 3) the root's position projected on the ground (up coordinate 0)."""
+    root = np.asarray(positions, dtype=np.float64)[..., info.root, :].copy()
+    root[..., info.up_axis] = 0.0
     return root
 
 
 def root_speed(positions: np.ndarray, info: SkeletonInfo, fps: float) -> np.ndarray:
-    """(F,) ground speed of the root from global positions (F, J, 3), units/s: the
+    """(F, ...) ground speed of the root from global positions (F, ..., J, 3), units/s: the
     ``root_speed`` of compute_features."""
     return np.linalg.norm(time_derivative(_ground_root(positions, info), fps), axis=-1)
 
