@@ -16,6 +16,7 @@ from phasematch.matching import (
     index_load,
     index_save,
     index_search,
+    index_search_many,
     index_verify,
     manifold_point,
     match_playback,
@@ -52,6 +53,31 @@ def test_exact_search_always_equals_the_oracle(synth):
     for q, pose in zip(queries, poses):
         got, want = index_search(index, q, pose, exact=True), oracle_search(db, q, pose)
         assert got.frame == want.frame and got.cost == pytest.approx(want.cost)
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_searching_many_queries_at_once_answers_as_searching_each(synth, fallback):
+    """The server searches a round of requests together: mixed modes, with and without a
+    start pose, must give each query exactly its own index_search(exact=False) answer."""
+    s, db, index = synth
+    queries, poses = [], []
+    for scaled, seed in ((True, 21), (False, 22)):
+        q, p = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0, scaled=scaled,
+                                 seed=seed)
+        queries += q
+        poses += [p[i] if i % 2 else None for i in range(len(q))]
+    order = np.random.default_rng(0).permutation(len(queries))  # the modes interleaved
+    queries, poses = [queries[i] for i in order], [poses[i] for i in order]
+    traces = [{} for _ in queries]
+    together = index_search_many(index, queries, poses, oracle_fallback=fallback, traces=traces)
+    for q, pose, got, trace in zip(queries, poses, together, traces):
+        alone_trace: dict = {}
+        alone = index_search(index, q, pose, exact=False, oracle_fallback=fallback,
+                             trace=alone_trace)
+        assert (got.frame, got.cost) == (alone.frame, alone.cost)
+        assert trace == alone_trace and trace["nprobe"] > 0
+    with pytest.raises(ValueError, match="start poses"):
+        index_search_many(index, queries, poses[:-1])
 
 
 def test_invalid_windows_and_far_frequencies_are_never_returned(synth):

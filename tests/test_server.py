@@ -120,6 +120,9 @@ def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_posit
     ends = list(range(40, 160, 10))
     bodies = [match_body(window(biped_positions, e)) for e in ends]
     bodies.insert(5, match_body(window(biped_positions, 60)[:, :3]))  # wrong joint count
+    bodies.insert(7, match_body(window(biped_positions, 70), start={"clip": 0, "frame": 1e8}))
+    bodies.insert(9, match_body(window(biped_positions, 80), k=3))  # brute force, in the round
+    bodies.insert(11, match_body(window(biped_positions, 90), start={"clip": 1, "frame": 10}))
     with httpx.Client(base_url=server.url, timeout=30) as c:
         alone = [c.post("/v1/match", json=b) for b in bodies]
     barrier = threading.Barrier(len(bodies))
@@ -134,13 +137,16 @@ def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_posit
     for a, t in zip(alone, together):
         assert a.status_code == t.status_code
         if a.status_code == 200:
-            (ra,), (rt,) = a.json()["results"], t.json()["results"]
-            assert (rt["clip"], rt["frame"]) == (ra["clip"], ra["frame"])
-            assert rt["cost"] == pytest.approx(ra["cost"], rel=1e-4, abs=1e-6)
+            for ra, rt in zip(a.json()["results"], t.json()["results"], strict=True):
+                assert (rt["clip"], rt["frame"]) == (ra["clip"], ra["frame"])
+                assert rt["cost"] == pytest.approx(ra["cost"], rel=1e-4, abs=1e-6)
             assert t.json()["query"] == pytest.approx(a.json()["query"], rel=1e-5, abs=1e-6)
         else:
             assert t.json() == a.json()
     assert_error(together[5], 422, "bad_shape")
+    assert_error(together[7], 422, "bad_frame")
+    assert len(together[9].json()["results"]) == 3
+    assert together[11].json()["results"][0]["cost"]["pose"] > 0
     with httpx.Client(base_url=server.url) as c:
         assert "phasematch_match_batch_size_count" in c.get("/metrics").text
 

@@ -22,6 +22,7 @@ from phasematch.matching import (
     cost_terms,
     index_load,
     index_search,
+    index_search_many,
     oracle_search,
     query_from_embedding,
     query_from_sequence,
@@ -291,14 +292,27 @@ class Engine:
                     k: int = 1, exact: bool = False, oracle_fallback: bool = True) -> list[Result]:
         """exact=False, oracle_fallback=True: the oracle's answer but for rare near-ties;
         oracle_fallback=False (the server): never a brute-force scan (see index_search)."""
-        pose = self.start_pose(db, start)
-        if k == 1:
-            found = index_search(db.index, query, pose, exact=exact,
-                                 oracle_fallback=oracle_fallback)
-            matches = [found] if found is not None else []
-        else:
-            matches = top_k(db.index, query, pose, k)
-        return [self._result(db, m) for m in matches]
+        if exact and k == 1:
+            found = index_search(db.index, query, self.start_pose(db, start), exact=True)
+            return [self._result(db, found)] if found is not None else []
+        return self.match_queries(db, [query], [start], [k], oracle_fallback=oracle_fallback)[0]
+
+    def match_queries(self, db: Database, queries: list[Query], starts: list, ks: list[int],
+                      oracle_fallback: bool = True) -> list[list[Result]]:
+        """match_query(exact=False) of several queries: those asking for one result searched
+        together (index_search_many), k > 1 by brute force (top_k)."""
+        poses = [self.start_pose(db, s) for s in starts]
+        out: list[list[Result]] = [[] for _ in queries]
+        single = [i for i, k in enumerate(ks) if k == 1]
+        if single:
+            found = index_search_many(db.index, [queries[i] for i in single],
+                                      [poses[i] for i in single], oracle_fallback=oracle_fallback)
+            for i, m in zip(single, found):
+                out[i] = [self._result(db, m)] if m is not None else []
+        for i, k in enumerate(ks):
+            if k != 1:
+                out[i] = [self._result(db, m) for m in top_k(db.index, queries[i], poses[i], k)]
+        return out
 
     def _result(self, db: Database, m: Match) -> Result:
         clip, local = db.locate(m.frame)

@@ -19,6 +19,7 @@ from .index import (
     index_load,
     index_save,
     index_search,
+    index_search_many,
     index_verify,
 )
 from .windows import (
@@ -49,6 +50,7 @@ __all__ = [
     "index_load",
     "index_save",
     "index_search",
+    "index_search_many",
     "index_verify",
     "manifold_point",
     "match_playback",

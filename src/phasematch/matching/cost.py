@@ -23,6 +23,7 @@ __all__ = [
     "MatchConfig",
     "MatchDatabase",
     "build_database",
+    "cost_rows",
     "cost_terms",
     "match_playback",
     "oracle_search",
@@ -125,18 +126,35 @@ def cost_terms(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(phase, pose, frequency, eligible) for rows of windows; (n,) each.
 
-    The single definition of the cost: the oracle and the index both call it,
-    so one frame gets bit-identical costs from either.
+    The single definition of the cost: the oracle and the index both call it (or
+    `cost_rows`, its form for several queries at once), so one frame gets bit-identical
+    costs from either.
     """
-    q = query.window.astype(np.float64)
+    return cost_rows(query.window, query.frequency, query.scaled, start_pose, vectors, poses,
+                     frequency, config)
+
+
+def cost_rows(
+    window: np.ndarray,
+    query_frequency,
+    scaled: bool,
+    start_pose: np.ndarray | None,
+    vectors: np.ndarray,
+    poses: np.ndarray,
+    frequency: np.ndarray,
+    config: MatchConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """cost_terms with the query's window (D,) or one per row (n, D), its frequency () or
+    (n,) and its start pose (J,), (n, J) or None: the same arithmetic row by row."""
+    q = np.asarray(window).astype(np.float64)
     phase = np.square(vectors.astype(np.float64) - q).sum(axis=1)
     if start_pose is None:
         pose = np.zeros_like(phase)
     else:
         j = np.asarray(start_pose, dtype=np.float64)
         pose = config.lambda_pose * np.square(poses.astype(np.float64) - j).sum(axis=1)
-    if query.scaled:
-        ratio = np.maximum(query.frequency / frequency, frequency / query.frequency)
+    if scaled:
+        ratio = np.maximum(query_frequency / frequency, frequency / query_frequency)
         freq = config.lambda_frequency * ratio
         eligible = ratio <= config.max_frequency_ratio
     else:

@@ -41,7 +41,7 @@ from .cost import (
     MatchDatabase,
     _match_make,
     _query_check,
-    cost_terms,
+    cost_rows,
     oracle_search,
 )
 from .windows import Query, WindowConfig, Windows
@@ -53,6 +53,7 @@ __all__ = [
     "index_load",
     "index_save",
     "index_search",
+    "index_search_many",
     "index_verify",
 ]
 
@@ -79,14 +80,9 @@ class ModeIndex:
     fmax: np.ndarray  # (nlist,) float64
     norm_max: float  # max |y| over the database, sets the rounding tolerance
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
-    _blocks: np.ndarray = field(init=False, repr=False)  # (d + m + 1, B) block indicator
     _sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
 
     def __post_init__(self) -> None:
-        dim, nb = int(self.edges[-1]), self.edges.size - 1
-        self._blocks = np.zeros((dim, nb))
-        for b in range(nb):
-            self._blocks[self.edges[b] : self.edges[b + 1], b] = 1.0
         n = max(self.frame.size, 1)
         self._sizes = np.bincount(np.asarray(self.keys) // n, minlength=self.ivf.nlist)
 
@@ -283,14 +279,31 @@ def _faiss_search(ivf, y32, k, lists, params):
     return dist[0], ids[0]
 
 
-def _list_bounds(mi: ModeIndex, y: np.ndarray, lists: np.ndarray,
-                 tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per list, lower bounds of any member's index distance: over all of y's blocks, and
-    without the frequency coordinate's block (the L2 part alone)."""
-    sq = np.square(mi.centroids[lists] - y) @ mi._blocks  # (n, B)
-    terms = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius[lists] - tol))
-    total = terms.sum(1)
-    return total, (total - terms[:, -1] if mi.fweight > 0 else total)
+def _lists_bound(searches: list[_Search], lists: list[np.ndarray]) -> list[np.ndarray]:
+    """Per search, a lower bound of the full cost of any eligible member of each of its
+    lists, for all the searches (one mode) at once: per block of y the triangle inequality,
+    (|y_b - c_b| - radius_b)^2, summed, or the least frequency term of the list's range."""
+    s0 = searches[0]
+    mi, cfg = s0.mi, s0.index.config
+    if len(searches) == 1:
+        flat, y, tol, fi = lists[0], s0.y, s0.tol, s0.query.frequency
+    else:
+        owner = np.repeat(np.arange(len(searches)), [a.size for a in lists])
+        flat = np.concatenate(lists)
+        y = np.stack([s.y for s in searches])[owner]
+        tol = np.array([s.tol for s in searches])[owner][:, None]
+        fi = np.array([s.query.frequency for s in searches])[owner]
+    sq = np.add.reduceat(np.square(mi.centroids[flat] - y), mi.edges[:-1], axis=1)  # (n, B)
+    terms = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius[flat] - tol))
+    bound = terms.sum(1)
+    if s0.query.scaled:
+        l2 = bound - terms[:, -1] if mi.fweight > 0 else bound  # without the frequency block
+        fmin, fmax = mi.fmin[flat], mi.fmax[flat]
+        ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
+        by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
+        bound = np.maximum(bound + s0.floor, by_range)
+    ends = np.cumsum([a.size for a in lists])
+    return [bound[e - a.size : e] for a, e in zip(lists, ends)]
 
 
 def _query_vector(mi: ModeIndex, config: MatchConfig, query: Query, start_pose) -> np.ndarray:
@@ -306,12 +319,12 @@ def _query_vector(mi: ModeIndex, config: MatchConfig, query: Query, start_pose) 
 class _Search:
     """One query's search state: the eligible id range, the best exact cost so far."""
 
-    def __init__(self, index: MatchIndex, query: Query, start_pose) -> None:
+    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray | None = None):
         db, cfg = index.database, index.config
         self.index, self.query, self.start_pose = index, query, start_pose
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
-        self.y = _query_vector(mi, cfg, query, start_pose)
+        self.y = _query_vector(mi, cfg, query, start_pose) if y is None else y
         self.y32 = self.y.astype(np.float32)
         self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
@@ -324,7 +337,7 @@ class _Search:
             self.everything = self.lo == 0 and self.hi == mi.frame.size
             self.floor = cfg.lambda_frequency
         self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
-        self.candidates = 0
+        self.candidates = self.probed = 0
         self._params: dict[int, faiss.SearchParametersIVF] = {}  # by probe width
         self._selector = None if self.everything else faiss.IDSelectorRange(self.lo, self.hi)
 
@@ -357,47 +370,45 @@ class _Search:
 
     def lists_bound(self, lists: np.ndarray) -> np.ndarray:
         """Lower bound of the full cost of any eligible member of each list."""
-        mi, cfg = self.mi, self.index.config
-        total, l2 = _list_bounds(mi, self.y, lists, self.tol)
-        if not self.query.scaled:
-            return total
-        fi, fmin, fmax = self.query.frequency, mi.fmin[lists], mi.fmax[lists]
-        ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
-        by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
-        return np.maximum(total + self.floor, by_range)
+        return _lists_bound([self], [lists])[0]
 
-    def evaluate(self, lists: np.ndarray, k: int) -> float:
-        """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
-        mi, db, cfg = self.mi, self.index.database, self.index.config
+    def retrieve(self, lists: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+        """Frames of the k smallest bounds among the lists' eligible windows, and the bound
+        of the members left (inf when none is)."""
+        mi = self.mi
         k = max(1, min(k, self.hi - self.lo))
         dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.params(lists.size))
         got = ids >= 0
         frames = mi.frame[ids[got]]
         self.candidates += frames.size
+        if not got.all():
+            return frames, np.inf
+        return frames, max(0.0, np.sqrt(max(0.0, float(dist[-1]))) - self.tol) ** 2 + self.floor
+
+    def keep_best(self, frames: np.ndarray, phase, pose, freq, eligible) -> None:
+        """Keep the cheapest of frames (cost terms from cost_rows; ties: lowest frame)."""
         if frames.size:
-            phase, pose, freq, eligible = cost_terms(self.query, self.start_pose,
-                                                     self.windows.vectors[frames],
-                                                     db.pose[frames], db.frequency[frames], cfg)
             cost = phase + pose + freq
             cost[~eligible] = np.inf
             i = np.lexsort((frames, cost))[0]
             if (cost[i], frames[i]) < self.best[:2]:
                 self.best = (float(cost[i]), int(frames[i]), phase[i], pose[i], freq[i])
-        if not got.all():
-            return np.inf
-        return max(0.0, np.sqrt(max(0.0, float(dist[-1]))) - self.tol) ** 2 + self.floor
+
+    def evaluate(self, lists: np.ndarray, k: int) -> float:
+        """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
+        frames, rest = self.retrieve(lists, k)
+        _score([self], [frames])
+        return rest
 
     def run(self, lists: np.ndarray, nprobe: int, k: int, k_max: int, max_probe: int,
-            max_rounds: int, lazy: bool, check: int = 0) -> tuple[bool, int, int, int]:
+            max_rounds: int, first_rest: float | None = None) -> tuple[bool, int, int]:
         """Probe lists (nearest first) and widen until the best is bounded.
 
         Probes the first nprobe, then those whose bound is below the best so far
         (in bound order, at most max_probe in all), and quadruples k (up to
         k_max) while windows not retrieved from probed lists could be better.
-        Returns (bounded, rounds, lists probed, k): bounded, no window of
-        ``lists`` can beat the best.  lazy: also bounded when, after the first
-        round, no window of the probed lists can, after probing at most
-        ``check`` more lists whose bound is below the best.
+        first_rest: the first nprobe are evaluated already, with this bound of the rest.
+        Returns (bounded, rounds, k): bounded, no window of ``lists`` can beat the best.
         """
         lb = None  # the lists' bounds, computed when first needed
         left = np.ones(lists.size, dtype=bool)  # not probed yet
@@ -407,24 +418,18 @@ class _Search:
         bounds: list[float] = []  # bound of the unevaluated members of each searched group
         rounds = 0
         for rounds in range(1, max_rounds + 1):
-            bounds.append(self.evaluate(todo, k))
+            if rounds == 1 and first_rest is not None:
+                bounds.append(first_rest)
+            else:
+                bounds.append(self.evaluate(todo, k))
             best = self.best[0]
             unretrieved = min(bounds)
-            if lb is None:
-                lb = self.lists_bound(lists) if not (lazy and check == 0) else None
-            if lazy and rounds == 1 and best <= unretrieved:
-                if lb is not None:
-                    add = np.flatnonzero(left & (lb < best))
-                    add = add[np.argsort(lb[add], kind="stable")][:check]
-                    if add.size:
-                        self.evaluate(lists[add], k)
-                        probed += add.size
-                return True, rounds, probed, k
             if lb is None:
                 lb = self.lists_bound(lists)
             unprobed = float(lb[left].min()) if left.any() else np.inf
             if best <= min(unretrieved, unprobed):
-                return True, rounds, probed, k
+                self.probed = probed
+                return True, rounds, k
             add = np.flatnonzero(left & (lb < best))
             add = add[np.argsort(lb[add], kind="stable")][: max(0, max_probe - probed)]
             left[add] = False
@@ -436,12 +441,164 @@ class _Search:
                 todo = lists[add]
             else:
                 break
-        return False, rounds, probed, k
+        self.probed = probed
+        return False, rounds, k
 
     def match(self) -> Match | None:
         if self.best[1] < 0:
             return None
         return _match_make(self.index.database, self.query, self.best[1], *self.best[2:])
+
+
+def _score(searches: list[_Search], found: list[np.ndarray]) -> None:
+    """Exact costs of each search's frames (one mode), in one cost_rows call for all."""
+    sizes = [f.size for f in found]
+    if not sum(sizes):
+        return
+    s0 = searches[0]
+    db, cfg = s0.index.database, s0.index.config
+    if len(searches) == 1:
+        f = found[0]
+        s0.keep_best(f, *cost_rows(s0.query.window, s0.query.frequency, s0.query.scaled,
+                                   s0.start_pose, s0.windows.vectors[f], db.pose[f],
+                                   db.frequency[f], cfg))
+        return
+    frames = np.concatenate(found)
+    owner = np.repeat(np.arange(len(searches)), sizes)
+    window = np.stack([s.query.window for s in searches])[owner]
+    freq = np.array([s.query.frequency for s in searches])[owner]
+    pose = None if s0.start_pose is None else np.stack(
+        [np.asarray(s.start_pose, dtype=np.float64) for s in searches])[owner]
+    terms = cost_rows(window, freq, s0.query.scaled, pose, s0.windows.vectors[frames],
+                      db.pose[frames], db.frequency[frames], cfg)
+    ends = np.cumsum(sizes)
+    for s, f, lo, hi in zip(searches, found, ends - sizes, ends):
+        if f.size:
+            s.keep_best(f, *(t[lo:hi] for t in terms))
+
+
+def _candidate_lists(search: _Search, nearest: np.ndarray | None, near: int | None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The lists to search, nearest first, that hold eligible windows, and how many each:
+    of ``nearest`` (the quantizer's answer), else of all lists (the first ``near``)."""
+    mi = search.mi
+    lists = count = None
+    if nearest is not None:
+        lists, count = search.lists_eligible(nearest[nearest >= 0])
+    if nearest is None or lists.size == 0:  # (or none of the nearest lists holds one)
+        lists, count = search.lists_eligible(np.arange(mi.ivf.nlist))
+        order = np.argsort(np.square(mi.centroids[lists] - search.y).sum(1), kind="stable")
+        lists, count = lists[order][:near], count[order][:near]
+    return lists, count
+
+
+def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int) -> int:
+    """The nearest lists holding nprobe lists' worth of eligible windows (the lists nearest
+    a start pose may hold few windows of an eligible frequency)."""
+    mi = search.mi
+    first = int(np.searchsorted(np.cumsum(count), nprobe * mi.frame.size / mi.ivf.nlist)) + 1
+    return min(first, count.size, max(max_probe, nprobe))
+
+
+def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Search]:
+    """The searches of queries of one mode, their y computed together (as _query_vector)."""
+    mi = index.mode(queries[0].scaled, poses[0] is not None)
+    q = np.stack([query.window for query in queries]).astype(np.float64)
+    if mi.posed:
+        j = np.stack([np.asarray(p, np.float64) for p in poses])
+        q = np.concatenate([q, j * np.sqrt(index.config.lambda_pose)], axis=1)
+    y = _y_make(q - mi.mean, mi.basis, mi.layout)
+    if mi.fweight > 0:
+        f = np.array([query.frequency for query in queries])
+        y = np.concatenate([y, mi.fweight * np.log(f)[:, None]], axis=1)
+    return [_Search(index, query, pose, row) for query, pose, row in zip(queries, poses, y)]
+
+
+def index_search_many(
+    index: MatchIndex,
+    queries: list[Query],
+    start_poses: list | np.ndarray | None = None,
+    *,
+    k: int = 32,
+    nprobe: int = 16,
+    near: int = 64,
+    max_probe: int = 48,
+    k_max: int = 1024,
+    max_rounds: int = 8,
+    check: int = 16,
+    oracle_fallback: bool = True,
+    traces: list[dict] | None = None,
+) -> list[Match | None]:
+    """index_search(query, pose, exact=False, ...) of every query, the numpy work of the
+    first round done for all of them at once (the server searches a round of requests so).
+
+    Per query: the ``near`` lists nearest it, the first round over those holding nprobe
+    lists' worth of eligible windows; when no other window of those lists can beat the
+    best (queries near the data), up to ``check`` more of the near lists whose bound is
+    below the best, and done.  Otherwise (k too small for the query) index_search's
+    rounds: the lists whose bound is below the best, a larger k, then (oracle_fallback)
+    the oracle.  ``traces``: one dict per query, as index_search's trace.
+    """
+    poses = [None] * len(queries) if start_poses is None else list(start_poses)
+    if len(poses) != len(queries):
+        raise ValueError(f"{len(queries)} queries but {len(poses)} start poses")
+    groups: dict[tuple[bool, bool], list[int]] = {}
+    for i, (query, pose) in enumerate(zip(queries, poses)):
+        _query_check(index.database, query, pose)
+        groups.setdefault((query.scaled, pose is not None), []).append(i)
+    out: list[Match | None] = [None] * len(queries)
+    for members in groups.values():
+        searches = _searches(index, [queries[i] for i in members], [poses[i] for i in members])
+        mi = searches[0].mi
+        width = min(mi.ivf.nlist, max(near, nprobe))
+        y32 = np.stack([s.y32 for s in searches]) if len(searches) > 1 else searches[0].y32[None]
+        # below 20 queries faiss computes each distance directly: the same for any batch
+        nearest = [mi.ivf.quantizer.search(y32[c : c + 16], width)[1]
+                   for c in range(0, len(y32), 16)]
+        nearest = nearest[0] if len(nearest) == 1 else np.concatenate(nearest)
+        live, lists, firsts, found, rests = [], [], [], [], []
+        for j, s in enumerate(searches):
+            if s.lo >= s.hi:
+                continue  # no eligible window: None
+            cand, count = _candidate_lists(s, nearest[j], near)
+            if cand.size == 0:
+                continue
+            first = _first_round(s, count, nprobe, max_probe)
+            frames, rest = s.retrieve(cand[:first], k)
+            s.probed = first
+            live.append(j)
+            lists.append(cand)
+            firsts.append(first)
+            found.append(frames)
+            rests.append(rest)
+        _score([searches[j] for j in live], found)
+        # near the data: no other window of the first round's lists can beat the best
+        near_data = [n for n, j in enumerate(live) if searches[j].best[0] <= rests[n]]
+        far = set(live) - {live[n] for n in near_data}
+        if near_data and check > 0:
+            checked = [searches[live[n]] for n in near_data]
+            bounds = _lists_bound(checked, [lists[n] for n in near_data])
+            more = []
+            for n, s, lb in zip(near_data, checked, bounds):
+                left = np.arange(lb.size) >= firsts[n]
+                add = np.flatnonzero(left & (lb < s.best[0]))
+                add = add[np.argsort(lb[add], kind="stable")][:check]
+                more.append(s.retrieve(lists[n][add], k)[0] if add.size else np.empty(0, np.int64))
+                s.probed += add.size
+            _score(checked, more)
+        for n, j in enumerate(live):
+            s, i = searches[j], members[j]
+            bounded, rounds, k_used = True, 1, k
+            if j in far:  # index_search's rounds, from the first one's state
+                bounded, rounds, k_used = s.run(lists[n], firsts[n], k, k_max, max_probe,
+                                                max_rounds, first_rest=rests[n])
+            fallback = not bounded and oracle_fallback
+            if traces is not None:
+                traces[i].update(rounds=rounds, k=k_used, nprobe=s.probed,
+                                 candidates=s.candidates, certified=False, fallback=fallback)
+            out[i] = (oracle_search(index.database, queries[i], poses[i], index.config)
+                      if fallback else s.match())
+    return out
 
 
 def index_search(
@@ -467,46 +624,33 @@ def index_search(
     then, while the bounds cannot prove the best so far optimal over the whole
     database, the lists whose bound is below it and a larger k; when max_probe
     lists and k_max do not settle it, the oracle answers.
-    exact=False (the server's latency path): the same among the ``near``
-    nearest lists only; done when no other window of the first round's lists
-    can beat the best (queries near the data), after probing up to ``check``
-    more lists whose bound is below it.  Otherwise (queries far from the data)
-    the lists whose bound is below the best, a larger k, then the oracle.
+    exact=False (the server's latency path): index_search_many of this one query:
+    the same among the ``near`` nearest lists only, done early for queries near the data.
     oracle_fallback=False (with exact=False: the server's latency bound) answers
     the best window found instead of asking the oracle (a brute-force scan, tens
-    of ms on a large database).  Measured agreement with the oracle: benchmarks/bench_matching.py.
+    of ms on a large database).  Measured agreement with the oracle: benchmarks/bench_build.py.
     ``trace`` (a dict) receives rounds, k, nprobe (lists probed), candidates,
     certified (proven optimal over the whole database), fallback (oracle).
     """
+    if not exact:
+        return index_search_many(index, [query], None if start_pose is None else [start_pose],
+                                 k=k, nprobe=nprobe, near=near, max_probe=max_probe,
+                                 k_max=k_max, max_rounds=max_rounds, check=check,
+                                 oracle_fallback=oracle_fallback,
+                                 traces=None if trace is None else [trace])[0]
     _query_check(index.database, query, start_pose)
     search = _Search(index, query, start_pose)
-    mi = search.mi
     if search.lo >= search.hi:
         return None
-    nlist = mi.ivf.nlist
-    lists = count = None
-    if not exact:
-        _, found = mi.ivf.quantizer.search(search.y32[None], min(nlist, max(near, nprobe)))
-        lists, count = search.lists_eligible(found[0][found[0] >= 0])
-    if exact or lists.size == 0:  # (or none of the nearest lists holds an eligible window)
-        lists, count = search.lists_eligible(np.arange(nlist))
-        order = np.argsort(np.square(mi.centroids[lists] - search.y).sum(1), kind="stable")
-        lists, count = lists[order], count[order]
-        if not exact:
-            lists, count = lists[:near], count[:near]
+    lists, count = _candidate_lists(search, None, None)
     if lists.size == 0:
         return None
-    # First round: the nearest lists holding nprobe lists' worth of eligible windows (the
-    # lists nearest a start pose may hold few windows of an eligible frequency).
-    first = int(np.searchsorted(np.cumsum(count), nprobe * mi.frame.size / nlist)) + 1
-    first = min(first, lists.size, max(max_probe, nprobe))
-    bounded, rounds, probed, k = search.run(lists, first, k, k_max, max_probe, max_rounds,
-                                            lazy=not exact, check=check)
+    first = _first_round(search, count, nprobe, max_probe)
+    bounded, rounds, k = search.run(lists, first, k, k_max, max_probe, max_rounds)
     if trace is not None:
-        trace.update(rounds=rounds, k=k, nprobe=probed, candidates=search.candidates,
-                     certified=bounded and exact,
-                     fallback=not bounded and (exact or oracle_fallback))
-    if not bounded and (exact or oracle_fallback):
+        trace.update(rounds=rounds, k=k, nprobe=search.probed, candidates=search.candidates,
+                     certified=bounded, fallback=not bounded)
+    if not bounded:
         return oracle_search(index.database, query, start_pose, index.config)
     return search.match()
 

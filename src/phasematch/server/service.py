@@ -84,6 +84,7 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
         raise ApiError(422, "k_too_large", f"k = {opts.k} is above this server's limit of "
                        f"{state.settings.max_k} results (PHASEMATCH_MAX_K)")
     start, session = resolve_start(state, loaded, opts)
+    loaded.engine.start_pose(loaded.engine.databases[opts.database], start)  # a frame outside its clip
     check_positions(loaded, opts.character, positions, opts.joints)
     tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
     return Pending(loaded, opts, tail, start, session)
@@ -91,49 +92,74 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
 
 def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
     """Answers (or the exception each raised), in order: one encoder call per bundle and
-    character, then one search per request. Mirrors Engine.match, timed for the metrics."""
+    character, one index_search_many per bundle and database (Engine.match, for a round
+    of requests). The metrics get each stage's time shared among the round's requests."""
     answers: list[dict | Exception | None] = [None] * len(requests)
-    groups: dict[tuple[int, str], list[int]] = {}
-    for i, r in enumerate(requests):
-        groups.setdefault((id(r.loaded), r.opts.character), []).append(i)
     m = state.metrics
-    for (_, character), members in groups.items():
+    embedded: dict[int, Embedding] = {}
+    for members in _groups(requests, lambda r: r.opts.character).values():
         engine = requests[members[0]].loaded.engine
         t0 = time.perf_counter()
-        embeddings = engine.embed_tails(character, [requests[i].tail for i in members])
+        for i, emb in zip(members, engine.embed_tails(requests[members[0]].opts.character,
+                                                      [requests[i].tail for i in members])):
+            embedded[i] = emb
+        share = (time.perf_counter() - t0) / len(members)
         m.batch.observe(len(members))
-        seconds = time.perf_counter() - t0
-        for i, emb in zip(members, embeddings):
-            m.engine.labels(requests[i].opts.database, "embed").observe(seconds)
+        for i in members:
+            m.engine.labels(requests[i].opts.database, "embed").observe(share)
+    queries: dict[int, object] = {}
+    for i, emb in embedded.items():
+        try:
+            queries[i] = _query(requests[i], emb)
+        except MatchRequestError as exc:
+            answers[i] = exc
+    ready = [r if i in queries else None for i, r in enumerate(requests)]
+    for members in _groups(ready, lambda r: r.opts.database).values():
+        pending = requests[members[0]]
+        engine, db = pending.loaded.engine, pending.loaded.engine.databases[pending.opts.database]
+        t1 = time.perf_counter()
+        # the latency path: the index's best, never a brute-force fallback (bench_build
+        # measures how often that differs from the exact optimum)
+        found = engine.match_queries(db, [queries[i] for i in members],
+                                     [requests[i].start for i in members],
+                                     [requests[i].opts.k for i in members], oracle_fallback=False)
+        share = (time.perf_counter() - t1) / len(members)
+        for i, results in zip(members, found):
+            m.engine.labels(pending.opts.database, "search").observe(share)
             try:
-                answers[i] = match_finish(state, requests[i], emb)
+                answers[i] = _answer(state, requests[i], embedded[i], queries[i], results)
             except Exception as exc:  # one request's failure is its own answer
                 answers[i] = exc
     return answers
 
 
-def match_finish(state: ServerState, pending: Pending, emb: Embedding) -> dict:
-    loaded, opts = pending.loaded, pending.opts
-    engine = loaded.engine
+def _groups(requests: list, key) -> dict[tuple, list[int]]:
+    """Indices of the requests (None: skipped) by bundle and key(request), in order."""
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(requests):
+        if r is not None:
+            groups.setdefault((id(r.loaded), key(r)), []).append(i)
+    return groups
+
+
+def _query(pending: Pending, emb: Embedding):
     if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
         raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
                                 "embedding)")
+    engine, opts = pending.loaded.engine, pending.opts
     db = engine.databases[opts.database]
-    ch = engine.characters[opts.character]
-    query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
-                                 db.index.database.window_config, scaled=opts.frequency_scaling,
-                                 speed=emb.speed)
-    t1 = time.perf_counter()
-    # the latency path: the index's best, never a brute-force fallback (bench_matching
-    # measures how often that differs from the exact optimum)
-    results = engine.match_query(db, query, pending.start, opts.k, exact=False,
-                                 oracle_fallback=False)
-    m = state.metrics
-    m.engine.labels(opts.database, "search").observe(time.perf_counter() - t1)
+    return query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude,
+                                engine.characters[opts.character].fps,
+                                db.index.database.window_config, scaled=opts.frequency_scaling,
+                                speed=emb.speed)
+
+
+def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results) -> dict:
+    loaded, opts = pending.loaded, pending.opts
     if not results:
         raise MatchRequestError("no_match", f"no window of {opts.database!r} is within the "
                                 "frequency ratio of this query")
-    m.cost.labels(opts.database).observe(results[0].cost["total"])
+    state.metrics.cost.labels(opts.database).observe(results[0].cost["total"])
     best = results[0]
     session = pending.session
     if session is not None:
