@@ -6,7 +6,9 @@ Starts the server (one worker) as a subprocess, then a load generator in another
 (wrk where installed, else a small asyncio + httpx loop), bounded by time: /v1/match with
 a JSON and a binary body beside /healthz at each connection count, latency with one
 connection, errors, server RSS and start-to-ready time. Source windows come from a
-synthetic biped clip (or --bvh FILE --character NAME). Goals: binary match >= 35% of
+synthetic biped clip (or --bvh FILE --character NAME): --windows distinct windows along the
+clip (default 32), posted in turn, so that a round of concurrent requests holds different
+queries as in a game (--windows 1 posts one window again and again: warmer caches). Goals: binary match >= 35% of
 /healthz, JSON >= 10%, binary p50 <= 1 ms and p99 <= 3 ms, RSS <= 500 MB, ready <= 3 s.
 The numbers are indicative where other processes share the cores.
 """
@@ -31,14 +33,16 @@ import numpy as np
 LOADGEN = r'''
 import asyncio, json, sys, time
 import httpx
-url, method, ctype, body_path, conns, duration = sys.argv[1:7]
-body = open(body_path, "rb").read() if body_path != "-" else None
+url, method, ctype, body_paths, conns, duration = sys.argv[1:7]
+bodies = [open(p, "rb").read() for p in body_paths.split(",")] if body_paths != "-" else [None]
 conns, duration = int(conns), float(duration)
-lat, errors = [], 0
+lat, errors, sent = [], 0, 0
 async def worker(client, stop):
-    global errors
+    global errors, sent
     while time.perf_counter() < stop:
         t = time.perf_counter()
+        body = bodies[sent % len(bodies)]
+        sent += 1
         try:
             r = await client.request(method, url, content=body, headers={"content-type": ctype})
             if r.status_code != 200:
@@ -65,6 +69,19 @@ wrk.headers["Content-Type"] = "{ctype}"
 {body}
 """
 
+WRK_BODIES = """
+local bodies, n = {{}}, 0
+for i, path in ipairs({{{paths}}}) do
+  local f = io.open(path, "rb")
+  bodies[i] = f:read("*all")
+  f:close()
+end
+request = function()
+  n = n % #bodies + 1
+  return wrk.format(nil, nil, nil, bodies[n])
+end
+"""
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -86,11 +103,10 @@ def _ms(text: str) -> float:
     return value * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
 
 
-def run_wrk(url: str, method: str, ctype: str, body: Path | None, conns: int, duration: float,
+def run_wrk(url: str, method: str, ctype: str, bodies: list[Path], conns: int, duration: float,
             tmp: Path) -> dict:
     script = tmp / f"wrk-{method}-{conns}-{ctype.replace('/', '_')}.lua"
-    body_lua = (f'local f = io.open("{body}", "rb")\nwrk.body = f:read("*all")\nf:close()'
-                if body else "")
+    body_lua = (WRK_BODIES.format(paths=", ".join(f'"{b}"' for b in bodies)) if bodies else "")
     script.write_text(WRK_LUA.format(method=method, ctype=ctype, body=body_lua))
     out = subprocess.run(["wrk", "-t1", f"-c{conns}", f"-d{duration:g}s", "--latency",
                           "-s", str(script), url], capture_output=True, text=True,
@@ -106,17 +122,17 @@ def run_wrk(url: str, method: str, ctype: str, body: Path | None, conns: int, du
             "p99_ms": _ms(lat["99"]) if "99" in lat else float("nan")}
 
 
-def run_httpx(url: str, method: str, ctype: str, body: Path | None, conns: int, duration: float,
+def run_httpx(url: str, method: str, ctype: str, bodies: list[Path], conns: int, duration: float,
               tmp: Path) -> dict:
     out = subprocess.run([sys.executable, "-c", LOADGEN, url, method, ctype,
-                          str(body) if body else "-", str(conns), str(duration)],
+                          ",".join(map(str, bodies)) or "-", str(conns), str(duration)],
                          capture_output=True, text=True, timeout=duration + 60)
     if out.returncode:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def source_window(args, tmp: Path) -> tuple[str, np.ndarray, float]:
+def source_windows(args, tmp: Path) -> tuple[str, list[np.ndarray], float]:
     from phasematch.motion import read_bvh
 
     if args.bvh:
@@ -131,7 +147,10 @@ def source_window(args, tmp: Path) -> tuple[str, np.ndarray, float]:
     fps = float(motion.fps)
     positions = motion.global_positions()
     n = int(round(fps * args.window_seconds)) + 1
-    return character, positions[-n:], fps
+    if len(positions) < n:
+        raise SystemExit(f"the source clip has {len(positions)} frames, a window needs {n}")
+    ends = np.unique(np.linspace(n, len(positions), max(1, args.windows)).round().astype(int))
+    return character, [positions[e - n:e] for e in ends], fps
 
 
 def main() -> int:
@@ -143,6 +162,8 @@ def main() -> int:
     p.add_argument("--character", default=None, help="source character of --bvh")
     p.add_argument("--database", default=None, help="target database (default: another one)")
     p.add_argument("--window-seconds", type=float, default=1.0)
+    p.add_argument("--windows", type=int, default=32,
+                   help="distinct windows along the clip, posted in turn (1: the same one)")
     p.add_argument("--loadgen", choices=["auto", "wrk", "httpx"], default="auto")
     args = p.parse_args()
 
@@ -152,7 +173,7 @@ def main() -> int:
     use_wrk = args.loadgen == "wrk" or (args.loadgen == "auto" and shutil.which("wrk"))
     load = run_wrk if use_wrk else run_httpx
     tmp = Path(tempfile.mkdtemp(prefix="bench-server-"))
-    character, window, fps = source_window(args, tmp)
+    character, windows, fps = source_windows(args, tmp)
 
     port = free_port()
     base = f"http://127.0.0.1:{port}"
@@ -180,24 +201,29 @@ def main() -> int:
         database = args.database or next((d for d in info["databases"] if d != character),
                                          next(iter(info["databases"])))
         header = {"character": character, "database": database, "fps": fps}
-        json_body = tmp / "match.json"
-        json_body.write_text(json.dumps({**header, "positions": window.tolist()}))
-        bin_body = tmp / "match.bin"
-        bin_body.write_bytes(encode_match(header, window.astype(np.float32)))
-        for path, ctype in ((json_body, "application/json"), (bin_body, MEDIA_TYPE)):
+        json_bodies, bin_bodies = [], []
+        for i, window in enumerate(windows):
+            json_bodies.append(tmp / f"match-{i}.json")
+            json_bodies[-1].write_text(json.dumps({**header, "positions": window.tolist()}))
+            bin_bodies.append(tmp / f"match-{i}.bin")
+            bin_bodies[-1].write_bytes(encode_match(header, window.astype(np.float32)))
+        for path, ctype in [(b, "application/json") for b in json_bodies] + \
+                           [(b, MEDIA_TYPE) for b in bin_bodies]:
             r = httpx.post(base + "/v1/match", content=path.read_bytes(),
                            headers={"content-type": ctype})
             if r.status_code != 200:
                 raise SystemExit(f"warm-up request failed: {r.status_code} {r.text}")
+        window = windows[0]
         print(f"bundle {info['bundle'][:12]} ({args.bundle}); source {character} -> {database}, "
-              f"{len(window)} frames x {window.shape[1]} joints; JSON body "
-              f"{json_body.stat().st_size} B, binary {bin_body.stat().st_size} B; load generator "
+              f"{len(windows)} windows of {len(window)} frames x {window.shape[1]} joints, posted "
+              f"in turn; JSON body {json_bodies[0].stat().st_size} B, binary "
+              f"{bin_bodies[0].stat().st_size} B; load generator "
               f"{'wrk' if use_wrk else 'asyncio+httpx'}, {args.duration:g} s per run; "
               f"{os.cpu_count()} cores")
         print(f"start-to-ready: {ready_s:.2f} s (goal <= 3 s)")
-        cases = [("healthz", "GET", "application/json", None, base + "/healthz"),
-                 ("match json", "POST", "application/json", json_body, base + "/v1/match"),
-                 ("match binary", "POST", MEDIA_TYPE, bin_body, base + "/v1/match")]
+        cases = [("healthz", "GET", "application/json", [], base + "/healthz"),
+                 ("match json", "POST", "application/json", json_bodies, base + "/v1/match"),
+                 ("match binary", "POST", MEDIA_TYPE, bin_bodies, base + "/v1/match")]
         errors = 0
         print(f"{'':<14}{'conns':>6}{'req/s':>10}{'% healthz':>11}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
         for conns in [int(c) for c in args.connections.split(",")]:
