@@ -302,6 +302,8 @@ def _lists_bound(searches: list[_Search], lists: list[np.ndarray]) -> list[np.nd
         ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
         by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
         bound = np.maximum(bound + s0.floor, by_range)
+    if len(lists) == 1:
+        return [bound]
     ends = np.cumsum([a.size for a in lists])
     return [bound[e - a.size : e] for a, e in zip(lists, ends)]
 
@@ -503,10 +505,13 @@ def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int
 def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Search]:
     """The searches of queries of one mode, their y computed together (as _query_vector)."""
     mi = index.mode(queries[0].scaled, poses[0] is not None)
-    q = np.stack([query.window for query in queries]).astype(np.float64)
+    if len(queries) == 1:
+        q = queries[0].window[None].astype(np.float64)
+    else:
+        q = np.stack([query.window for query in queries]).astype(np.float64)
     if mi.posed:
-        j = np.stack([np.asarray(p, np.float64) for p in poses])
-        q = np.concatenate([q, j * np.sqrt(index.config.lambda_pose)], axis=1)
+        j = np.asarray(poses, dtype=np.float64) * np.sqrt(index.config.lambda_pose)
+        q = np.concatenate([q, j], axis=1)
     y = _y_make(q - mi.mean, mi.basis, mi.layout)
     if mi.fweight > 0:
         f = np.array([query.frequency for query in queries])
