@@ -254,19 +254,20 @@ class Engine:
         one length at once (frames first, the batch second), one encoder call (the server
         embeds the requests waiting together; a batch costs about what two single calls do)."""
         ch = self.character(character)
-        by_length: dict[int, list[int]] = {}
-        for i, tail in enumerate(tails):
-            by_length.setdefault(len(tail), []).append(i)
-        windows = np.empty((len(tails), ch.skeleton.n_joints * 3, ch.window), dtype=np.float32)
-        speeds = np.empty(len(tails))
-        for members in by_length.values():
-            if len(members) == 1:  # (F, J, 3) as it is: stacking costs a single window 10%
-                stacked = tails[members[0]]
-            else:
+        if len(tails) == 1:  # as it is: the bookkeeping below costs a lone window 10%
+            windows = self._velocities(ch, tails[0])[None]
+            speeds = [np.log1p(root_speed(tails[0], ch.info, ch.fps)[-ch.window:].mean() / ch.leg)]
+        else:
+            by_length: dict[int, list[int]] = {}
+            for i, tail in enumerate(tails):
+                by_length.setdefault(len(tail), []).append(i)
+            windows = np.empty((len(tails), ch.skeleton.n_joints * 3, ch.window), np.float32)
+            speeds = np.empty(len(tails))
+            for members in by_length.values():
                 stacked = np.stack([tails[i] for i in members], axis=1)  # (F, B, J, 3)
-            windows[members] = self._velocities(ch, stacked)
-            speed = root_speed(stacked, ch.info, ch.fps)[-ch.window:].mean(axis=0)  # (B,) or ()
-            speeds[members] = np.log1p(speed / ch.leg)
+                windows[members] = self._velocities(ch, stacked)
+                speed = root_speed(stacked, ch.info, ch.fps)[-ch.window:].mean(axis=0)  # (B,)
+                speeds[members] = np.log1p(speed / ch.leg)
         out = ch.encoder.encode(windows)
         half = ch.window // 2
         found = []
