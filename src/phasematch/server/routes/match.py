@@ -8,7 +8,7 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
@@ -87,7 +87,9 @@ async def post_match(request: Request) -> Response:
         body = await request.body()
     except ClientDisconnect:  # nobody is left to answer; not a server error
         return Response(status_code=400)
-    return JSONResponse(await state.matcher.submit(kind, body))
+    answer = await state.matcher.submit(kind, body)
+    # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
+    return Response(orjson.dumps(answer), media_type="application/json")
 
 
 def parse(state, kind: str, body: bytes) -> service.Pending:
