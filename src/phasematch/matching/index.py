@@ -341,7 +341,9 @@ class _Search:
         self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
         self.candidates = self.probed = 0
         self._params: dict[int, faiss.SearchParametersIVF] = {}  # by probe width
-        self._selector = None if self.everything else faiss.IDSelectorRange(self.lo, self.hi)
+        # assume_sorted: each list holds its ids ascending (added in id order), so faiss
+        # bisects a list to the range instead of testing every member
+        self._selector = None if self.everything else faiss.IDSelectorRange(self.lo, self.hi, True)
 
     def params(self, width: int) -> faiss.SearchParametersIVF:
         """Search parameters for up to width lists (rounded up to a power of two, so a
