@@ -322,3 +322,19 @@ def test_saved_files_load_without_pickle(synth, tmp_path):
         a = index_search(index, query, pose, exact=False)
         b = index_search(loaded, query, pose, exact=False)
         assert a.frame == b.frame and a.cost == b.cost
+
+
+def test_every_inverted_list_holds_its_ids_ascending(synth, tmp_path):
+    """The frequency range selector bisects each list (IDSelectorRange assume_sorted)."""
+    import faiss
+
+    _, _, index = synth
+    index_save(index, tmp_path)
+    for built in (index, index_load(tmp_path, mmap=True)):
+        for mi in built.modes.values():
+            inv = mi.ivf.invlists
+            for lst in range(mi.ivf.nlist):
+                n = inv.list_size(lst)
+                if n > 1:
+                    ids = faiss.rev_swig_ptr(inv.get_ids(lst), n)
+                    assert np.all(np.diff(ids) > 0), f"list {lst} of a {mi.scaled} index"
