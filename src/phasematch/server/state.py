@@ -3,6 +3,7 @@ the metrics. Heavy objects are created in the lifespan (see app.py), never at im
 
 from __future__ import annotations
 
+import gc
 import logging
 import secrets
 import threading
@@ -116,6 +117,16 @@ class ServerState:
     def install(self, loaded: Loaded) -> None:
         self.current = loaded  # one reference assignment: requests in flight keep the old one
         self.metrics.bundle(loaded.engine.manifest, loaded.version)
+        # What the process holds now (libraries, the bundle) leaves the collector's
+        # generations: the full collections that JSON bodies' lists trigger now and then no
+        # longer walk it (one-connection JSON p99 was 21 ms for a 2 ms p50). Unfrozen and
+        # collected first, so that a replaced bundle's cycles are freed.
+        t0 = time.perf_counter()
+        gc.unfreeze()
+        gc.collect()
+        gc.freeze()
+        log.debug("collector: %d objects frozen in %.0f ms", gc.get_freeze_count(),
+                  (time.perf_counter() - t0) * 1e3)
 
     def reload(self, path: str | Path | None = None) -> tuple[Loaded, Loaded | None]:
         """Load `path` (default: the bundle now served, re-read) and swap it in. Blocking;
