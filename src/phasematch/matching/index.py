@@ -18,12 +18,13 @@ list's frequency range.  Ids are ranks in frequency order, so the ratio <= 1.5
 exclusion is one IDSelectorRange; invalid windows are not in the index.
 
 A search takes the k smallest bounds among eligible windows of the probed
-lists, evaluates them with ``cost_terms`` (the oracle's own function and
+lists, evaluates them with ``cost_rows`` (the oracle's own arithmetic and
 tie-break) and stops once the best exact cost is <= every bound left (the
 k-th index distance + lambda2 for windows not evaluated, the list bounds for
 lists not probed).  ``index_search`` has two policies: exact=True (default,
 used by verify) always answers the oracle's optimum, proving it or asking the
-oracle; exact=False (the server) stops early for queries near the data.
+oracle; exact=False (the server) stops early for queries near the data, and
+``index_search_many`` runs it for many queries at once (the server's rounds).
 """
 
 from __future__ import annotations

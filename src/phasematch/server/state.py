@@ -91,7 +91,7 @@ class ServerState:
         self.sessions = SessionStore(settings.session_ttl_s, settings.max_sessions)
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
-        self._matcher = None  # started with the app (see matcher)
+        self._matcher = None  # the match thread, started by the first /v1/match
 
     @property
     def matcher(self):
