@@ -335,8 +335,8 @@ class _Search:
         if query.scaled:
             fi, cap = query.frequency, cfg.max_frequency_ratio
             self.f_lo, self.f_hi = fi / cap * (1 - 1e-9), fi * cap * (1 + 1e-9)
-            self.lo = int(np.searchsorted(mi.frequency, self.f_lo, "left"))
-            self.hi = int(np.searchsorted(mi.frequency, self.f_hi, "right"))
+            self.lo = int(mi.frequency.searchsorted(self.f_lo, "left"))
+            self.hi = int(mi.frequency.searchsorted(self.f_hi, "right"))
             self.everything = self.lo == 0 and self.hi == mi.frame.size
             self.floor = cfg.lambda_frequency
         self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
@@ -365,9 +365,9 @@ class _Search:
         if self.everything:
             count = mi._sizes[lists]
         else:  # needles in ascending order: numpy's binary search reuses the last position
-            order = np.argsort(lists)
-            ends = np.searchsorted(mi.keys, np.concatenate([lists[order] * n + self.lo,
-                                                            lists[order] * n + self.hi]))
+            order = lists.argsort()  # (array methods: the np.* wrappers cost a microsecond)
+            ends = mi.keys.searchsorted(np.concatenate([lists[order] * n + self.lo,
+                                                        lists[order] * n + self.hi]))
             count = np.empty(lists.size, dtype=np.int64)
             count[order] = ends[lists.size :] - ends[: lists.size]
         keep = count > 0
@@ -435,8 +435,8 @@ class _Search:
             if best <= min(unretrieved, unprobed):
                 self.probed = probed
                 return True, rounds, k
-            add = np.flatnonzero(left & (lb < best))
-            add = add[np.argsort(lb[add], kind="stable")][: max(0, max_probe - probed)]
+            add = (left & (lb < best)).nonzero()[0]
+            add = add[lb[add].argsort(kind="stable")][: max(0, max_probe - probed)]
             left[add] = False
             probed += add.size
             if best > unretrieved and k < k_max:  # more of every probed list
@@ -501,7 +501,7 @@ def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int
     """The nearest lists holding nprobe lists' worth of eligible windows (the lists nearest
     a start pose may hold few windows of an eligible frequency)."""
     mi = search.mi
-    first = int(np.searchsorted(np.cumsum(count), nprobe * mi.frame.size / mi.ivf.nlist)) + 1
+    first = int(count.cumsum().searchsorted(nprobe * mi.frame.size / mi.ivf.nlist)) + 1
     return min(first, count.size, max(max_probe, nprobe))
 
 
@@ -589,8 +589,8 @@ def index_search_many(
             more = []
             for n, s, lb in zip(near_data, checked, bounds):
                 left = np.arange(lb.size) >= firsts[n]
-                add = np.flatnonzero(left & (lb < s.best[0]))
-                add = add[np.argsort(lb[add], kind="stable")][:check]
+                add = (left & (lb < s.best[0])).nonzero()[0]
+                add = add[lb[add].argsort(kind="stable")][:check]
                 more.append(s.retrieve(lists[n][add], k)[0] if add.size else np.empty(0, np.int64))
                 s.probed += add.size
             _score(checked, more)
