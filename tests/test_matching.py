@@ -59,7 +59,7 @@ def test_exact_search_always_equals_the_oracle(synth):
 def test_searching_many_queries_at_once_answers_as_searching_each(synth, fallback):
     """The server searches a round of requests together: mixed modes, with and without a
     start pose, must give each query exactly its own index_search(exact=False) answer."""
-    s, db, index = synth
+    s, _, index = synth
     queries, poses = [], []
     for scaled, seed in ((True, 21), (False, 22)):
         q, p = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0, scaled=scaled,

@@ -371,7 +371,7 @@ def test_window_features_of_a_batch_equal_those_of_each_window(synth_dirs):
     from phasematch.motion.features import compute_features, local_velocities, root_speed
 
     data = CharacterData.load("biped", synth_dirs["biped"])
-    motion = read_bvh(sorted(synth_dirs["biped"].glob("*.bvh"))[0])
+    motion = read_bvh(min(synth_dirs["biped"].glob("*.bvh")))
     pos, info, parents = motion.global_positions(), data.info, data.skeleton.parents
     windows = [pos[s:s + 33] for s in range(0, 200, 20)]
     batch = np.stack(windows, axis=1)  # (F, B, J, 3)

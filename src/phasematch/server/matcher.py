@@ -71,7 +71,7 @@ class MatchQueue:
             try:
                 ready.append(self._parse(kind, body))
                 where.append(i)
-            except Exception as exc:  # a refused request: its error is its answer
+            except Exception as exc:  # noqa: BLE001 (a refused request: its error is its answer)
                 outcomes[i] = exc
         if ready:
             for i, outcome in zip(where, self._answer_batch(ready)):

@@ -128,7 +128,7 @@ def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exce
             m.engine.labels(pending.opts.database, "search").observe(share)
             try:
                 answers[i] = _answer(state, requests[i], embedded[i], queries[i], results)
-            except Exception as exc:  # one request's failure is its own answer
+            except Exception as exc:  # noqa: BLE001 (one request's failure is its own answer)
                 answers[i] = exc
     return answers
 
