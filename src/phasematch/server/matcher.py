@@ -74,7 +74,10 @@ class MatchQueue:
             except Exception as exc:  # noqa: BLE001 (a refused request: its error is its answer)
                 outcomes[i] = exc
         if ready:
-            for i, outcome in zip(where, self._answer_batch(ready)):
+            answers = self._answer_batch(ready)
+            if len(answers) != len(ready):
+                raise RuntimeError(f"{len(answers)} answers to {len(ready)} requests")
+            for i, outcome in zip(where, answers):
                 outcomes[i] = outcome
         self._deliver(batch, outcomes)
 
