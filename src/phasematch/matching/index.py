@@ -309,25 +309,16 @@ def _lists_bound(searches: list[_Search], lists: list[np.ndarray]) -> list[np.nd
     return [bound[e - a.size : e] for a, e in zip(lists, ends)]
 
 
-def _query_vector(mi: ModeIndex, config: MatchConfig, query: Query, start_pose) -> np.ndarray:
-    q = query.window.astype(np.float64)
-    if mi.posed:
-        q = np.concatenate([q, np.asarray(start_pose, np.float64) * np.sqrt(config.lambda_pose)])
-    y = _y_make((q - mi.mean)[None], mi.basis, mi.layout)[0]
-    if mi.fweight > 0:
-        y = np.append(y, mi.fweight * np.log(query.frequency))
-    return y
-
-
 class _Search:
     """One query's search state: the eligible id range, the best exact cost so far."""
 
-    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray | None = None):
+    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray):
+        """y: the query's index vector (see _searches)."""
         db, cfg = index.database, index.config
         self.index, self.query, self.start_pose = index, query, start_pose
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
-        self.y = _query_vector(mi, cfg, query, start_pose) if y is None else y
+        self.y = y
         self.y32 = self.y.astype(np.float32)
         self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
@@ -506,7 +497,8 @@ def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int
 
 
 def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Search]:
-    """The searches of queries of one mode, their y computed together (as _query_vector)."""
+    """The searches of queries of one mode, their index vectors y (the module docstring's y
+    of [Q, sqrt(l1) J]) computed together."""
     mi = index.mode(queries[0].scaled, poses[0] is not None)
     if len(queries) == 1:
         q = queries[0].window[None].astype(np.float64)
@@ -647,7 +639,7 @@ def index_search(
                                  oracle_fallback=oracle_fallback,
                                  traces=None if trace is None else [trace])[0]
     _query_check(index.database, query, start_pose)
-    search = _Search(index, query, start_pose)
+    search = _searches(index, [query], [start_pose])[0]
     if search.lo >= search.hi:
         return None
     lists, count = _candidate_lists(search, None, None)
