@@ -234,11 +234,6 @@ class Engine:
             positions = resample_positions(positions, fps, ch.fps)
         return positions[-min(len(positions), ch.window + 2):]
 
-    def velocity_window(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
-        """Global positions (F, J, 3) at `fps` -> the raw (C, T) velocity window ending now."""
-        return self._velocities(self.character(character),
-                                self.window_tail(character, positions, fps))
-
     @staticmethod
     def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
         """(F, ..., J, 3) positions -> (..., C, T) raw velocity windows (float32)."""

@@ -179,14 +179,6 @@ def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results
     }
 
 
-def match(state: ServerState, opts: MatchOptions, positions: np.ndarray) -> dict:
-    """One request alone (match_prepare, then match_batch of one)."""
-    answer = match_batch(state, [match_prepare(state, opts, positions)])[0]
-    if isinstance(answer, Exception):
-        raise answer
-    return answer
-
-
 def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,
           joints: list[str] | None) -> dict:
     loaded = state.current
