@@ -13,6 +13,7 @@ from phasematch.matching import (
     build_database,
     build_index,
     build_windows,
+    cost_terms,
     index_load,
     index_save,
     index_search,
@@ -24,6 +25,7 @@ from phasematch.matching import (
     query_from_embedding,
     query_from_sequence,
 )
+from phasematch.matching.cost import cost_rows
 from phasematch.matching.synthetic import synthetic_database, synthetic_queries
 
 
@@ -78,6 +80,24 @@ def test_searching_many_queries_at_once_answers_as_searching_each(synth, fallbac
         assert trace == alone_trace and trace["nprobe"] > 0
     with pytest.raises(ValueError, match="start poses"):
         index_search_many(index, queries, poses[:-1])
+
+
+def test_searches_in_several_threads_answer_as_one_thread(synth):
+    """Each thread reuses its own faiss parameters (their frequency range is set before
+    each scan): searches running at once must not see each other's range."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    s, _, index = synth
+    groups = [synthetic_queries(s.amplitude, s.frequency, s.pose, 30, fps=30.0, seed=seed)[0]
+              for seed in (31, 32, 33, 34)]
+    alone = [[index_search(index, q, None, exact=False).frame for q in qs] for qs in groups]
+
+    def search(qs):
+        return [m.frame for _ in range(5) for m in index_search_many(index, qs, None)]
+
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(search, groups))
+    assert together == [frames * 5 for frames in alone]
 
 
 def test_invalid_windows_and_far_frequencies_are_never_returned(synth):
@@ -206,6 +226,30 @@ def test_index_and_oracle_give_one_frame_the_same_cost_to_the_bit(synth):
             assert (got.phase_cost, got.pose_cost, got.frequency_cost) == (
                 want.phase_cost, want.pose_cost, want.frequency_cost)
 
+
+
+@pytest.mark.parametrize("counts", [[5, 5, 5], [3, 0, 7, 1], [0, 0, 4]])
+def test_grouped_costs_equal_each_querys_own_to_the_bit(synth, counts):
+    """The server scores a round's candidates in one cost_rows call (rows grouped by
+    query, equal groups or not): every row's terms must be those of cost_terms alone."""
+    s, db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, len(counts), fps=30.0,
+                                       seed=23)
+    rng = np.random.default_rng(5)
+    frames = [rng.choice(db.frequency.size, size=c, replace=False) for c in counts]
+    rows = np.concatenate(frames)
+    grouped = cost_rows(np.stack([q.window for q in queries]),
+                        np.array([q.frequency for q in queries]), True, np.stack(poses),
+                        db.cycle.vectors[rows], db.pose[rows], db.frequency[rows],
+                        index.config, counts=np.array(counts))
+    start = 0
+    for q, pose, f in zip(queries, poses, frames):
+        alone = cost_terms(q, pose, db.cycle.vectors[f], db.pose[f], db.frequency[f],
+                           index.config)
+        for got, want in zip(grouped, alone):
+            assert np.array_equal(got[start : start + f.size], want)
+        start += f.size
+    assert grouped[0].shape == (rows.size,) and (grouped[1] > 0).all()
 
 @pytest.mark.parametrize("scaled", [True, False])
 def test_the_screened_oracle_equals_plain_brute_force(synth, scaled):

@@ -143,24 +143,46 @@ def cost_rows(
     poses: np.ndarray,
     frequency: np.ndarray,
     config: MatchConfig,
+    counts: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """cost_terms with the query's window (D,) or one per row (n, D), its frequency () or
-    (n,) and its start pose (J,), (n, J) or None: the same arithmetic row by row."""
-    q = np.asarray(window).astype(np.float64)
-    phase = np.square(vectors.astype(np.float64) - q).sum(axis=1)
+    """cost_terms with the query's window (D,), or several queries' windows (G, D) with
+    counts (G,): the first counts[0] rows against query 0, the next counts[1] against
+    query 1, ...; query_frequency () or (G,) and start_pose (J,), (G, J) or None alike.
+    The same arithmetic row by row whatever the grouping."""
+    phase = _square_distances(vectors, window, counts)
     if start_pose is None:
         pose = np.zeros_like(phase)
     else:
-        j = np.asarray(start_pose, dtype=np.float64)
-        pose = config.lambda_pose * np.square(poses.astype(np.float64) - j).sum(axis=1)
+        pose = config.lambda_pose * _square_distances(poses, start_pose, counts)
     if scaled:
-        ratio = np.maximum(query_frequency / frequency, frequency / query_frequency)
+        fq = np.asarray(query_frequency, dtype=np.float64)
+        if counts is not None:
+            fq = np.repeat(fq, counts)
+        ratio = np.maximum(fq / frequency, frequency / fq)
         freq = config.lambda_frequency * ratio
         eligible = ratio <= config.max_frequency_ratio
     else:
         freq = np.zeros_like(phase)
         eligible = np.ones(phase.shape, dtype=bool)
     return phase, pose, freq, eligible
+
+
+def _square_distances(rows: np.ndarray, q, counts: np.ndarray | None) -> np.ndarray:
+    """sum((rows - q)^2, axis=1) in float64; q (D,), or (G, D) against groups of counts
+    rows. In place on one float64 copy of rows (the server scores a thousand rows a round:
+    per-row copies of the queries and temporaries cost more than the arithmetic)."""
+    d = rows.astype(np.float64)  # always a copy
+    q = np.asarray(q, dtype=np.float64)
+    if counts is None:
+        d -= q
+    elif counts.size and counts[0] > 0 and (counts == counts[0]).all():
+        groups = d.reshape(counts.size, int(counts[0]), d.shape[1])  # a view of d
+        groups -= q[:, None, :]
+    else:
+        for g, (start, stop) in enumerate(zip(np.cumsum(counts) - counts, np.cumsum(counts))):
+            d[start:stop] -= q[g]
+    np.square(d, out=d)
+    return d.sum(axis=1)
 
 
 def match_playback(frame: int, cycle_frames: float, query_frames: float) -> tuple[float, np.ndarray]:

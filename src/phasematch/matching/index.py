@@ -30,6 +30,7 @@ oracle; exact=False (the server) stops early for queries near the data, and
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -82,6 +83,8 @@ class ModeIndex:
     norm_max: float  # max |y| over the database, sets the rounding tolerance
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
     _sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
+    # per thread: faiss search parameters, reused (see _Search.params)
+    _params: threading.local = field(init=False, repr=False, default_factory=threading.local)
 
     def __post_init__(self) -> None:
         n = max(self.frame.size, 1)
@@ -332,22 +335,28 @@ class _Search:
             self.floor = cfg.lambda_frequency
         self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
         self.candidates = self.probed = 0
-        self._params: dict[int, faiss.SearchParametersIVF] = {}  # by probe width
-        # assume_sorted: each list holds its ids ascending (added in id order), so faiss
-        # bisects a list to the range instead of testing every member
-        self._selector = None if self.everything else faiss.IDSelectorRange(self.lo, self.hi, True)
 
     def params(self, width: int) -> faiss.SearchParametersIVF:
-        """Search parameters for up to width lists (rounded up to a power of two, so a
-        query builds one or two: each setattr through faiss's wrapper costs microseconds)."""
-        width = min(1 << max(0, int(width) - 1).bit_length(), self.mi.ivf.nlist)
-        params = self._params.get(width)
-        if params is None:
-            params = faiss.SearchParametersIVF()
+        """Search parameters for up to width lists, with this search's id range set: objects
+        of the mode index's, one per thread and width (at least 64 lists, else a power of
+        two), reused (creating one and setting its selector through faiss's wrapper cost
+        12 us, a tenth of a server query's search)."""
+        mi = self.mi
+        width = min(max(64, 1 << max(0, int(width) - 1).bit_length()), mi.ivf.nlist)
+        cache = mi._params.__dict__.setdefault("by_width", {})
+        entry = cache.get((width, self.everything))
+        if entry is None:
+            params, selector = faiss.SearchParametersIVF(), None
             params.nprobe = width
-            if self._selector is not None:
-                params.sel = self._selector  # the wrapper keeps the selector alive
-            self._params[width] = params
+            if not self.everything:
+                # assume_sorted: each list holds its ids ascending (added in id order), so
+                # faiss bisects a list to the range instead of testing every member
+                selector = faiss.IDSelectorRange(0, 1, True)
+                params.sel = selector  # the wrapper keeps the selector alive
+            entry = cache[(width, self.everything)] = (params, selector)
+        params, selector = entry
+        if selector is not None:
+            selector.imin, selector.imax = self.lo, self.hi
         return params
 
     def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -355,12 +364,20 @@ class _Search:
         mi, n = self.mi, self.mi.frame.size
         if self.everything:
             count = mi._sizes[lists]
-        else:  # needles in ascending order: numpy's binary search reuses the last position
-            order = lists.argsort()  # (array methods: the np.* wrappers cost a microsecond)
-            ends = mi.keys.searchsorted(np.concatenate([lists[order] * n + self.lo,
-                                                        lists[order] * n + self.hi]))
-            count = np.empty(lists.size, dtype=np.int64)
-            count[order] = ends[lists.size :] - ends[: lists.size]
+        else:
+            # A list's members lie in [fmin, fmax]: lists wholly inside the query's range
+            # hold all theirs, lists outside none; the keys are searched only for the few
+            # lists that straddle an end (the search was a fifth of a server query's)
+            fmin, fmax = mi.fmin[lists], mi.fmax[lists]
+            inside = (fmin >= self.f_lo) & (fmax <= self.f_hi)
+            count = np.where(inside, mi._sizes[lists], 0)
+            edge = (~inside & (fmax >= self.f_lo) & (fmin <= self.f_hi)).nonzero()[0]
+            if edge.size:
+                at = lists[edge]
+                order = at.argsort()  # ascending needles: numpy's bisection reuses the last
+                ends = mi.keys.searchsorted(np.concatenate([at[order] * n + self.lo,
+                                                            at[order] * n + self.hi]))
+                count[edge[order]] = ends[edge.size :] - ends[: edge.size]
         keep = count > 0
         return lists[keep], count[keep]
 
@@ -460,13 +477,12 @@ def _score(searches: list[_Search], found: list[np.ndarray]) -> None:
                                    db.frequency[f], cfg))
         return
     frames = np.concatenate(found)
-    owner = np.repeat(np.arange(len(searches)), sizes)
-    window = np.stack([s.query.window for s in searches])[owner]
-    freq = np.array([s.query.frequency for s in searches])[owner]
+    window = np.stack([s.query.window for s in searches])
+    freq = np.array([s.query.frequency for s in searches])
     pose = None if s0.start_pose is None else np.stack(
-        [np.asarray(s.start_pose, dtype=np.float64) for s in searches])[owner]
+        [np.asarray(s.start_pose, dtype=np.float64) for s in searches])
     terms = cost_rows(window, freq, s0.query.scaled, pose, s0.windows.vectors[frames],
-                      db.pose[frames], db.frequency[frames], cfg)
+                      db.pose[frames], db.frequency[frames], cfg, counts=np.array(sizes))
     ends = np.cumsum(sizes)
     for s, f, lo, hi in zip(searches, found, ends - sizes, ends):
         if f.size:
