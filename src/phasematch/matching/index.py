@@ -364,20 +364,12 @@ class _Search:
         mi, n = self.mi, self.mi.frame.size
         if self.everything:
             count = mi._sizes[lists]
-        else:
-            # A list's members lie in [fmin, fmax]: lists wholly inside the query's range
-            # hold all theirs, lists outside none; the keys are searched only for the few
-            # lists that straddle an end (the search was a fifth of a server query's)
-            fmin, fmax = mi.fmin[lists], mi.fmax[lists]
-            inside = (fmin >= self.f_lo) & (fmax <= self.f_hi)
-            count = np.where(inside, mi._sizes[lists], 0)
-            edge = (~inside & (fmax >= self.f_lo) & (fmin <= self.f_hi)).nonzero()[0]
-            if edge.size:
-                at = lists[edge]
-                order = at.argsort()  # ascending needles: numpy's bisection reuses the last
-                ends = mi.keys.searchsorted(np.concatenate([at[order] * n + self.lo,
-                                                            at[order] * n + self.hi]))
-                count[edge[order]] = ends[edge.size :] - ends[: edge.size]
+        else:  # needles in ascending order: numpy's binary search reuses the last position
+            order = lists.argsort()  # (array methods: the np.* wrappers cost a microsecond)
+            ends = mi.keys.searchsorted(np.concatenate([lists[order] * n + self.lo,
+                                                        lists[order] * n + self.hi]))
+            count = np.empty(lists.size, dtype=np.int64)
+            count[order] = ends[lists.size :] - ends[: lists.size]
         keep = count > 0
         return lists[keep], count[keep]
 
@@ -593,13 +585,12 @@ def index_search_many(
         far = set(live) - {live[n] for n in near_data}
         if near_data and check > 0:
             checked = [searches[live[n]] for n in near_data]
-            bounds = _lists_bound(checked, [lists[n] for n in near_data])
+            unprobed = [lists[n][firsts[n] :] for n in near_data]
             more = []
-            for n, s, lb in zip(near_data, checked, bounds):
-                left = np.arange(lb.size) >= firsts[n]
-                add = (left & (lb < s.best[0])).nonzero()[0]
+            for s, left, lb in zip(checked, unprobed, _lists_bound(checked, unprobed)):
+                add = (lb < s.best[0]).nonzero()[0]
                 add = add[lb[add].argsort(kind="stable")][:check]
-                more.append(s.retrieve(lists[n][add], k)[0] if add.size else np.empty(0, np.int64))
+                more.append(s.retrieve(left[add], k)[0] if add.size else np.empty(0, np.int64))
                 s.probed += add.size
             _score(checked, more)
         for n, j in enumerate(live):
