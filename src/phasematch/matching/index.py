@@ -62,6 +62,12 @@ __all__ = [
 FORMAT_VERSION = 2
 _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (False, True),
           "fixed": (False, False)}
+# The lazy search's check round (see index_search_many): at most this many more lists, by
+# mode (frequency scaling, start pose), when a search names no ``check``. One-cycle windows
+# without a pose cluster tightly: on bench_build's real queries (human -> dog and dog ->
+# dog) the check never changed their answer, at a third of their search time. Fixed-length
+# windows (several cycles) and pose terms need it: without it agreement fell to 93-99%.
+CHECK_LISTS = {(True, True): 16, (True, False): 0, (False, True): 16, (False, False): 16}
 
 
 @dataclass(eq=False)
@@ -533,7 +539,7 @@ def index_search_many(
     max_probe: int = 48,
     k_max: int = 1024,
     max_rounds: int = 8,
-    check: int = 16,
+    check: int | None = None,
     oracle_fallback: bool = True,
     traces: list[dict] | None = None,
 ) -> list[Match | None]:
@@ -542,8 +548,8 @@ def index_search_many(
 
     Per query: the ``near`` lists nearest it, the first round over those holding nprobe
     lists' worth of eligible windows; when no other window of those lists can beat the
-    best (queries near the data), up to ``check`` more of the near lists whose bound is
-    below the best, and done.  Otherwise (k too small for the query) index_search's
+    best (queries near the data), up to ``check`` (default: CHECK_LISTS of the mode) more
+    of the near lists whose bound is below the best, and done.  Otherwise (k too small for the query) index_search's
     rounds: the lists whose bound is below the best, a larger k, then (oracle_fallback)
     the oracle.  ``traces``: one dict per query, as index_search's trace.
     """
@@ -555,9 +561,10 @@ def index_search_many(
         _query_check(index.database, query, pose)
         groups.setdefault((query.scaled, pose is not None), []).append(i)
     out: list[Match | None] = [None] * len(queries)
-    for members in groups.values():
+    for mode, members in groups.items():
         searches = _searches(index, [queries[i] for i in members], [poses[i] for i in members])
         mi = searches[0].mi
+        budget = CHECK_LISTS[mode] if check is None else check
         width = min(mi.ivf.nlist, max(near, nprobe))
         y32 = np.stack([s.y32 for s in searches]) if len(searches) > 1 else searches[0].y32[None]
         # below 20 queries faiss computes each distance directly: the same for any batch
@@ -583,13 +590,13 @@ def index_search_many(
         # near the data: no other window of the first round's lists can beat the best
         near_data = [n for n, j in enumerate(live) if searches[j].best[0] <= rests[n]]
         far = set(live) - {live[n] for n in near_data}
-        if near_data and check > 0:
+        if near_data and budget > 0:
             checked = [searches[live[n]] for n in near_data]
             unprobed = [lists[n][firsts[n] :] for n in near_data]
             more = []
             for s, left, lb in zip(checked, unprobed, _lists_bound(checked, unprobed)):
                 add = (lb < s.best[0]).nonzero()[0]
-                add = add[lb[add].argsort(kind="stable")][:check]
+                add = add[lb[add].argsort(kind="stable")][:budget]
                 more.append(s.retrieve(left[add], k)[0] if add.size else np.empty(0, np.int64))
                 s.probed += add.size
             _score(checked, more)
@@ -620,7 +627,7 @@ def index_search(
     max_probe: int = 48,
     k_max: int = 1024,
     max_rounds: int = 8,
-    check: int = 16,
+    check: int | None = None,
     oracle_fallback: bool = True,
     trace: dict | None = None,
 ) -> Match | None:
