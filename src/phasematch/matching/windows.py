@@ -228,11 +228,14 @@ def query_from_embedding(
     speed: the query's body speed (see WindowConfig.speed_weight), when the windows
     carry one.
     """
-    f = float(frequency_clamp(frequency, config))
+    f = min(max(float(frequency), config.min_hz), config.max_hz)  # frequency_clamp, on a float
     n = config.count(scaled)
-    s = np.arange(n) / n
     span = 1.0 if scaled else f * config.fixed_seconds
-    p = manifold_point(phase + span * s, np.broadcast_to(amplitude, (s.size, *np.shape(amplitude))))
+    a = 2 * np.pi * (phase + span * (np.arange(n) / n))
+    amp = np.asarray(amplitude, dtype=np.float64)
+    # manifold_point of every sample, (N, L), without broadcasting A to (N, L, 2) (the server
+    # builds a query per request)
+    p = np.multiply.outer(np.cos(a), amp[:, 0]) + np.multiply.outer(np.sin(a), amp[:, 1])
     frames = fps / f if scaled else config.fixed_seconds * fps
     window = _with_speed((p * config.scale(scaled)).reshape(-1).astype(np.float32), speed, config)
     return Query(window=window, frequency=f, frames=float(frames), scaled=scaled, extrapolated=True)

@@ -44,6 +44,7 @@ class Metrics:
                                    "when the served bundle was loaded", registry=r)
         self.reloads = Counter("phasematch_reloads", "bundle reloads", ["outcome"], registry=r)
         self._children: dict[tuple, tuple] = {}
+        self._labelled: dict[tuple, object] = {}
 
     def bundle(self, manifest: dict, version: str) -> None:
         self.bundle_info.info({"hash": str(version), "format": str(manifest.get("format", "")),
@@ -59,6 +60,14 @@ class Metrics:
             self._children[key] = pair
         pair[0].inc()
         pair[1].observe(seconds)
+
+    def labelled(self, metric, *values: str):
+        """metric.labels(*values), cached (the match thread observes three per request)."""
+        key = (id(metric), values)  # the metrics live as long as self
+        child = self._labelled.get(key)
+        if child is None:
+            child = self._labelled[key] = metric.labels(*values)
+        return child
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

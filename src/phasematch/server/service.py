@@ -26,7 +26,10 @@ def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
         raise MatchRequestError("bad_joints", f"joint names do not match the skeleton of "
                                 f"{character!r} ({ch.skeleton.n_joints} joints: "
                                 f"{', '.join(ch.skeleton.names[:4])}, ...)")
-    if positions.size and np.isfinite(positions).all() and np.abs(positions).max() > MAX_ABS_POSITION:
+    # one pass: NaN or infinity gives a largest magnitude that is not finite, which
+    # Engine.window_tail refuses as not_finite
+    largest = float(np.abs(positions).max()) if positions.size else 0.0
+    if MAX_ABS_POSITION < largest < np.inf:
         raise MatchRequestError("out_of_range", f"positions exceed {MAX_ABS_POSITION:g} in magnitude")
 
 
@@ -106,7 +109,7 @@ def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exce
         share = (time.perf_counter() - t0) / len(members)
         m.batch.observe(len(members))
         for i in members:
-            m.engine.labels(requests[i].opts.database, "embed").observe(share)
+            m.labelled(m.engine, requests[i].opts.database, "embed").observe(share)
     queries: dict[int, object] = {}
     for i, emb in embedded.items():
         try:
@@ -125,7 +128,7 @@ def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exce
                                      [requests[i].opts.k for i in members], oracle_fallback=False)
         share = (time.perf_counter() - t1) / len(members)
         for i, results in zip(members, found):
-            m.engine.labels(pending.opts.database, "search").observe(share)
+            m.labelled(m.engine, pending.opts.database, "search").observe(share)
             try:
                 answers[i] = _answer(state, requests[i], embedded[i], queries[i], results)
             except Exception as exc:  # noqa: BLE001 (one request's failure is its own answer)
@@ -159,7 +162,7 @@ def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results
     if not results:
         raise MatchRequestError("no_match", f"no window of {opts.database!r} is within the "
                                 "frequency ratio of this query")
-    state.metrics.cost.labels(opts.database).observe(results[0].cost["total"])
+    state.metrics.labelled(state.metrics.cost, opts.database).observe(results[0].cost["total"])
     best = results[0]
     session = pending.session
     if session is not None:
@@ -185,7 +188,7 @@ def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,
     check_positions(loaded, character, positions, joints)
     t0 = time.perf_counter()
     emb = loaded.engine.embed(character, positions, fps)
-    state.metrics.engine.labels("-", "embed").observe(time.perf_counter() - t0)
+    state.metrics.labelled(state.metrics.engine, "-", "embed").observe(time.perf_counter() - t0)
     values = [emb.phase, emb.phase_now, emb.frequency]
     if not (np.isfinite(values).all() and np.isfinite(emb.amplitude).all()
             and np.isfinite(emb.manifold).all()):
