@@ -151,6 +151,19 @@ def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_posit
         assert "phasematch_match_batch_size_count" in c.get("/metrics").text
 
 
+def test_match_is_served_by_its_plain_route_first_and_still_documented():
+    """POST /v1/match skips FastAPI's route machinery (server throughput): the plain route
+    must come first, and the schema must still describe both bodies."""
+    from phasematch.server.app import create_app
+    from phasematch.server.settings import Settings
+
+    app = create_app(Settings())
+    first = app.router.routes[0]
+    assert (first.path, first.methods, first.include_in_schema) == ("/v1/match", {"POST"}, False)
+    content = app.openapi()["paths"]["/v1/match"]["post"]["requestBody"]["content"]
+    assert set(content) == {"application/json", MEDIA_TYPE}
+
+
 def test_embed_returns_phase_frequency_code_amplitude_and_manifold(api, biped_positions):
     r = api.post("/v1/embed", json={"character": "biped", "fps": 30,
                                     "positions": window(biped_positions, 60).tolist()})

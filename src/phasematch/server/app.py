@@ -13,7 +13,7 @@ from fastapi import FastAPI
 from phasematch.server.errors import install_handlers
 from phasematch.server.metrics import Metrics
 from phasematch.server.middleware import Guard
-from phasematch.server.routes import api_router, health
+from phasematch.server.routes import api_router, health, match
 from phasematch.server.schemas import MatchRequest
 from phasematch.server.settings import Settings
 from phasematch.server.state import ServerState
@@ -48,6 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(api_router)
     app.include_router(health.router)
+    # the hot route served first, without FastAPI's machinery (see serving_route)
+    app.router.routes.insert(0, match.serving_route(api_router.prefix + match.router.prefix))
     app.add_middleware(Guard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     app.openapi = _openapi_with_match_request(app)
     return app

@@ -11,6 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
+from starlette.routing import Route
 
 from phasematch.server import binary, service
 from phasematch.server.errors import ApiError
@@ -90,6 +91,22 @@ async def post_match(request: Request) -> Response:
     answer = await state.matcher.submit(kind, body)
     # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
     return Response(orjson.dumps(answer), media_type="application/json")
+
+
+class _PlainRoute(Route):
+    async def handle(self, scope, receive, send):
+        scope["route"] = self  # FastAPI's router sets it for its own routes only (Guard's label)
+        await super().handle(scope, receive, send)
+
+
+def serving_route(path: str) -> Route:
+    """POST /v1/match as a plain Starlette route, which app.py puts ahead of the API routes:
+    FastAPI's route machinery around the same endpoint (dependencies, response handling)
+    cost the event loop about a third of its time per match request, and the match thread
+    waits for the event loop's turn of the GIL (binary throughput at 64 connections rose
+    by 10-30%). The APIRoute above stays: it documents the route in the OpenAPI schema, and
+    both run post_match, so errors and answers are the same."""
+    return _PlainRoute(path, post_match, methods=["POST"], include_in_schema=False)
 
 
 def parse(state, kind: str, body: bytes) -> service.Pending:
