@@ -8,6 +8,7 @@ knows about HTTP.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -95,7 +96,7 @@ class Database:
 
     def locate(self, frame: float) -> tuple[int, float]:
         """Global database frame -> (clip index, frame within the clip)."""
-        c = int(np.searchsorted(self.clip_starts, int(np.floor(frame)), side="right") - 1)
+        c = int(self.clip_starts.searchsorted(math.floor(frame), side="right")) - 1
         return c, float(frame - self.clip_starts[c])
 
     def global_frame(self, clip: int, frame: float) -> float:

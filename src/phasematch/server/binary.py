@@ -51,5 +51,7 @@ def decode_match(body: bytes) -> tuple[BinaryHeader, np.ndarray]:
     if len(data) != want:
         raise ApiError(400, "bad_binary", f"expected {want} bytes of float32 positions for "
                        f"{header.frames} frames x {header.joint_count} joints x 3, got {len(data)}")
-    positions = np.frombuffer(data, dtype="<f4").reshape(header.frames, header.joint_count, 3)
-    return header, positions
+    # float64 now: the header's length leaves the floats unaligned, which slows every numpy
+    # pass over them, and the engine computes in float64 anyway
+    positions = np.frombuffer(data, dtype="<f4").astype(np.float64)
+    return header, positions.reshape(header.frames, header.joint_count, 3)

@@ -18,6 +18,8 @@ import json
 import time
 from dataclasses import dataclass
 
+import orjson
+
 from phasematch.server.errors import ApiError
 
 VERSION = 1
@@ -57,9 +59,8 @@ class TokenSigner:
         return hmac.new(self._key, payload, hashlib.sha256).digest()[:MAC_BYTES]
 
     def issue(self, c: Continuation) -> str:
-        payload = json.dumps({"v": VERSION, "b": c.bundle, "d": c.database, "c": c.character,
-                              "i": c.clip, "f": round(c.frame, 4), "t": round(c.issued, 3)},
-                             separators=(",", ":")).encode()
+        payload = orjson.dumps({"v": VERSION, "b": c.bundle, "d": c.database, "c": c.character,
+                                "i": c.clip, "f": round(c.frame, 4), "t": round(c.issued, 3)})
         return f"{_b64(payload)}.{_b64(self._mac(payload))}"
 
     def verify(self, token: str, *, bundle: str, database: str, character: str,
