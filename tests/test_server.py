@@ -151,15 +151,16 @@ def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_posit
         assert "phasematch_match_batch_size_count" in c.get("/metrics").text
 
 
-def test_match_is_served_by_its_plain_route_first_and_still_documented():
-    """POST /v1/match skips FastAPI's route machinery (server throughput): the plain route
-    must come first, and the schema must still describe both bodies."""
+def test_match_is_answered_inside_guard_ahead_of_routing_and_still_documented():
+    """POST /v1/match skips FastAPI's routing (server throughput): its endpoint must sit
+    inside Guard (body limit, metrics), and the schema must still describe both bodies."""
     from phasematch.server.app import create_app
+    from phasematch.server.middleware import Guard
+    from phasematch.server.routes.match import MatchEndpoint
     from phasematch.server.settings import Settings
 
     app = create_app(Settings())
-    first = app.router.routes[0]
-    assert (first.path, first.methods, first.include_in_schema) == ("/v1/match", {"POST"}, False)
+    assert [m.cls for m in app.user_middleware] == [Guard, MatchEndpoint]
     content = app.openapi()["paths"]["/v1/match"]["post"]["requestBody"]["content"]
     assert set(content) == {"application/json", MEDIA_TYPE}
 

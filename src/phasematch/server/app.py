@@ -48,8 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(api_router)
     app.include_router(health.router)
-    # the hot route served first, without FastAPI's machinery (see serving_route)
-    app.router.routes.insert(0, match.serving_route(api_router.prefix + match.router.prefix))
+    # POST /v1/match answered ahead of FastAPI's routing (see MatchEndpoint), inside Guard
+    app.add_middleware(match.MatchEndpoint, path=api_router.prefix + match.router.prefix)
     app.add_middleware(Guard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     app.openapi = _openapi_with_match_request(app)
     return app

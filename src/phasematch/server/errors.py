@@ -54,18 +54,24 @@ def validation_detail(errors) -> str:
     return f"{where}: {msg}{more}"
 
 
+def refusal(exc: Exception) -> tuple[int, str, str, dict | None] | None:
+    """(status, code, detail, headers) of a refused request's exception (ApiError,
+    MatchRequestError, RequestValidationError); None for any other exception."""
+    if isinstance(exc, ApiError):
+        return exc.status_code, exc.code, str(exc.detail), exc.headers
+    if isinstance(exc, MatchRequestError):
+        return 422, exc.code, exc.detail, None
+    if isinstance(exc, RequestValidationError):
+        return 422, "invalid_request", validation_detail(exc.errors()), None
+    return None
+
+
 def install_handlers(app: FastAPI) -> None:
-    @app.exception_handler(ApiError)
-    async def _api_error(request: Request, exc: ApiError):
-        return error_response(exc.status_code, exc.code, str(exc.detail), exc.headers)
+    async def _refused(request: Request, exc: Exception):
+        return error_response(*refusal(exc))
 
-    @app.exception_handler(MatchRequestError)
-    async def _engine_error(request: Request, exc: MatchRequestError):
-        return error_response(422, exc.code, exc.detail)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError):
-        return error_response(422, "invalid_request", validation_detail(exc.errors()))
+    for kind in (ApiError, MatchRequestError, RequestValidationError):
+        app.add_exception_handler(kind, _refused)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):

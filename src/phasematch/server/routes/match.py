@@ -11,10 +11,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
-from starlette.routing import Route
 
 from phasematch.server import binary, service
-from phasematch.server.errors import ApiError
+from phasematch.server.errors import ApiError, refusal
 from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, MatchPublic
 
 router = APIRouter(prefix="/match", tags=["match"])
@@ -82,31 +81,70 @@ async def post_match(request: Request) -> Response:
     # Parsing and matching run in the server's one match thread (server.matcher), in
     # arrival order, the requests waiting together embedded in one encoder call: the event
     # loop keeps reading requests meanwhile (run inline, the 64-connection p99 was 1.4 s).
-    state = request.app.state.server
     kind = request.headers.get("content-type", "application/json").split(";", 1)[0].strip().lower()
     try:
         body = await request.body()
     except ClientDisconnect:  # nobody is left to answer; not a server error
         return Response(status_code=400)
-    answer = await state.matcher.submit(kind, body)
+    return Response(await answer(request.app.state.server, kind, body),
+                    media_type="application/json")
+
+
+async def answer(state, kind: str, body: bytes) -> bytes:
+    """The JSON answer to a match body; raises what parsing or matching raised."""
     # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
-    return Response(orjson.dumps(answer), media_type="application/json")
+    return orjson.dumps(await state.matcher.submit(kind, body))
 
 
-class _PlainRoute(Route):
-    async def handle(self, scope, receive, send):
-        scope["route"] = self  # FastAPI's router sets it for its own routes only (Guard's label)
-        await super().handle(scope, receive, send)
+class MatchEndpoint:
+    """Pure ASGI middleware that answers POST /v1/match itself, ahead of FastAPI's routing.
+
+    The match thread waits for the event loop's turn of the GIL, so the event loop's time
+    per request caps the throughput: FastAPI's exception, routing and endpoint layers cost
+    it about half of its time per match request (binary throughput rose 11-25% without
+    them). app.py installs it inside Guard, whose body limit and metrics apply as before;
+    errors leave as the app's handlers write them (errors.refusal). The APIRoute above
+    documents the route in the OpenAPI schema and runs the same `answer`.
+    """
+
+    def __init__(self, app, path: str):
+        self.app, self.path = app, path
+
+    async def __call__(self, scope, receive, send):
+        if (scope["type"] != "http" or scope["method"] != "POST"
+                or scope["path"] not in (self.path, scope.get("root_path", "") + self.path)):
+            return await self.app(scope, receive, send)
+        scope["route"] = self  # Guard labels the metrics with the path (no path parameters)
+        kind = "application/json"
+        for name, value in scope["headers"]:
+            if name == b"content-type":
+                kind = value.decode("latin-1").split(";", 1)[0].strip().lower()
+                break
+        headers = [(b"content-type", b"application/json")]
+        try:
+            chunks, more = [], True
+            while more:
+                message = await receive()  # Guard's: raises ApiError past the body limit
+                if message["type"] == "http.disconnect":  # nobody is left to answer
+                    return await _send(send, 400, b"", [])
+                chunks.append(message.get("body", b""))
+                more = message.get("more_body", False)
+            status, out = 200, await answer(scope["app"].state.server, kind, b"".join(chunks))
+        except Exception as exc:
+            refused = refusal(exc)
+            if refused is None:
+                raise  # a bug: ServerErrorMiddleware answers 500
+            status, code, detail, extra = refused
+            out = orjson.dumps({"error": code, "detail": detail})
+            headers += [(k.lower().encode("latin-1"), v.encode("latin-1"))
+                        for k, v in (extra or {}).items()]
+        await _send(send, status, out, headers)
 
 
-def serving_route(path: str) -> Route:
-    """POST /v1/match as a plain Starlette route, which app.py puts ahead of the API routes:
-    FastAPI's route machinery around the same endpoint (dependencies, response handling)
-    cost the event loop about a third of its time per match request, and the match thread
-    waits for the event loop's turn of the GIL (binary throughput at 64 connections rose
-    by 10-30%). The APIRoute above stays: it documents the route in the OpenAPI schema, and
-    both run post_match, so errors and answers are the same."""
-    return _PlainRoute(path, post_match, methods=["POST"], include_in_schema=False)
+async def _send(send, status: int, body: bytes, headers: list) -> None:
+    await send({"type": "http.response.start", "status": status,
+                "headers": headers + [(b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def parse(state, kind: str, body: bytes) -> service.Pending:
