@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 from phasematch.server import binary, service
-from phasematch.server.errors import ApiError, refusal
+from phasematch.server.errors import ApiError, error_body, refusal
 from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, MatchPublic
 
 router = APIRouter(prefix="/match", tags=["match"])
@@ -81,17 +81,18 @@ async def post_match(request: Request) -> Response:
     # Parsing and matching run in the server's one match thread (server.matcher), in
     # arrival order, the requests waiting together embedded in one encoder call: the event
     # loop keeps reading requests meanwhile (run inline, the 64-connection p99 was 1.4 s).
-    kind = request.headers.get("content-type", "application/json").split(";", 1)[0].strip().lower()
     try:
         body = await request.body()
     except ClientDisconnect:  # nobody is left to answer; not a server error
         return Response(status_code=400)
-    return Response(await answer(request.app.state.server, kind, body),
-                    media_type="application/json")
+    return Response(await answer(request.app.state.server, request.headers.get("content-type"),
+                                 body), media_type="application/json")
 
 
-async def answer(state, kind: str, body: bytes) -> bytes:
-    """The JSON answer to a match body; raises what parsing or matching raised."""
+async def answer(state, content_type: str | None, body: bytes) -> bytes:
+    """The JSON answer to a match body (JSON when no Content-Type); raises what parsing or
+    matching raised."""
+    kind = (content_type or "application/json").split(";", 1)[0].strip().lower()
     # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
     return orjson.dumps(await state.matcher.submit(kind, body))
 
@@ -115,11 +116,8 @@ class MatchEndpoint:
                 or scope["path"] not in (self.path, scope.get("root_path", "") + self.path)):
             return await self.app(scope, receive, send)
         scope["route"] = self  # Guard labels the metrics with the path (no path parameters)
-        kind = "application/json"
-        for name, value in scope["headers"]:
-            if name == b"content-type":
-                kind = value.decode("latin-1").split(";", 1)[0].strip().lower()
-                break
+        content_type = next((value.decode("latin-1") for name, value in scope["headers"]
+                             if name == b"content-type"), None)
         headers = [(b"content-type", b"application/json")]
         try:
             chunks, more = [], True
@@ -129,13 +127,14 @@ class MatchEndpoint:
                     return await _send(send, 400, b"", [])
                 chunks.append(message.get("body", b""))
                 more = message.get("more_body", False)
-            status, out = 200, await answer(scope["app"].state.server, kind, b"".join(chunks))
+            status, out = 200, await answer(scope["app"].state.server, content_type,
+                                            b"".join(chunks))
         except Exception as exc:
             refused = refusal(exc)
             if refused is None:
                 raise  # a bug: ServerErrorMiddleware answers 500
             status, code, detail, extra = refused
-            out = orjson.dumps({"error": code, "detail": detail})
+            out = error_body(code, detail)
             headers += [(k.lower().encode("latin-1"), v.encode("latin-1"))
                         for k, v in (extra or {}).items()]
         await _send(send, status, out, headers)
