@@ -100,6 +100,21 @@ def test_searches_in_several_threads_answer_as_one_thread(synth):
     assert together == [frames * 5 for frames in alone]
 
 
+def test_lists_count_their_ids_in_any_range_as_a_binary_search_of_the_keys(synth):
+    """The eligible count of each list (ids in a frequency range) comes from a table of
+    counts per cell of ids plus the ids counted from the cell's start: it must equal the
+    count found by bisecting the sorted keys, at cell edges and ends too."""
+    _, _, index = synth
+    rng = np.random.default_rng(5)
+    for name in ("cycle", "cycle_pose"):
+        mi = index.modes[name]
+        n, lists = mi.frame.size, np.arange(mi.ivf.nlist)
+        cut = [0, 1, n - 1, n, mi._cell, mi._cell - 1, mi._cell + 1, *rng.integers(0, n, 50)]
+        for x in cut:
+            want = mi.keys.searchsorted(lists * n + x) - mi.keys.searchsorted(lists * n)
+            assert np.array_equal(mi._below(int(x), lists), want), (name, x)
+
+
 def test_invalid_windows_and_far_frequencies_are_never_returned(synth):
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 200, fps=30.0, seed=7)

@@ -644,3 +644,32 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
     assert out[0] == {"n": 0} and out[3] == {"n": 2} and out[4] == {"n": 4}
     assert isinstance(out[1], RuntimeError) and str(out[1]) == "odd"
     assert isinstance(out[2], ValueError) and str(out[2]) == "refused"
+
+
+def test_the_match_thread_searches_with_the_configured_faiss_threads(tmp_path, monkeypatch):
+    """OpenMP keeps its thread count per thread: the match thread must set it itself (left
+    unset, every search ran a team of one thread per core that spun between searches)."""
+    import asyncio
+
+    import faiss
+
+    from phasematch.server import service
+    from phasematch.server.metrics import Metrics
+    from phasematch.server.routes import match
+    from phasematch.server.settings import Settings
+    from phasematch.server.state import ServerState
+
+    seen = []  # no bundle: parsing and matching stand in, only the thread is under test
+    monkeypatch.setattr(match, "parse", lambda state, kind, body: body)
+    monkeypatch.setattr(service, "match_batch", lambda state, items: [
+        seen.append(faiss.omp_get_max_threads()) or {} for _ in items])
+    state = ServerState(Settings(bundle=str(tmp_path), threads=3), Metrics())
+
+    async def main():
+        try:
+            await state.matcher.submit("k", b"")
+        finally:
+            state.close()
+
+    asyncio.run(main())
+    assert seen == [3]

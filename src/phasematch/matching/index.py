@@ -89,12 +89,34 @@ class ModeIndex:
     norm_max: float  # max |y| over the database, sets the rounding tolerance
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
     _sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
+    # scaled modes, to count a list's ids below any id x (see _below): the list of every id,
+    # and per list the count below each multiple of _cell
+    _list_of: np.ndarray = field(init=False, repr=False)  # (n,) int64
+    _cell: int = field(init=False, repr=False)
+    _prefix: np.ndarray = field(init=False, repr=False)  # (n // _cell + 2, nlist) int32
     # per thread: faiss search parameters, reused (see _Search.params)
     _params: threading.local = field(init=False, repr=False, default_factory=threading.local)
 
     def __post_init__(self) -> None:
-        n = max(self.frame.size, 1)
-        self._sizes = np.bincount(np.asarray(self.keys) // n, minlength=self.ivf.nlist)
+        n, nlist = max(self.frame.size, 1), self.ivf.nlist
+        keys = np.asarray(self.keys)
+        self._sizes = np.bincount(keys // n, minlength=nlist)
+        if self.scaled:
+            self._list_of = np.empty(n, dtype=np.int64)
+            self._list_of[keys % n] = keys // n
+            self._cell = cell = max(1, -(-n // 256))  # 256 cells: a table of 1 MB at 1024 lists
+            cells = n // cell + 1
+            per_cell = np.bincount(np.arange(n) // cell * nlist + self._list_of,
+                                   minlength=cells * nlist).reshape(cells, nlist)
+            self._prefix = np.zeros((cells + 1, nlist), dtype=np.int32)
+            np.cumsum(per_cell, axis=0, out=self._prefix[1:])
+
+    def _below(self, x: int, lists: np.ndarray) -> np.ndarray:
+        """How many ids below x each of lists holds: the table's count at x's cell, plus
+        the ids from the cell's start to x (fewer than _cell) counted directly."""
+        g = x // self._cell
+        rest = np.bincount(self._list_of[g * self._cell : x], minlength=self.ivf.nlist)
+        return self._prefix[g, lists] + rest[lists]
 
 
 @dataclass(eq=False)
@@ -367,15 +389,11 @@ class _Search:
 
     def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The lists holding eligible windows (ids in [lo, hi)), and how many each."""
-        mi, n = self.mi, self.mi.frame.size
+        mi = self.mi
         if self.everything:
             count = mi._sizes[lists]
-        else:  # needles in ascending order: numpy's binary search reuses the last position
-            order = lists.argsort()  # (array methods: the np.* wrappers cost a microsecond)
-            ends = mi.keys.searchsorted(np.concatenate([lists[order] * n + self.lo,
-                                                        lists[order] * n + self.hi]))
-            count = np.empty(lists.size, dtype=np.int64)
-            count[order] = ends[lists.size :] - ends[: lists.size]
+        else:  # (a binary search of the keys per list bound cost 4x as much)
+            count = mi._below(self.hi, lists) - mi._below(self.lo, lists)
         keep = count > 0
         return lists[keep], count[keep]
 

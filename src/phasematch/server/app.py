@@ -27,9 +27,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        import faiss
-
-        faiss.omp_set_num_threads(settings.threads)
+        state.thread_setup()  # the start's self-test searches in this thread
         state.start()
         loop = asyncio.get_running_loop()
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError, AttributeError):

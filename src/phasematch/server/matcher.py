@@ -21,10 +21,12 @@ _STOP = object()
 
 
 class MatchQueue:
-    def __init__(self, parse: Callable, answer_batch: Callable, max_batch: int = 32):
+    def __init__(self, parse: Callable, answer_batch: Callable, max_batch: int = 32,
+                 setup: Callable[[], None] | None = None):
         """parse(kind, body) -> a prepared request (raises to refuse it);
-        answer_batch(list of prepared) -> list of answers or exceptions, in order."""
-        self._parse, self._answer_batch = parse, answer_batch
+        answer_batch(list of prepared) -> list of answers or exceptions, in order;
+        setup(): run first in the match thread (per-thread library settings)."""
+        self._parse, self._answer_batch, self._setup = parse, answer_batch, setup
         self.max_batch = int(max_batch)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._serve, name="phasematch-match", daemon=True)
@@ -42,6 +44,8 @@ class MatchQueue:
         self._thread.join(timeout=10)
 
     def _serve(self) -> None:
+        if self._setup is not None:
+            self._setup()
         while True:
             item = self._queue.get()
             if item is _STOP:

@@ -102,8 +102,17 @@ class ServerState:
             from phasematch.server.routes.match import parse
 
             self._matcher = MatchQueue(lambda kind, body: parse(self, kind, body),
-                                       lambda pending: service.match_batch(self, pending))
+                                       lambda pending: service.match_batch(self, pending),
+                                       setup=self.thread_setup)
         return self._matcher
+
+    def thread_setup(self) -> None:
+        """faiss's thread count, in each thread that searches: OpenMP keeps it per thread,
+        and a thread that never set it ran every search with one worker per core, which
+        waited spinning between searches (70% of one of this machine's two cores)."""
+        import faiss
+
+        faiss.omp_set_num_threads(self.settings.threads)
 
     def close(self) -> None:
         if self._matcher is not None:
