@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import faiss
 import numpy as np
 
 from phasematch.bundle import BundleError
@@ -41,7 +42,8 @@ class Loaded:
 
 def load(path: str | Path, threads: int = 1) -> Loaded:
     """Load and check a bundle (Engine verifies the checksums), then one self-test search
-    per database. Raises BundleError."""
+    per database, in this thread with `threads` faiss threads. Raises BundleError."""
+    search_threads(threads)
     engine = Engine(path, threads=threads)
     clip_ids, probes = {}, {}
     for name, db in engine.databases.items():
@@ -60,6 +62,13 @@ def load(path: str | Path, threads: int = 1) -> Loaded:
     if problem:
         raise BundleError(f"{path}: self-test failed: {problem}")
     return loaded
+
+
+def search_threads(threads: int) -> None:
+    """faiss's thread count for the calling thread. OpenMP keeps it per thread: a thread
+    that never set it searched with one worker per core, which spun between searches (70%
+    of one of the benchmark machine's two cores)."""
+    faiss.omp_set_num_threads(threads)
 
 
 def self_test(loaded: Loaded) -> str | None:
@@ -103,16 +112,8 @@ class ServerState:
 
             self._matcher = MatchQueue(lambda kind, body: parse(self, kind, body),
                                        lambda pending: service.match_batch(self, pending),
-                                       setup=self.thread_setup)
+                                       setup=lambda: search_threads(self.settings.threads))
         return self._matcher
-
-    def thread_setup(self) -> None:
-        """faiss's thread count, in each thread that searches: OpenMP keeps it per thread,
-        and a thread that never set it ran every search with one worker per core, which
-        waited spinning between searches (70% of one of this machine's two cores)."""
-        import faiss
-
-        faiss.omp_set_num_threads(self.settings.threads)
 
     def close(self) -> None:
         if self._matcher is not None:
