@@ -115,6 +115,20 @@ def test_lists_count_their_ids_in_any_range_as_a_binary_search_of_the_keys(synth
             assert np.array_equal(mi._below(int(x), lists), want), (name, x)
 
 
+def test_fixed_mode_lists_are_cut_to_about_the_list_size(synth):
+    """build_index cuts the fixed-length modes' k-means lists into lists of about
+    fixed_list_size windows (22): every id in exactly one list, no list empty."""
+    _, _, index = synth
+    for name in ("fixed", "fixed_pose"):
+        mi = index.modes[name]
+        n = mi.frame.size
+        sizes = np.bincount(mi.keys // n, minlength=mi.ivf.nlist)
+        assert np.array_equal(np.sort(mi.keys % n), np.arange(n)), name
+        assert (sizes > 0).all() and sizes.sum() == n, name
+        assert 11 <= np.median(sizes) <= 33, (name, np.median(sizes))
+        assert mi.ivf.nlist > 2 * index.modes["cycle"].ivf.nlist  # the scaled modes: not cut
+
+
 def test_invalid_windows_and_far_frequencies_are_never_returned(synth):
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 200, fps=30.0, seed=7)

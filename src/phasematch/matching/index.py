@@ -62,12 +62,21 @@ __all__ = [
 FORMAT_VERSION = 2
 _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (False, True),
           "fixed": (False, False)}
-# The lazy search's check round (see index_search_many): at most this many more lists, by
-# mode (frequency scaling, start pose), when a search names no ``check``. One-cycle windows
-# without a pose cluster tightly: on bench_build's real queries (human -> dog and dog ->
-# dog) the check never changed their answer, at a third of their search time. Fixed-length
-# windows (several cycles) and pose terms need it: without it agreement fell to 93-99%.
-CHECK_LISTS = {(True, True): 16, (True, False): 0, (False, True): 16, (False, False): 16}
+# The latency policy's defaults (see index_search_many) by mode (frequency scaling, start
+# pose), for a search that names none: how many lists nearest the query it considers, the
+# first round (that many lists' worth of eligible windows), the cap on lists probed, k, and
+# the check round's budget of lists. Measured on bench_build's real queries (human -> dog
+# and dog -> dog): one-cycle windows without a pose cluster tightly, and the check never
+# changed their answer, at a third of their search time. Fixed-length windows span
+# several cycles, and human queries lie far from the dog's: the list bounds cannot tell
+# which lists hold the optimum, but its list is among the nearest of small lists (see
+# build_index's fixed_list_size): a first round of about 2,000 windows in 96 of them.
+POLICY = {
+    (True, True): dict(near=64, nprobe=16, max_probe=48, k=32, check=16),
+    (True, False): dict(near=64, nprobe=16, max_probe=48, k=32, check=0),
+    (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
+    (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
+}
 
 
 @dataclass(eq=False)
@@ -188,10 +197,34 @@ def _fweight(config: MatchConfig) -> float:
     return float(np.sqrt(config.lambda_frequency * (cap - 1.0) / np.log(cap) ** 2) * 0.999)
 
 
+def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed: int
+                 ) -> np.ndarray:
+    """Each list cut by a small k-means of its own members into lists of about size
+    members; returns the new assignment, lists numbered 0.. without gaps."""
+    order = np.argsort(assign, kind="stable")
+    ends = np.cumsum(np.bincount(assign, minlength=nlist))
+    out = np.empty_like(assign)
+    first = 0
+    for stop, start in zip(ends, ends - np.bincount(assign, minlength=nlist)):
+        members = order[start:stop]
+        parts = min(members.size, round(members.size / size))
+        if parts <= 1:
+            out[members], first = first, first + (members.size > 0)
+            continue
+        kmeans = faiss.Kmeans(y.shape[1], parts, niter=10, seed=seed, verbose=False,
+                              min_points_per_centroid=1)
+        kmeans.train(y[members])
+        part = kmeans.index.search(y[members], 1)[1][:, 0]
+        used, part = np.unique(part, return_inverse=True)  # (a part may end up empty)
+        out[members] = first + part
+        first += used.size
+    return out
+
+
 def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, posed: bool,
                 frame: np.ndarray, freq: np.ndarray, mean: np.ndarray, cov: np.ndarray,
-                dims: int, bands: tuple[int, ...], nlist: int | None, seed: int,
-                chunk: int) -> ModeIndex:
+                dims: int, bands: tuple[int, ...], nlist: int | None, list_size: int,
+                seed: int, chunk: int) -> ModeIndex:
     windows = database.windows(scaled)
     n = frame.size
     _, vecs = np.linalg.eigh(cov)
@@ -216,6 +249,9 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
     kmeans.train(y[rng.choice(n, size=min(n, 64 * nlist), replace=False)])
     _, assign = kmeans.index.search(y, 1)
     assign = np.ascontiguousarray(assign[:, 0], dtype=np.int64)
+    if list_size:
+        assign = _lists_split(y, assign, nlist, list_size, seed)
+        nlist = int(assign.max()) + 1
     counts = np.bincount(assign, minlength=nlist)
     perm = np.argsort(assign, kind="stable")  # ids by list, ascending within a list
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -256,6 +292,7 @@ def build_index(
     dims: int = 32,
     fixed_dims: int = 96,
     nlist: int | None = None,
+    fixed_list_size: int = 22,
     seed: int = 0,
     chunk: int = 16_384,
     sample: int = 32_768,
@@ -263,7 +300,11 @@ def build_index(
     """The four mode indices: d = dims explicit principal axes for the frequency-scaled
     modes, fixed_dims for the fixed-length ones (their windows span several cycles,
     so they need more), then band norms at 1.5, 2, 3, 4 d and the rest; the axes come
-    from the covariance of ``sample`` random windows.
+    from the covariance of ``sample`` random windows.  Fixed-length modes cut each
+    k-means list into lists of about ``fixed_list_size`` windows (0: not cut): human
+    queries lie far from the dog's windows, where large lists' centroids misrank where
+    the optimum is (rank p99 365 of 1,024 lists; with lists of 22, 99% of optima lie in
+    the nearest 2,000 windows' lists).
     lambda_pose is baked into the pose indices; the index keeps ``config``."""
     modes = {}
     for scaled in (True, False):
@@ -293,7 +334,8 @@ def build_index(
             d = dims if scaled else fixed_dims
             bands = tuple(int(d * f) for f in (1.5, 2, 3, 4))
             modes[name] = _mode_build(database, config, scaled, posed, frame, freq, m, c, d,
-                                      bands, nlist, seed, chunk)
+                                      bands, nlist, 0 if scaled else fixed_list_size, seed,
+                                      chunk)
     return MatchIndex(database=database, config=config, modes=modes)
 
 
@@ -505,6 +547,12 @@ def _score(searches: list[_Search], found: list[np.ndarray]) -> None:
             s.keep_best(f, *(t[lo:hi] for t in terms))
 
 
+def _policy(mode: tuple[bool, bool], given: dict) -> tuple[int, int, int, int, int]:
+    """(near, nprobe, max_probe, k, check): the values given, else the mode's POLICY."""
+    return tuple(POLICY[mode][name] if given[name] is None else given[name]
+                 for name in ("near", "nprobe", "max_probe", "k", "check"))
+
+
 def _candidate_lists(search: _Search, nearest: np.ndarray | None, near: int | None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The lists to search, nearest first, that hold eligible windows, and how many each:
@@ -551,10 +599,10 @@ def index_search_many(
     queries: list[Query],
     start_poses: list | np.ndarray | None = None,
     *,
-    k: int = 32,
-    nprobe: int = 16,
-    near: int = 64,
-    max_probe: int = 48,
+    k: int | None = None,
+    nprobe: int | None = None,
+    near: int | None = None,
+    max_probe: int | None = None,
     k_max: int = 1024,
     max_rounds: int = 8,
     check: int | None = None,
@@ -566,12 +614,13 @@ def index_search_many(
 
     Per query: the ``near`` lists nearest it, the first round over those holding nprobe
     lists' worth of eligible windows; when no other window of those lists can beat the
-    best (queries near the data), up to ``check`` (default: CHECK_LISTS of the mode) more
-    of the near lists whose bound is below the best, and done.  Otherwise (k too small
+    best (queries near the data), up to ``check`` more of the near lists whose bound is
+    below the best, and done.  Otherwise (k too small
     for the query) index_search's rounds: the lists whose bound is below the best, a
     larger k, then (oracle_fallback) the oracle.  ``traces``: one dict per query, as
-    index_search's trace.
+    index_search's trace.  k, nprobe, near, max_probe and check default to the mode's POLICY.
     """
+    given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, check=check)
     poses = [None] * len(queries) if start_poses is None else list(start_poses)
     if len(poses) != len(queries):
         raise ValueError(f"{len(queries)} queries but {len(poses)} start poses")
@@ -583,7 +632,7 @@ def index_search_many(
     for mode, members in groups.items():
         searches = _searches(index, [queries[i] for i in members], [poses[i] for i in members])
         mi = searches[0].mi
-        budget = CHECK_LISTS[mode] if check is None else check
+        near, nprobe, max_probe, k, budget = _policy(mode, given)
         width = min(mi.ivf.nlist, max(near, nprobe))
         y32 = np.stack([s.y32 for s in searches]) if len(searches) > 1 else searches[0].y32[None]
         # below 20 queries faiss computes each distance directly: the same for any batch
@@ -640,10 +689,10 @@ def index_search(
     start_pose: np.ndarray | None = None,
     *,
     exact: bool = True,
-    k: int = 32,
-    nprobe: int = 16,
-    near: int = 64,
-    max_probe: int = 48,
+    k: int | None = None,
+    nprobe: int | None = None,
+    near: int | None = None,
+    max_probe: int | None = None,
     k_max: int = 1024,
     max_rounds: int = 8,
     check: int | None = None,
@@ -672,6 +721,9 @@ def index_search(
                                  oracle_fallback=oracle_fallback,
                                  traces=None if trace is None else [trace])[0]
     _query_check(index.database, query, start_pose)
+    _, nprobe, max_probe, k, _ = _policy((query.scaled, start_pose is not None),
+                                         dict(near=near, nprobe=nprobe, max_probe=max_probe,
+                                              k=k, check=check))
     search = _searches(index, [query], [start_pose])[0]
     if search.lo >= search.hi:
         return None
