@@ -197,15 +197,19 @@ def _fweight(config: MatchConfig) -> float:
     return float(np.sqrt(config.lambda_frequency * (cap - 1.0) / np.log(cap) ** 2) * 0.999)
 
 
-def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed: int
-                 ) -> np.ndarray:
+def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed: int,
+                 outliers: float = 0.01) -> np.ndarray:
     """Each list cut by a small k-means of its own members into lists of about size
-    members; returns the new assignment, lists numbered 0.. without gaps."""
+    members, then the ``outliers`` fraction of all windows farthest from their list's
+    centroid moved to one more list per list (a far query's optimum is often such a
+    window, and its centroid ranked it thousands of lists down); returns the new
+    assignment, lists numbered 0.. without gaps."""
     order = np.argsort(assign, kind="stable")
-    ends = np.cumsum(np.bincount(assign, minlength=nlist))
+    sizes = np.bincount(assign, minlength=nlist)
+    ends = np.cumsum(sizes)
     out = np.empty_like(assign)
     first = 0
-    for stop, start in zip(ends, ends - np.bincount(assign, minlength=nlist)):
+    for start, stop in zip(ends - sizes, ends):
         members = order[start:stop]
         parts = min(members.size, round(members.size / size))
         if parts <= 1:
@@ -218,6 +222,17 @@ def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed:
         used, part = np.unique(part, return_inverse=True)  # (a part may end up empty)
         out[members] = first + part
         first += used.size
+    if outliers > 0:
+        counts = np.bincount(out, minlength=first)
+        starts = np.cumsum(counts) - counts
+        by_list = np.argsort(out, kind="stable")
+        centroids = _segments_reduce(np.add, y[by_list].astype(np.float64), starts, counts, 0.0)
+        centroids /= counts[:, None]
+        dist = np.square(y - centroids[out]).sum(1)
+        far = (dist > np.quantile(dist, 1.0 - outliers)) & (counts[out] > 1)
+        _, lists = np.unique(out[far], return_inverse=True)
+        out[far] = first + lists
+        _, out = np.unique(out, return_inverse=True)  # (a list may have lost all members)
     return out
 
 
@@ -304,7 +319,7 @@ def build_index(
     k-means list into lists of about ``fixed_list_size`` windows (0: not cut): human
     queries lie far from the dog's windows, where large lists' centroids misrank where
     the optimum is (rank p99 365 of 1,024 lists; with lists of 22, 99% of optima lie in
-    the nearest 2,000 windows' lists).
+    the nearest 2,000 windows' lists), and 1% outlying windows get lists of their own.
     lambda_pose is baked into the pose indices; the index keeps ``config``."""
     modes = {}
     for scaled in (True, False):
