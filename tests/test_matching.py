@@ -256,7 +256,6 @@ def test_index_and_oracle_give_one_frame_the_same_cost_to_the_bit(synth):
                 want.phase_cost, want.pose_cost, want.frequency_cost)
 
 
-
 @pytest.mark.parametrize("counts", [[5, 5, 5], [3, 0, 7, 1], [0, 0, 4]])
 def test_grouped_costs_equal_each_querys_own_to_the_bit(synth, counts):
     """The server scores a round's candidates in one cost_rows call (rows grouped by
@@ -279,6 +278,7 @@ def test_grouped_costs_equal_each_querys_own_to_the_bit(synth, counts):
             assert np.array_equal(got[start : start + f.size], want)
         start += f.size
     assert grouped[0].shape == (rows.size,) and (grouped[1] > 0).all()
+
 
 @pytest.mark.parametrize("scaled", [True, False])
 def test_the_screened_oracle_equals_plain_brute_force(synth, scaled):

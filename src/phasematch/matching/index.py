@@ -630,10 +630,10 @@ def index_search_many(
     Per query: the ``near`` lists nearest it, the first round over those holding nprobe
     lists' worth of eligible windows; when no other window of those lists can beat the
     best (queries near the data), up to ``check`` more of the near lists whose bound is
-    below the best, and done.  Otherwise (k too small
-    for the query) index_search's rounds: the lists whose bound is below the best, a
-    larger k, then (oracle_fallback) the oracle.  ``traces``: one dict per query, as
-    index_search's trace.  k, nprobe, near, max_probe and check default to the mode's POLICY.
+    below the best, and done.  Otherwise (k too small for the query) index_search's
+    rounds: the lists whose bound is below the best, a larger k, then (oracle_fallback)
+    the oracle.  ``traces``: one dict per query, as index_search's trace.  k, nprobe,
+    near, max_probe and check default to the mode's POLICY.
     """
     given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, check=check)
     poses = [None] * len(queries) if start_poses is None else list(start_poses)
