@@ -384,3 +384,28 @@ def test_window_features_of_a_batch_equal_those_of_each_window(synth_dirs):
     whole = compute_features(pos[:33], info, parents, 30.0)
     np.testing.assert_array_equal(local_velocities(pos[:33], info, parents, 30.0)
                                   .astype(np.float32), whole.velocities)
+
+
+@pytest.mark.parametrize("character", ["biped", "quadruped"])
+def test_window_velocities_equal_local_velocities(synth_dirs, character):
+    """The server's matrix form of the network input: the last `window` frames of
+    local_velocities, for tails of a window and up to two more frames, one or a batch."""
+    from phasematch.motion.features import WindowVelocities, local_velocities
+
+    data = CharacterData.load(character, synth_dirs[character])
+    motion = read_bvh(min(synth_dirs[character].glob("*.bvh")))
+    pos, info, parents = motion.global_positions(), data.info, data.skeleton.parents
+    fps, window = motion.fps, 31
+    for n_frames in (window, window + 1, window + 2):
+        velocities = WindowVelocities(info, parents, pos.shape[1], fps, n_frames, window)
+        tails = [pos[s:s + n_frames] for s in range(0, 150, 30)]
+        for tail in tails:
+            want = local_velocities(tail, info, parents, fps)[-window:]
+            np.testing.assert_allclose(velocities(tail), want, rtol=1e-9,
+                                       atol=1e-9 * np.abs(want).max())
+        batch = np.stack(tails, axis=1)  # (F, B, J, 3)
+        want = local_velocities(batch, info, parents, fps)[-window:]
+        np.testing.assert_allclose(velocities(batch), want, rtol=1e-9,
+                                   atol=1e-9 * np.abs(want).max())
+    with pytest.raises(ValueError, match="expected 33 frames, got 32"):
+        velocities(pos[:32])

@@ -29,7 +29,7 @@ from phasematch.matching import (
     query_from_sequence,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
-from phasematch.motion.features import body_speed, local_velocities, root_speed
+from phasematch.motion.features import WindowVelocities, body_speed, root_speed
 from phasematch.motion.skeleton import leg_length
 
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
@@ -66,6 +66,16 @@ class Character:
     avgpose: object
     pose_norm: Normalizer
     leg: float = 1.0  # leg length (units): the body size speeds are measured in
+    # motion.features.WindowVelocities by tail length (a window and up to two more frames)
+    velocities: dict[int, WindowVelocities] = field(default_factory=dict, repr=False)
+
+    def window_velocities(self, n_frames: int) -> WindowVelocities:
+        found = self.velocities.get(n_frames)
+        if found is None:
+            found = self.velocities[n_frames] = WindowVelocities(
+                self.info, self.skeleton.parents, self.skeleton.n_joints, self.fps, n_frames,
+                self.window)
+        return found
 
 
 @dataclass
@@ -238,7 +248,7 @@ class Engine:
     @staticmethod
     def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
         """(F, ..., J, 3) positions -> (..., C, T) raw velocity windows (float32)."""
-        vel = local_velocities(tail, ch.info, ch.skeleton.parents, ch.fps)[-ch.window:]
+        vel = ch.window_velocities(tail.shape[0])(tail)
         vel = vel.reshape(vel.shape[:-2] + (-1,))  # (T, ..., C)
         return np.ascontiguousarray(np.moveaxis(vel, 0, -1), dtype=np.float32)
 

@@ -130,6 +130,57 @@ def local_velocities(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     return to_character_frame(time_derivative(positions, fps), facing, info.up_axis)
 
 
+class WindowVelocities:
+    """``local_velocities(tail, ...)[-window:]`` of tails of ``n_frames`` frames, for a
+    server that embeds one posted window at a time: the smoothing and the differences are
+    linear in time, so each is one (window, n_frames) matrix, and the limb roots' across
+    vector one weight per joint (a third of local_velocities' numpy calls; the same values
+    up to float rounding)."""
+
+    def __init__(self, info: SkeletonInfo, parents: np.ndarray, n_joints: int, fps: float,
+                 n_frames: int, window: int, smooth_seconds: float = 0.05):
+        if not 2 <= window <= n_frames:
+            raise ValueError(f"window {window} must be 2 to n_frames ({n_frames}) frames")
+        eye = np.eye(n_frames)
+        self.n_frames, self.window, self.up_axis = n_frames, window, info.up_axis
+        self.derivative = np.ascontiguousarray(time_derivative(eye, fps)[-window:])
+        self.smoothing = np.ascontiguousarray(smooth(eye, smooth_seconds * fps)[-window:])
+        paired = {j for p in info.pairs for j in p}
+        limb_roots = [(a, b) for a, b in info.pairs if int(parents[a]) not in paired] or info.pairs
+        self.across = np.zeros(n_joints)  # facing_directions' sum of left - right
+        for a, b in limb_roots:
+            self.across[a] += 1.0
+            self.across[b] -= 1.0
+        up = np.zeros(3)
+        up[info.up_axis] = 1.0
+        self.up = up
+        self.forward_of = np.cross(np.eye(3), up)  # a @ forward_of == cross(a, up)
+        self.side_of = np.cross(up, np.eye(3))  # f @ side_of == cross(up, f)
+        self.fallback = np.zeros(3)
+        self.fallback[_horizontal_axes(info.up_axis)[1]] = 1.0
+
+    def __call__(self, positions: np.ndarray) -> np.ndarray:
+        """positions (n_frames, ..., J, 3) -> velocities (window, ..., J, 3) in the character
+        frame, units/s."""
+        positions = np.asarray(positions, dtype=np.float64)
+        if positions.shape[0] != self.n_frames:
+            raise ValueError(f"expected {self.n_frames} frames, got {positions.shape[0]}")
+        shape = (self.window,) + positions.shape[1:]
+        velocity = (self.derivative @ positions.reshape(self.n_frames, -1)).reshape(shape)
+        across = np.tensordot(positions, self.across, axes=([-2], [0]))  # (F, ..., 3)
+        across[..., self.up_axis] = 0.0
+        across = (self.smoothing @ across.reshape(self.n_frames, -1)).reshape(shape[:-2] + (3,))
+        forward = across @ self.forward_of
+        norm = np.sqrt(np.square(forward).sum(-1, keepdims=True))
+        facing = np.where(norm > 1e-9, forward / np.maximum(norm, 1e-12), self.fallback)
+        h0, h1 = _horizontal_axes(self.up_axis)
+        rows = np.empty(shape[:-2] + (3, 3))  # per frame: the character frame's axes
+        rows[..., h0, :] = facing @ self.side_of
+        rows[..., self.up_axis, :] = self.up
+        rows[..., h1, :] = facing
+        return velocity @ np.swapaxes(rows, -1, -2)
+
+
 def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
                      fps: float) -> ClipFeatures:
     """Features from global joint positions (F, J, 3) of one clip at `fps`."""
