@@ -17,6 +17,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -55,31 +56,43 @@ def load_for_model(characters: dict, name: str, folder: str | os.PathLike, *, mi
     return data
 
 
-def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 1024,
+def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers: int = 1,
                     progress: bool = False) -> dict[str, np.ndarray]:
-    """Every frame's centred window through the exported encoder (the server's own graph)."""
+    """Every frame's centred window through the exported encoder (the server's own graph).
+
+    ``workers`` threads share the (one-thread) session, each running whole batches: on the
+    2-core benchmark machine the dog's 173k windows took 4 s so, 11 s in one session with
+    two intra-op threads (onnxruntime splits a batch's small convolutions poorly)."""
     raw = arr.velocity_norm.invert(arr.velocities).astype(np.float32)  # (N, C) units/s
     frame_clip = arr.frame_clip()
+
+    def encode(start: int) -> dict[str, np.ndarray]:
+        pivots = np.arange(start, min(start + batch, arr.n_frames))
+        return encoder.encode(arr.windows(pivots, frame_clip=frame_clip, source=raw))
+
     steps = range(0, arr.n_frames, batch)
-    if progress:
-        from tqdm import tqdm
-        steps = tqdm(steps, desc=f"embed {arr.name}", unit="batch", leave=False)
-    parts = [encoder.encode(arr.windows(np.arange(s, min(s + batch, arr.n_frames)),
-                                        frame_clip=frame_clip, source=raw)) for s in steps]
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        parts = pool.map(encode, steps)  # in order
+        if progress:
+            from tqdm import tqdm
+            parts = tqdm(parts, total=len(steps), desc=f"embed {arr.name}", unit="batch",
+                         leave=False)
+        parts = list(parts)
     return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
 
 
 def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
                    window_config: WindowConfig, match_config: MatchConfig,
-                   log: Callable[[str], None], progress: bool = False) -> dict:
-    """Embed, window and index one character's clips into root/databases/<name>."""
+                   log: Callable[[str], None], progress: bool = False, workers: int = 1) -> dict:
+    """Embed (``workers`` threads), window and index one character's clips into
+    root/databases/<name>."""
     name = data.name
     out = root / "databases" / name
     started = time.perf_counter()
     arr = character_arrays(data, window_seconds=meta["window_seconds"],
                            velocity_norm=Normalizer.from_dict(meta["velocity_norm"]),
                            pose_norm=Normalizer.from_dict(meta["pose_norm"]))
-    emb = embed_with_onnx(encoder, arr, progress=progress)
+    emb = embed_with_onnx(encoder, arr, workers=workers, progress=progress)
     t_embed = time.perf_counter() - started
     for key in EMBEDDING_KEYS:
         save_array(out / "embedding" / f"{key}.npy", emb[key])
@@ -135,11 +148,12 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     window_config: WindowConfig = WindowConfig(),
                     match_config: MatchConfig = MatchConfig(), on_error: str = "raise",
                     log: Callable[[str], None] = print, progress: bool = False,
-                    verify_sample: int = 50, threads: int = 2) -> dict:
+                    verify_sample: int = 50, threads: int | None = None) -> dict:
     """Model + databases into a temporary directory, verify, then publish at `out`.
 
     The model comes from a training checkpoint (exported to ONNX here) or, for a
     reindex, from an existing bundle (its ONNX files are reused, no torch needed).
+    threads: embedding threads (default: one per core).
     """
     from phasematch.bundle import read_manifest
     from phasematch.engine import verify_bundle
@@ -175,10 +189,11 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                               parity_sources={name: str(characters[name]) for name in datas})
         else:
             shutil.copytree(Path(source_bundle) / "model", tmp / "model")
-        export = LoadedExport(tmp / "model", threads=threads)
+        export = LoadedExport(tmp / "model", threads=1)  # parallel batches instead
+        workers = threads or os.cpu_count() or 1
         databases = {name: write_database(tmp, char_meta[name], export.encoder(name), data,
                                           window_config=window_config, match_config=match_config,
-                                          log=log, progress=progress)
+                                          log=log, progress=progress, workers=workers)
                      for name, data in datas.items()}
         manifest = {
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -33,7 +33,7 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
                    help="stop after this many minutes, with a checkpoint")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help="training and embedding threads (default: all cores)")
     p.add_argument("--no-mirror", action="store_true", help="do not add mirrored clips")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -155,6 +155,7 @@ def _build(args: argparse.Namespace) -> int:
             print(f"training the VQ-PAE into {checkpoint}")
             train(training_config(args, checkpoint))
         assemble_bundle(out, characters, checkpoint=checkpoint, progress=not args.quiet,
+                        threads=args.threads,
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
                         window_config=window_config(args))
     except (TrainingError, BundleError, ValueError) as exc:
