@@ -205,3 +205,32 @@ def test_killed_builds_leave_the_old_bundle(tiny_bundle, tiny_model, synth_dirs,
         for tmp in tmp_path.glob(".live.tmp-*"):
             with pytest.raises(BundleError):
                 Engine(tmp)
+
+
+def test_embedding_threads_keep_every_frame_in_order(tiny_bundle, synth_dirs):
+    """The build embeds batches in several threads: the same embedding, frame for frame,
+    as one batch in one thread, and as the bundle stores."""
+    from phasematch.bundle import read_manifest
+    from phasematch.database_builder.build import embed_with_onnx, load_for_model
+    from phasematch.database_builder.data import character_arrays
+    from phasematch.exporter.runtime import LoadedExport
+    from phasematch.motion import Normalizer
+
+    meta = read_manifest(tiny_bundle)["characters"]
+    data = load_for_model(meta, "biped", synth_dirs["biped"])
+    m = meta["biped"]
+    arr = character_arrays(data, window_seconds=m["window_seconds"],
+                           velocity_norm=Normalizer.from_dict(m["velocity_norm"]),
+                           pose_norm=Normalizer.from_dict(m["pose_norm"]))
+    encoder = LoadedExport(tiny_bundle / "model").encoder("biped")
+    whole = embed_with_onnx(encoder, arr, batch=arr.n_frames, workers=1)
+    threaded = embed_with_onnx(encoder, arr, batch=37, workers=3)
+    stored = {k: np.load(tiny_bundle / "databases" / "biped" / "embedding" / f"{k}.npy")
+              for k in whole}
+    for other in (threaded, stored):
+        assert other["frequency"].shape == (arr.n_frames,)
+        np.testing.assert_allclose(other["frequency"], whole["frequency"], rtol=1e-5)
+        np.testing.assert_allclose(other["manifold"], whole["manifold"], atol=1e-4)
+        turn = np.abs(other["phase"] - whole["phase"])
+        assert np.minimum(turn, 1.0 - turn).max() < 1e-4  # cycles, across the 0/1 wrap
+        assert (other["code"] == whole["code"]).mean() >= 0.99

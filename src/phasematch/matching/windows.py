@@ -170,13 +170,15 @@ def build_windows(
     config: WindowConfig = WindowConfig(),
     *,
     speed: np.ndarray | None = None,
-    chunk: int = 32_768,
+    chunk: int = 4_096,
 ) -> tuple[Windows, Windows]:
     """Windows of every frame for both modes: (frequency-scaled, fixed-length).
 
     manifold (F, L) and frequency (F,) over all clips concatenated; a window
     is valid when its span k .. k + L_k ends at or before its clip's last frame.
     speed (F,): each frame's body speed, needed when config.speed_weight > 0.
+    chunk: frames sampled at once (the dog database's windows took 5.6 s in chunks of
+    32,768 frames, whose float64 temporaries are 80 MB each, and 0.8 s in chunks of 4,096).
     """
     manifold = np.asarray(manifold, dtype=np.float64)
     n_frames, latent = manifold.shape
