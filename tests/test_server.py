@@ -646,7 +646,7 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
     assert isinstance(out[2], ValueError) and str(out[2]) == "refused"
 
 
-def test_the_match_thread_searches_with_the_configured_faiss_threads(tmp_path, monkeypatch):
+def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tmp_path, monkeypatch):
     """OpenMP keeps its thread count per thread: the match thread must set it itself (left
     unset, every search ran a team of one thread per core that spun between searches)."""
     import asyncio
@@ -659,10 +659,15 @@ def test_the_match_thread_searches_with_the_configured_faiss_threads(tmp_path, m
     from phasematch.server.settings import Settings
     from phasematch.server.state import ServerState
 
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
     seen = []  # no bundle: parsing and matching stand in, only the thread is under test
     monkeypatch.setattr(match, "parse", lambda state, kind, body: body)
     monkeypatch.setattr(service, "match_batch", lambda state, items: [
-        seen.append(faiss.omp_get_max_threads()) or {} for _ in items])
+        seen.append((faiss.omp_get_max_threads(), blas_threads())) or {} for _ in items])
     state = ServerState(Settings(bundle=str(tmp_path), threads=3), Metrics())
 
     async def main():
@@ -671,5 +676,12 @@ def test_the_match_thread_searches_with_the_configured_faiss_threads(tmp_path, m
         finally:
             state.close()
 
-    asyncio.run(main())
-    assert seen == [3]
+    before = blas_threads()
+    try:
+        asyncio.run(main())
+    finally:  # numpy's BLAS count is the process's: give the other tests theirs back
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(max(before, default=None), user_api="blas")
+    # numpy's BLAS too (one count for the process): OpenBLAS split a round's products
+    # over every core, its worker spinning on the core the event loop needs
+    assert seen == [(3, {3})]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import faiss
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from phasematch.bundle import BundleError
 from phasematch.engine import Engine
@@ -65,10 +66,13 @@ def load(path: str | Path, threads: int = 1) -> Loaded:
 
 
 def search_threads(threads: int) -> None:
-    """faiss's thread count for the calling thread. OpenMP keeps it per thread: a thread
-    that never set it searched with one worker per core, which spun between searches (70%
-    of one of the benchmark machine's two cores)."""
+    """faiss's thread count for the calling thread, and numpy's BLAS threads (one count for
+    the process). OpenMP keeps its count per thread: a thread that never set it searched
+    with one worker per core, which spun between searches (70% of one of the benchmark
+    machine's two cores). OpenBLAS split a round's velocity products over every core the
+    same way, its worker spinning on 20-70% of the other core."""
     faiss.omp_set_num_threads(threads)
+    threadpool_limits(threads, user_api="blas")
 
 
 def self_test(loaded: Loaded) -> str | None:
