@@ -68,12 +68,14 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 # the check round's budget of lists. Measured on bench_build's real queries (human -> dog
 # and dog -> dog): one-cycle windows without a pose cluster tightly, and the check never
 # changed their answer, at a third of their search time (nor did a first round of 10 lists
-# instead of 16, on 2,000 queries; 8 missed 3). Fixed-length windows span
-# several cycles, and human queries lie far from the dog's: the list bounds cannot tell
-# which lists hold the optimum, but its list is among the nearest of small lists (see
+# instead of 16, on 2,000 queries; 8 missed 3). With a pose, the check ranges over the
+# 128 nearest lists, 24 of them at most (with 64 and 16, two of 2,000 queries got answers
+# 5% and 28% dearer than the optimum), for 7% more time. Fixed-length windows span several
+# cycles, and human queries lie far from the dog's: the list bounds cannot tell which
+# lists hold the optimum, but its list is among the nearest of small lists (see
 # build_index's fixed_list_size): a first round of about 2,000 windows in 96 of them.
 POLICY = {
-    (True, True): dict(near=64, nprobe=16, max_probe=48, k=32, check=16),
+    (True, True): dict(near=128, nprobe=16, max_probe=64, k=32, check=24),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, check=0),
     (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
     (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
