@@ -692,13 +692,20 @@ def index_search_many(
         if near_data and budget > 0:
             checked = [searches[live[n]] for n in near_data]
             unprobed = [lists[n][firsts[n] :] for n in near_data]
-            more = []
+            more, more_rests = [], []
             for s, left, lb in zip(checked, unprobed, _lists_bound(checked, unprobed)):
                 add = (lb < s.best[0]).nonzero()[0]
                 add = add[lb[add].argsort(kind="stable")][:budget]
-                more.append(s.retrieve(left[add], k)[0] if add.size else np.empty(0, np.int64))
+                found, rest = s.retrieve(left[add], k) if add.size else (np.empty(0, np.int64),
+                                                                         np.inf)
+                more.append(found)
+                more_rests.append(rest)
                 s.probed += add.size
             _score(checked, more)
+            for n, rest in zip(near_data, more_rests):
+                if searches[live[n]].best[0] > rest:  # k was too small for the checked lists
+                    far.add(live[n])
+                    rests[n] = min(rests[n], rest)
         for n, j in enumerate(live):
             s, i = searches[j], members[j]
             bounded, rounds, k_used = True, 1, k
