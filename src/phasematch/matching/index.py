@@ -69,11 +69,13 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 # and dog -> dog): one-cycle windows without a pose cluster tightly, and the check never
 # changed their answer, at a third of their search time (nor did a first round of 10 lists
 # instead of 16, on 2,000 queries; 8 missed 3). With a pose, the check ranges over the
-# 128 nearest lists, 24 of them at most (with 64 and 16, two of 2,000 queries got answers
-# 5% and 28% dearer than the optimum), for 7% more time. Fixed-length windows span several
-# cycles, and human queries lie far from the dog's: the list bounds cannot tell which
-# lists hold the optimum, but its list is among the nearest of small lists (see
-# build_index's fixed_list_size): a first round of about 2,000 windows in 96 of them.
+# 128 nearest lists, 24 of them by bound plus the nearest 4 (with 64 lists and 16 by bound,
+# 5 answers of 3,000 queries cost more than the optimum, up to 28%; now one, by 0.84%),
+# for 7-10% more time. Fixed-length windows span several cycles, and human queries lie
+# far from the dog's: the list bounds cannot tell which lists hold the optimum, but its
+# list is among the nearest of small lists (see build_index's fixed_list_size): a first
+# round of about 2,000 windows in 96 of them.
+CHECK_NEAREST = 4  # the check round also probes this many of the nearest lists left
 POLICY = {
     (True, True): dict(near=128, nprobe=16, max_probe=64, k=32, check=24),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, check=0),
@@ -649,8 +651,9 @@ def index_search_many(
 
     Per query: the ``near`` lists nearest it, the first round over those holding nprobe
     lists' worth of eligible windows; when no other window of those lists can beat the
-    best (queries near the data), up to ``check`` more of the near lists whose bound is
-    below the best, and done.  Otherwise (k too small for the query) index_search's
+    best (queries near the data), of the near lists whose bound is below the best the
+    ``check`` lowest bounds and the CHECK_NEAREST nearest (when no window of theirs is left
+    that could beat the best, done; else as below).  Otherwise (k too small for the query) index_search's
     rounds: the lists whose bound is below the best, a larger k, then (oracle_fallback)
     the oracle.  ``traces``: one dict per query, as index_search's trace.  k, nprobe,
     near, max_probe and check default to the mode's POLICY.
@@ -694,8 +697,11 @@ def index_search_many(
             unprobed = [lists[n][firsts[n] :] for n in near_data]
             more, more_rests = [], []
             for s, left, lb in zip(checked, unprobed, _lists_bound(checked, unprobed)):
-                add = (lb < s.best[0]).nonzero()[0]
-                add = add[lb[add].argsort(kind="stable")][:budget]
+                below = (lb < s.best[0]).nonzero()[0]  # nearest first
+                # the lowest bounds, and the nearest few: the bounds of posed lists are
+                # loose, one optimum's list was the next nearest but had 48 lower bounds
+                add = np.union1d(below[lb[below].argsort(kind="stable")][:budget],
+                                 below[:CHECK_NEAREST])
                 found, rest = s.retrieve(left[add], k) if add.size else (np.empty(0, np.int64),
                                                                          np.inf)
                 more.append(found)
