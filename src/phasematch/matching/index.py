@@ -69,15 +69,15 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 # and dog -> dog): one-cycle windows without a pose cluster tightly, and the check never
 # changed their answer, at a third of their search time (nor did a first round of 10 lists
 # instead of 16, on 2,000 queries; 8 missed 3). With a pose, the check ranges over the
-# 128 nearest lists, 24 of them by bound plus the nearest 4 (with 64 lists and 16 by bound,
-# 5 answers of 3,000 queries cost more than the optimum, up to 28%; now one, by 0.84%),
-# for 7-10% more time. Fixed-length windows span several cycles, and human queries lie
+# 96 nearest lists, 24 of them by bound plus the nearest 4 (with 64 lists and 16 by bound,
+# 5 answers of 3,000 queries cost more than the optimum, up to 28%; now one, by 0.84%; 80
+# lists left the 28%), in about the same time. Fixed-length windows span several cycles, and human queries lie
 # far from the dog's: the list bounds cannot tell which lists hold the optimum, but its
 # list is among the nearest of small lists (see build_index's fixed_list_size): a first
 # round of about 2,000 windows in 96 of them.
 CHECK_NEAREST = 4  # the check round also probes this many of the nearest lists left
 POLICY = {
-    (True, True): dict(near=128, nprobe=16, max_probe=64, k=32, check=24),
+    (True, True): dict(near=96, nprobe=16, max_probe=64, k=32, check=24),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, check=0),
     (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
     (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
