@@ -71,10 +71,10 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 # instead of 16, on 2,000 queries; 8 missed 3). With a pose, the check ranges over the
 # 96 nearest lists, 24 of them by bound plus the nearest 4 (with 64 lists and 16 by bound,
 # 5 answers of 3,000 queries cost more than the optimum, up to 28%; now one, by 0.84%; 80
-# lists left the 28%), in about the same time. Fixed-length windows span several cycles, and human queries lie
-# far from the dog's: the list bounds cannot tell which lists hold the optimum, but its
-# list is among the nearest of small lists (see build_index's fixed_list_size): a first
-# round of about 2,000 windows in 96 of them.
+# lists left the 28%), in about the same time. Fixed-length windows span several cycles,
+# and human queries lie far from the dog's: the list bounds cannot tell which lists hold
+# the optimum, but its list is among the nearest of small lists (see build_index's
+# fixed_list_size): a first round of about 2,000 windows in 96 of them.
 CHECK_NEAREST = 4  # the check round also probes this many of the nearest lists left
 POLICY = {
     (True, True): dict(near=96, nprobe=16, max_probe=64, k=32, check=24),
