@@ -648,18 +648,18 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
 
 def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tmp_path, monkeypatch):
     """OpenMP keeps its thread count per thread: the match thread must set it itself (left
-    unset, every search ran a team of one thread per core that spun between searches)."""
+    unset, every search ran a team of one thread per core that spun between searches); and
+    numpy's BLAS count (one for the process) follows it."""
     import asyncio
 
     import faiss
+    from threadpoolctl import threadpool_info, threadpool_limits
 
     from phasematch.server import service
     from phasematch.server.metrics import Metrics
     from phasematch.server.routes import match
     from phasematch.server.settings import Settings
     from phasematch.server.state import ServerState
-
-    from threadpoolctl import threadpool_info
 
     def blas_threads():
         return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
@@ -680,7 +680,6 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
     try:
         asyncio.run(main())
     finally:  # numpy's BLAS count is the process's: give the other tests theirs back
-        from threadpoolctl import threadpool_limits
         threadpool_limits(max(before, default=None), user_api="blas")
     # numpy's BLAS too (one count for the process): OpenBLAS split a round's products
     # over every core, its worker spinning on the core the event loop needs
