@@ -61,7 +61,7 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
     """Every frame's centred window through the exported encoder (the server's own graph).
 
     ``workers`` threads share the (one-thread) session, each running whole batches: on the
-    2-core benchmark machine the dog's 173k windows took 4 s so, 11 s in one session with
+    2-core benchmark machine the dog's 173k windows took 4.6 s so, 11 s in one session with
     two intra-op threads (onnxruntime splits a batch's small convolutions poorly)."""
     raw = arr.velocity_norm.invert(arr.velocities).astype(np.float32)  # (N, C) units/s
     frame_clip = arr.frame_clip()

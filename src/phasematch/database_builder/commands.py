@@ -33,7 +33,8 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
                    help="stop after this many minutes, with a checkpoint")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="training and embedding threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="training and embedding threads (default: all cores)")
     p.add_argument("--no-mirror", action="store_true", help="do not add mirrored clips")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",

@@ -652,10 +652,10 @@ def index_search_many(
     Per query: the ``near`` lists nearest it, the first round over those holding nprobe
     lists' worth of eligible windows; when no other window of those lists can beat the
     best (queries near the data), of the near lists whose bound is below the best the
-    ``check`` lowest bounds and the CHECK_NEAREST nearest (when no window of theirs is left
-    that could beat the best, done; else as below).  Otherwise (k too small for the query) index_search's
-    rounds: the lists whose bound is below the best, a larger k, then (oracle_fallback)
-    the oracle.  ``traces``: one dict per query, as index_search's trace.  k, nprobe,
+    ``check`` lowest bounds and the CHECK_NEAREST nearest, and done unless k left windows
+    of theirs that could beat the best.  Otherwise (k too small for the query)
+    index_search's rounds: the lists whose bound is below the best, a larger k, then
+    (oracle_fallback) the oracle.  ``traces``: one dict per query, as index_search's trace.  k, nprobe,
     near, max_probe and check default to the mode's POLICY.
     """
     given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, check=check)
@@ -702,9 +702,9 @@ def index_search_many(
                 # loose, one optimum's list was the next nearest but had 48 lower bounds
                 add = np.union1d(below[lb[below].argsort(kind="stable")][:budget],
                                  below[:CHECK_NEAREST])
-                found, rest = s.retrieve(left[add], k) if add.size else (np.empty(0, np.int64),
-                                                                         np.inf)
-                more.append(found)
+                frames, rest = (s.retrieve(left[add], k) if add.size
+                                else (np.empty(0, np.int64), np.inf))
+                more.append(frames)
                 more_rests.append(rest)
                 s.probed += add.size
             _score(checked, more)
