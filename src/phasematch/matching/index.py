@@ -196,6 +196,18 @@ def _segments_reduce(ufunc, values: np.ndarray, starts: np.ndarray, counts: np.n
     return out
 
 
+def _list_means(y: np.ndarray, assign: np.ndarray, nlist: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ids by list, members per list, each list's first position in that order, list
+    means in float64; 0 for an empty list)."""
+    counts = np.bincount(assign, minlength=nlist)
+    order = np.argsort(assign, kind="stable")  # ids by list, ascending within a list
+    starts = np.cumsum(counts) - counts
+    means = _segments_reduce(np.add, y[order].astype(np.float64), starts, counts, 0.0)
+    means /= np.maximum(counts, 1)[:, None]
+    return order, counts, starts, means
+
+
 def _fweight(config: MatchConfig) -> float:
     """c such that (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for
     every eligible pair: exp(x) - 1 >= a x^2 on 0 <= x <= log cap, a = (cap - 1) / log(cap)^2
@@ -233,11 +245,7 @@ def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed:
         out[members] = first + part
         first += used.size
     if outliers > 0:
-        counts = np.bincount(out, minlength=first)
-        starts = np.cumsum(counts) - counts
-        by_list = np.argsort(out, kind="stable")
-        centroids = _segments_reduce(np.add, y[by_list].astype(np.float64), starts, counts, 0.0)
-        centroids /= counts[:, None]
+        _, counts, _, centroids = _list_means(y, out, first)
         dist = np.square(y - centroids[out]).sum(1)
         far = (dist > np.quantile(dist, 1.0 - outliers)) & (counts[out] > 1)
         _, lists = np.unique(out[far], return_inverse=True)
@@ -277,11 +285,7 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
     if list_size:
         assign = _lists_split(y, assign, nlist, list_size, seed)
         nlist = int(assign.max()) + 1
-    counts = np.bincount(assign, minlength=nlist)
-    perm = np.argsort(assign, kind="stable")  # ids by list, ascending within a list
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    centroids = _segments_reduce(np.add, y[perm].astype(np.float64), starts, counts, 0.0)
-    centroids /= np.maximum(counts, 1)[:, None]
+    perm, counts, starts, centroids = _list_means(y, assign, nlist)
     keys = assign[perm] * n + perm
 
     # Per-list radii (per block) and frequency range, over the lists' members.
@@ -655,8 +659,8 @@ def index_search_many(
     ``check`` lowest bounds and the CHECK_NEAREST nearest, and done unless k left windows
     of theirs that could beat the best.  Otherwise (k too small for the query)
     index_search's rounds: the lists whose bound is below the best, a larger k, then
-    (oracle_fallback) the oracle.  ``traces``: one dict per query, as index_search's trace.  k, nprobe,
-    near, max_probe and check default to the mode's POLICY.
+    (oracle_fallback) the oracle.  ``traces``: one dict per query, as index_search's
+    trace.  k, nprobe, near, max_probe and check default to the mode's POLICY.
     """
     given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, check=check)
     poses = [None] * len(queries) if start_poses is None else list(start_poses)

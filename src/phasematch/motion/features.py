@@ -76,6 +76,13 @@ def smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     return out
 
 
+def _limb_roots(info: SkeletonInfo, parents: np.ndarray) -> list[tuple[int, int]]:
+    """The first paired joint of each limb chain (upper legs, shoulders); every pair when
+    none is."""
+    paired = {j for p in info.pairs for j in p}
+    return [(a, b) for a, b in info.pairs if int(parents[a]) not in paired] or info.pairs
+
+
 def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
                       *, fps: float, smooth_seconds: float = 0.05) -> np.ndarray:
     """Facing on the ground from the across vector of the limb roots (hips, shoulders).
@@ -84,10 +91,7 @@ def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.nda
     works for bipeds and quadrupeds alike: forward = across x up, across = left - right.
     positions (F, ..., J, 3) -> (F, ..., 3): frames first, then any batch axes.
     """
-    paired = {j for p in info.pairs for j in p}
-    limb_roots = [(a, b) for a, b in info.pairs if int(parents[a]) not in paired]
-    if not limb_roots:
-        limb_roots = info.pairs
+    limb_roots = _limb_roots(info, parents)
     across = np.zeros(positions.shape[:-2] + (3,))
     for a, b in limb_roots:
         across += positions[..., a, :] - positions[..., b, :]
@@ -145,10 +149,8 @@ class WindowVelocities:
         self.n_frames, self.window, self.up_axis = n_frames, window, info.up_axis
         self.derivative = np.ascontiguousarray(time_derivative(eye, fps)[-window:])
         self.smoothing = np.ascontiguousarray(smooth(eye, smooth_seconds * fps)[-window:])
-        paired = {j for p in info.pairs for j in p}
-        limb_roots = [(a, b) for a, b in info.pairs if int(parents[a]) not in paired] or info.pairs
         self.across = np.zeros(n_joints)  # facing_directions' sum of left - right
-        for a, b in limb_roots:
+        for a, b in _limb_roots(info, parents):
             self.across[a] += 1.0
             self.across[b] -= 1.0
         up = np.zeros(3)
