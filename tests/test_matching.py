@@ -115,6 +115,84 @@ def test_lists_count_their_ids_in_any_range_as_a_binary_search_of_the_keys(synth
             assert np.array_equal(mi._below(int(x), lists), want), (name, x)
 
 
+def _list_members(mi):
+    """Each list's stored y rows (float32, as faiss holds them)."""
+    import faiss
+
+    inv, d = mi.ivf.invlists, mi.ivf.d
+    out = []
+    for lst in range(mi.ivf.nlist):
+        n = inv.list_size(lst)
+        codes = faiss.rev_swig_ptr(inv.get_codes(lst), n * d * 4) if n else b""
+        out.append(np.frombuffer(bytes(codes), dtype=np.float32).reshape(n, d))
+    return out
+
+
+@pytest.mark.parametrize("name", ["fixed", "fixed_pose", "cycle_pose"])
+def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name):
+    """_two_block_bound ranks lists for the fixed modes' first round: it must be a lower
+    bound of every member's distance over the ranked coordinates (else it would rank a
+    list holding near windows last), and _bound_lists must pick the least not taken."""
+    from phasematch.matching.index import (
+        _bound_lists,
+        _centroid_dist,
+        _searches,
+        _two_block_bound,
+    )
+
+    s, _, index = synth
+    mi = index.modes[name]
+    members = _list_members(mi)
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 8, fps=30.0,
+                                       scaled=mi.scaled, seed=41)
+    searches = _searches(index, queries, list(poses) if mi.posed else [None] * len(queries))
+    tight = 0
+    for search in searches:
+        head, tail = _centroid_dist(mi, search.y32)
+        bound = _two_block_bound(mi, head.copy(), tail.copy())
+        y = search.y[: mi._rank]
+        for lst, rows in enumerate(members):
+            if rows.size == 0:
+                assert bound[lst] == np.inf
+                continue
+            least = np.square(rows[:, : mi._rank] - y).sum(1).min()
+            assert bound[lst] <= least * (1 + 1e-4) + 1e-4, (lst, bound[lst], least)
+            tight += bound[lst] > 0.25 * least
+        taken = np.arange(0, mi.ivf.nlist, 3)
+        picked = _bound_lists(mi, head, tail, taken, 10)
+        rest = np.setdiff1d(np.arange(mi.ivf.nlist), np.concatenate([taken, picked]))
+        assert picked.size == 10 and not np.isin(picked, taken).any()
+        assert np.all(np.diff(bound[picked]) >= 0) and bound[picked].max() <= bound[rest].min()
+    assert tight > 0  # a bound of 0 everywhere would pass the first check: it must rank
+
+
+@pytest.mark.parametrize("posed", [True, False])
+def test_the_walk_answers_the_best_of_the_first_round_and_its_neighbours(synth, posed):
+    """walk=W evaluates the valid windows within W frames of the first round's best
+    (max_rounds=1: nothing after the first round): its answer must be the cheapest of
+    that best and those neighbours, by the oracle's arithmetic."""
+    s, db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0,
+                                       scaled=False, seed=43)
+    kw = dict(exact=False, oracle_fallback=False, max_rounds=1, nprobe=1, by_bound=0)
+    better = 0
+    for q, p in zip(queries, poses):
+        pose = p if posed else None
+        first = index_search(index, q, pose, walk=0, **kw)
+        walked = index_search(index, q, pose, walk=6, **kw)
+        f = first.frame
+        near = np.arange(max(0, f - 6), min(db.fixed.valid.size, f + 7))
+        near = near[db.fixed.valid[near]]
+        phase, pose_term, freq, _ = cost_rows(q.window, q.frequency, False, pose,
+                                              db.fixed.vectors[near], db.pose[near],
+                                              db.frequency[near], MatchConfig())
+        cost = phase + pose_term + freq
+        best = near[np.lexsort((near, cost))[0]]
+        assert walked.frame == best and walked.cost == pytest.approx(cost.min(), rel=1e-12)
+        better += walked.cost < first.cost
+    assert better > 0  # some first-round best had a cheaper neighbour
+
+
 def test_fixed_mode_lists_are_cut_to_about_the_list_size(synth):
     """build_index cuts the fixed-length modes' k-means lists into lists of about
     fixed_list_size windows (22): every id in exactly one list, no list empty."""

@@ -64,23 +64,32 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
           "fixed": (False, False)}
 # The latency policy's defaults (see index_search_many) by mode (frequency scaling, start
 # pose), for a search that names none: how many lists nearest the query it considers, the
-# first round (that many lists' worth of eligible windows), the cap on lists probed, k, and
-# the check round's budget of lists. Measured on bench_build's real queries (human -> dog
-# and dog -> dog): one-cycle windows without a pose cluster tightly, and the check never
-# changed their answer, at a third of their search time (nor did a first round of 10 lists
-# instead of 16, on 2,000 queries; 8 missed 3). With a pose, the check ranges over the
-# 96 nearest lists, 24 of them by bound plus the nearest 4 (with 64 lists and 16 by bound,
-# 5 answers of 3,000 queries cost more than the optimum, up to 28%; now one, by 0.84%; 80
-# lists left the 28%), in about the same time. Fixed-length windows span several cycles,
-# and human queries lie far from the dog's: the list bounds cannot tell which lists hold
-# the optimum, but its list is among the nearest of small lists (see build_index's
-# fixed_list_size): a first round of about 2,000 windows in 96 of them.
-CHECK_NEAREST = 4  # the check round also probes this many of the nearest lists left
+# first round (that many lists' worth of eligible windows, plus by_bound lists of the
+# least bound), the cap on lists probed, k, and the walk (frames either side of the best
+# also evaluated).  Measured on bench_build's real queries (human -> dog and dog -> dog):
+# - one-cycle windows without a pose cluster tightly: 12 lists' worth (10 also matched
+#   2,000 queries; 8 missed 3);
+# - with a pose, list bounds are loose (one optimum's list was the next nearest but had 48
+#   lower bounds): 20 nearest lists' worth and the 24 least bounds of the 96 nearest.  On
+#   3,000 queries one answer cost more than the optimum, by 0.84%, as with the check round
+#   this replaced (16 lists, then 24 least bounds below the best and the 4 nearest), and
+#   dog -> dog took 0.38 ms instead of 0.49 (median, same machine, runs back to back);
+# - fixed-length windows span several cycles, and human queries lie far from the dog's:
+#   the optimum's list may rank thousands of lists down by centroid distance (with lists
+#   of fixed_list_size, 99% lie among the nearest 2,000 windows' lists), but far fewer
+#   down by _two_block_bound, and a window's neighbours in time often lie in other lists:
+#   96 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  On
+#   4,000 queries 18 answers had cost up to 17.9% more than the optimum without the last
+#   two, now one, by 0.86%, in about 1.3 times the time.
+# Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates (all of a
+# scaled mode's), as two blocks: the first _HEAD and the rest.  On bench_build's 4,000
+# fixed-mode queries, 64 of the 100 ranked the optimum's list as well as all of them.
+_HEAD, _RANK = 16, 64
 POLICY = {
-    (True, True): dict(near=96, nprobe=16, max_probe=64, k=32, check=24),
-    (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, check=0),
-    (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
-    (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, check=0),
+    (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
+    (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, by_bound=0, walk=0),
+    (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, by_bound=64, walk=8),
+    (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, by_bound=64, walk=8),
 }
 
 
@@ -108,16 +117,34 @@ class ModeIndex:
     _list_of: np.ndarray = field(init=False, repr=False)  # (n,) int64
     _cell: int = field(init=False, repr=False)
     _prefix: np.ndarray = field(init=False, repr=False)  # (n // _cell + 2, nlist) int32
-    # the centroids as float32 and their squared norms, for _nearest_lists
-    _c32: np.ndarray = field(init=False, repr=False)  # (nlist, d + m + 1) float32
-    _c32_norms: np.ndarray = field(init=False, repr=False)  # (nlist,) float32
+    # for _centroid_dist and _bound_lists: y's coordinates up to _rank cut into two blocks
+    # at _head; per block the centroids as float32, their squared norms, and the lists'
+    # radii (-inf for an empty list)
+    _head: int = field(init=False, repr=False)
+    _rank: int = field(init=False, repr=False)
+    _h32: np.ndarray = field(init=False, repr=False)  # (nlist, _head) float32
+    _t32: np.ndarray = field(init=False, repr=False)  # (nlist, _rank - _head) float32
+    _h32_norms: np.ndarray = field(init=False, repr=False)  # (nlist,) float32
+    _t32_norms: np.ndarray = field(init=False, repr=False)  # (nlist,) float32
+    _r_head: np.ndarray = field(init=False, repr=False)  # (nlist,) float32
+    _r_tail: np.ndarray = field(init=False, repr=False)  # (nlist,) float32
     # per thread: faiss search parameters, reused (see _Search.params)
     _params: threading.local = field(init=False, repr=False, default_factory=threading.local)
 
     def __post_init__(self) -> None:
         n, nlist = max(self.frame.size, 1), self.ivf.nlist
-        self._c32 = np.ascontiguousarray(self.centroids, dtype=np.float32)
-        self._c32_norms = np.square(self._c32).sum(1)
+        head, rank = (int(np.searchsorted(self.edges, at, "right")) - 1  # block edges
+                      for at in (min(_HEAD, int(self.layout[0])), _RANK))
+        self._head, self._rank = h, t = int(self.edges[head]), int(self.edges[rank])
+        c32 = self.centroids.astype(np.float32)
+        self._h32, self._t32 = np.ascontiguousarray(c32[:, :h]), np.ascontiguousarray(c32[:, h:t])
+        self._h32_norms = np.square(self._h32).sum(1)
+        self._t32_norms = np.square(self._t32).sum(1)
+        # a block's radius: |y_H - c_H|^2 is the sum over its blocks b <= sum of radius_b^2
+        r2 = np.square(self.radius)  # (an empty list: nan, then -inf, so its bound is inf)
+        self._r_head = np.nan_to_num(np.sqrt(r2[:, :head].sum(1)), nan=-np.inf).astype(np.float32)
+        self._r_tail = np.nan_to_num(np.sqrt(r2[:, head:rank].sum(1)),
+                                     nan=-np.inf).astype(np.float32)
         keys = np.asarray(self.keys)
         self._sizes = np.bincount(keys // n, minlength=nlist)
         if self.scaled:
@@ -544,6 +571,17 @@ class _Search:
         self.probed = probed
         return False, rounds, k
 
+    def neighbours(self, radius: int) -> np.ndarray:
+        """The valid windows within radius frames of the best one, but itself (a window's
+        neighbours in time lie near it, yet often in other lists)."""
+        f = self.best[1]
+        if f < 0:
+            return np.empty(0, dtype=np.int64)
+        lo, hi = max(0, f - radius), min(self.windows.valid.size, f + radius + 1)
+        keep = self.windows.valid[lo:hi].copy()
+        keep[f - lo] = False
+        return np.arange(lo, hi)[keep]
+
     def match(self) -> Match | None:
         if self.best[1] < 0:
             return None
@@ -576,10 +614,11 @@ def _score(searches: list[_Search], found: list[np.ndarray]) -> None:
             s.keep_best(f, *(t[lo:hi] for t in terms))
 
 
-def _policy(mode: tuple[bool, bool], given: dict) -> tuple[int, int, int, int, int]:
-    """(near, nprobe, max_probe, k, check): the values given, else the mode's POLICY."""
-    return tuple(POLICY[mode][name] if given[name] is None else given[name]
-                 for name in ("near", "nprobe", "max_probe", "k", "check"))
+def _policy(mode: tuple[bool, bool], given: dict) -> tuple[int, ...]:
+    """(near, nprobe, max_probe, k, by_bound, walk): the values given, else the mode's
+    POLICY."""
+    return tuple(POLICY[mode][name] if given.get(name) is None else given[name]
+                 for name in ("near", "nprobe", "max_probe", "k", "by_bound", "walk"))
 
 
 def _candidate_lists(search: _Search, nearest: np.ndarray | None, near: int | None
@@ -597,16 +636,60 @@ def _candidate_lists(search: _Search, nearest: np.ndarray | None, near: int | No
     return lists, count
 
 
-def _nearest_lists(mi: ModeIndex, y32: np.ndarray, width: int) -> np.ndarray:
-    """The width lists whose centroids are nearest y32, nearest first: one matrix-vector
-    product and a partial sort (faiss's flat quantizer took 130 us over the 7,900 lists
-    of a fixed mode, this 55), one query at a time so that a query's lists do not depend
-    on the batch it came in."""
-    dist = mi._c32_norms - 2.0 * (mi._c32 @ y32)
+def _centroid_dist(mi: ModeIndex, y32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|c_H - y_H|^2 and |c_T - y_T|^2 for every list's centroid c (float32), H the first
+    mi._head coordinates of y, T the next up to mi._rank (see _RANK): matrix-vector
+    products (faiss's flat quantizer took 130 us over the 7,900 lists of a fixed mode),
+    one query at a time so that a query's lists do not depend on the batch it came in."""
+    h = mi._head
+    head = mi._h32 @ y32[:h]
+    head *= -2.0
+    head += mi._h32_norms + y32[:h] @ y32[:h]
+    t = y32[h : mi._rank]
+    tail = mi._t32 @ t
+    tail *= -2.0
+    tail += mi._t32_norms + t @ t
+    return head, tail
+
+
+def _nearest_lists(dist: np.ndarray, width: int) -> np.ndarray:
+    """The width lists of the least dist (_centroid_dist's), nearest first."""
     if width < dist.size:
         nearest = np.argpartition(dist, width - 1)[:width]
         return nearest[np.argsort(dist[nearest], kind="stable")]
     return np.argsort(dist, kind="stable")
+
+
+def _two_block_bound(mi: ModeIndex, head: np.ndarray, tail: np.ndarray) -> np.ndarray:
+    """Per list, a lower bound of |y - m|^2 over y's first mi._rank coordinates for any
+    member m, from _centroid_dist's head and tail: (|y_B - c_B| - radius_B)^2 summed over
+    both blocks (float32; inf for an empty list).  It ranks lists (_bound_lists); the
+    search's own bounds are _lists_bound's."""
+    bound = np.empty_like(head)
+    for block, radius, out in ((head, mi._r_head, bound), (tail, mi._r_tail, None)):
+        gap = np.sqrt(np.maximum(block, 0.0))
+        gap -= radius
+        np.maximum(gap, 0.0, out=gap)
+        if out is None:
+            bound += np.square(gap, out=gap)
+        else:
+            np.square(gap, out=out)
+    return bound
+
+
+def _bound_lists(mi: ModeIndex, head: np.ndarray, tail: np.ndarray, taken: np.ndarray,
+                 count: int) -> np.ndarray:
+    """The count lists not in taken of the least _two_block_bound, least first.  Far from
+    the data a list's centroid distance misranks where the optimum is (a human query's
+    optimum in a fixed mode lay in the 2,093rd nearest list, whose bound ranked 93rd):
+    the bound ranks the outlying lists better, the centroid distance the rest."""
+    bound = _two_block_bound(mi, head, tail)
+    bound[taken] = np.inf
+    count = min(count, int(np.isfinite(bound).sum()))
+    if count <= 0:
+        return np.empty(0, dtype=np.int64)
+    lowest = np.argpartition(bound, count - 1)[:count]
+    return lowest[np.argsort(bound[lowest], kind="stable")]
 
 
 def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int) -> int:
@@ -646,23 +729,26 @@ def index_search_many(
     max_probe: int | None = None,
     k_max: int = 1024,
     max_rounds: int = 8,
-    check: int | None = None,
+    by_bound: int | None = None,
+    walk: int | None = None,
     oracle_fallback: bool = True,
     traces: list[dict] | None = None,
 ) -> list[Match | None]:
     """index_search(query, pose, exact=False, ...) of every query, the numpy work of the
     first round done for all of them at once (the server searches a round of requests so).
 
-    Per query: the ``near`` lists nearest it, the first round over those holding nprobe
-    lists' worth of eligible windows; when no other window of those lists can beat the
-    best (queries near the data), of the near lists whose bound is below the best the
-    ``check`` lowest bounds and the CHECK_NEAREST nearest, and done unless k left windows
-    of theirs that could beat the best.  Otherwise (k too small for the query)
-    index_search's rounds: the lists whose bound is below the best, a larger k, then
-    (oracle_fallback) the oracle.  ``traces``: one dict per query, as index_search's
-    trace.  k, nprobe, near, max_probe and check default to the mode's POLICY.
+    Per query: the ``near`` lists nearest it; the first round over those holding nprobe
+    lists' worth of eligible windows and the ``by_bound`` lists of the least bound (in
+    the scaled modes of the near lists, by _lists_bound; in the fixed modes of all
+    lists, by _bound_lists), then the windows within ``walk`` frames of its best.  When
+    no other window of those lists can beat the best (queries near the data), done;
+    otherwise index_search's rounds: the near lists whose bound is below the best, a
+    larger k, then (oracle_fallback) the oracle.  ``traces``: one dict per query, as
+    index_search's trace.  k, nprobe, near, max_probe, by_bound and walk default to the
+    mode's POLICY.
     """
-    given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, check=check)
+    given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, by_bound=by_bound,
+                 walk=walk)
     poses = [None] * len(queries) if start_poses is None else list(start_poses)
     if len(poses) != len(queries):
         raise ValueError(f"{len(queries)} queries but {len(poses)} start poses")
@@ -674,52 +760,49 @@ def index_search_many(
     for mode, members in groups.items():
         searches = _searches(index, [queries[i] for i in members], [poses[i] for i in members])
         mi = searches[0].mi
-        near, nprobe, max_probe, k, budget = _policy(mode, given)
+        near, nprobe, max_probe, k, by_bound, walk = _policy(mode, given)
         width = min(mi.ivf.nlist, max(near, nprobe))
-        nearest = [_nearest_lists(mi, s.y32, width) for s in searches]
-        live, lists, firsts, found, rests = [], [], [], [], []
+        live, lists, firsts = [], [], []
         for j, s in enumerate(searches):
             if s.lo >= s.hi:
                 continue  # no eligible window: None
-            cand, count = _candidate_lists(s, nearest[j], near)
+            dist = _centroid_dist(mi, s.y32)
+            cand, count = _candidate_lists(s, _nearest_lists(dist[0] + dist[1], width), near)
             if cand.size == 0:
                 continue
             first = _first_round(s, count, nprobe, max_probe)
-            frames, rest = s.retrieve(cand[:first], k)
-            s.probed = first
+            if by_bound > 0 and not mi.scaled:
+                extra = s.lists_eligible(_bound_lists(mi, *dist, cand[:first], by_bound))[0]
+                chosen = np.zeros(mi.ivf.nlist, dtype=bool)
+                chosen[extra] = True
+                later = cand[first:]
+                cand = np.concatenate([cand[:first], extra, later[~chosen[later]]])
+                first += extra.size
             live.append(j)
             lists.append(cand)
             firsts.append(first)
+        if by_bound > 0 and mi.scaled and live:
+            later = [cand[first:] for cand, first in zip(lists, firsts)]
+            bounds = _lists_bound([searches[j] for j in live], later)
+            for n, (rest, lb) in enumerate(zip(later, bounds)):
+                take = np.zeros(rest.size, dtype=bool)
+                take[lb.argsort(kind="stable")[:by_bound]] = True  # kept nearest first
+                lists[n] = np.concatenate([lists[n][: firsts[n]], rest[take], rest[~take]])
+                firsts[n] += int(take.sum())
+        found, rests = [], []
+        for j, cand, first in zip(live, lists, firsts):
+            frames, rest = searches[j].retrieve(cand[:first], k)
+            searches[j].probed = first
             found.append(frames)
             rests.append(rest)
         _score([searches[j] for j in live], found)
-        # near the data: no other window of the first round's lists can beat the best
-        near_data = [n for n, j in enumerate(live) if searches[j].best[0] <= rests[n]]
-        far = set(live) - {live[n] for n in near_data}
-        if near_data and budget > 0:
-            checked = [searches[live[n]] for n in near_data]
-            unprobed = [lists[n][firsts[n] :] for n in near_data]
-            more, more_rests = [], []
-            for s, left, lb in zip(checked, unprobed, _lists_bound(checked, unprobed)):
-                below = (lb < s.best[0]).nonzero()[0]  # nearest first
-                # the lowest bounds, and the nearest few: the bounds of posed lists are
-                # loose, one optimum's list was the next nearest but had 48 lower bounds
-                add = np.union1d(below[lb[below].argsort(kind="stable")][:budget],
-                                 below[:CHECK_NEAREST])
-                frames, rest = (s.retrieve(left[add], k) if add.size
-                                else (np.empty(0, np.int64), np.inf))
-                more.append(frames)
-                more_rests.append(rest)
-                s.probed += add.size
-            _score(checked, more)
-            for n, rest in zip(near_data, more_rests):
-                if searches[live[n]].best[0] > rest:  # k was too small for the checked lists
-                    far.add(live[n])
-                    rests[n] = min(rests[n], rest)
+        if walk > 0 and live:
+            walked = [searches[j] for j in live]
+            _score(walked, [s.neighbours(walk) for s in walked])
         for n, j in enumerate(live):
             s, i = searches[j], members[j]
             bounded, rounds, k_used = True, 1, k
-            if j in far:  # index_search's rounds, from the first one's state
+            if s.best[0] > rests[n]:  # far from the data: index_search's rounds, from here
                 bounded, rounds, k_used = s.run(lists[n], firsts[n], k, k_max, max_probe,
                                                 max_rounds, first_rest=rests[n])
             fallback = not bounded and oracle_fallback
@@ -743,7 +826,8 @@ def index_search(
     max_probe: int | None = None,
     k_max: int = 1024,
     max_rounds: int = 8,
-    check: int | None = None,
+    by_bound: int | None = None,
+    walk: int | None = None,
     oracle_fallback: bool = True,
     trace: dict | None = None,
 ) -> Match | None:
@@ -765,13 +849,13 @@ def index_search(
     if not exact:
         return index_search_many(index, [query], None if start_pose is None else [start_pose],
                                  k=k, nprobe=nprobe, near=near, max_probe=max_probe,
-                                 k_max=k_max, max_rounds=max_rounds, check=check,
+                                 k_max=k_max, max_rounds=max_rounds,
+                                 by_bound=by_bound, walk=walk,
                                  oracle_fallback=oracle_fallback,
                                  traces=None if trace is None else [trace])[0]
     _query_check(index.database, query, start_pose)
-    _, nprobe, max_probe, k, _ = _policy((query.scaled, start_pose is not None),
-                                         dict(near=near, nprobe=nprobe, max_probe=max_probe,
-                                              k=k, check=check))
+    _, nprobe, max_probe, k, _, _ = _policy((query.scaled, start_pose is not None),
+                                            dict(nprobe=nprobe, max_probe=max_probe, k=k))
     search = _searches(index, [query], [start_pose])[0]
     if search.lo >= search.hi:
         return None
