@@ -167,14 +167,15 @@ def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name)
 
 
 @pytest.mark.parametrize("posed", [True, False])
-def test_the_walk_answers_the_best_of_the_first_round_and_its_neighbours(synth, posed):
-    """walk=W evaluates the valid windows within W frames of the first round's best
-    (max_rounds=1: nothing after the first round): its answer must be the cheapest of
-    that best and those neighbours, by the oracle's arithmetic."""
+def test_the_walk_answers_the_cheapest_of_the_nearest_window_and_its_neighbours(synth, posed):
+    """walk=W also evaluates the valid windows within W frames of the first round's window
+    of the least index distance.  With k=1 that window is the whole first round and, with
+    max_rounds=1 (nothing after it), the answer without the walk: with the walk the
+    answer must be the cheapest of it and its neighbours, by the oracle's arithmetic."""
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0,
                                        scaled=False, seed=43)
-    kw = dict(exact=False, oracle_fallback=False, max_rounds=1, nprobe=1, by_bound=0)
+    kw = dict(exact=False, oracle_fallback=False, max_rounds=1, k=1, nprobe=1, by_bound=0)
     better = 0
     for q, p in zip(queries, poses):
         pose = p if posed else None

@@ -65,8 +65,9 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 # The latency policy's defaults (see index_search_many) by mode (frequency scaling, start
 # pose), for a search that names none: how many lists nearest the query it considers, the
 # first round (that many lists' worth of eligible windows, plus by_bound lists of the
-# least bound), the cap on lists probed, k, and the walk (frames either side of the best
-# also evaluated).  Measured on bench_build's real queries (human -> dog and dog -> dog):
+# least bound), the cap on lists probed, k, and the walk (the frames either side of the
+# first round's window of least index distance, scored with it).  Measured on
+# bench_build's real queries (human -> dog and dog -> dog):
 # - one-cycle windows without a pose cluster tightly: 12 lists' worth (10 also matched
 #   2,000 queries; 8 missed 3);
 # - with a pose, list bounds are loose (one optimum's list was the next nearest but had 48
@@ -78,13 +79,14 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 #   the optimum's list may rank thousands of lists down by centroid distance (with lists
 #   of fixed_list_size, 99% lie among the nearest 2,000 windows' lists), but far fewer
 #   down by _two_block_bound, and a window's neighbours in time often lie in other lists:
-#   96 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  On
+#   96 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  Of
 #   4,000 queries 18 answers had cost up to 17.9% more than the optimum without the last
-#   two, now one, by 0.86%, in about 1.3 times the time.
-# Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates (all of a
-# scaled mode's), as two blocks: the first _HEAD and the rest.  On bench_build's 4,000
-# fixed-mode queries, 64 of the 100 ranked the optimum's list as well as all of them.
-_HEAD, _RANK = 16, 64
+#   two, none with them (a walk of 0: 8, up to 11.6%).
+# Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates in the
+# fixed modes (all 38 of a scaled mode's), as two blocks: the first _HEAD and the rest: on
+# those 4,000 queries 32 of the 100 ranked lists as well as all of them, in 0.9 times the
+# time.
+_HEAD, _RANK = 16, 32
 POLICY = {
     (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, by_bound=0, walk=0),
@@ -134,7 +136,8 @@ class ModeIndex:
     def __post_init__(self) -> None:
         n, nlist = max(self.frame.size, 1), self.ivf.nlist
         head, rank = (int(np.searchsorted(self.edges, at, "right")) - 1  # block edges
-                      for at in (min(_HEAD, int(self.layout[0])), _RANK))
+                      for at in (min(_HEAD, int(self.layout[0])),
+                                 int(self.edges[-1]) if self.scaled else _RANK))
         self._head, self._rank = h, t = int(self.edges[head]), int(self.edges[rank])
         c32 = self.centroids.astype(np.float32)
         self._h32, self._t32 = np.ascontiguousarray(c32[:, :h]), np.ascontiguousarray(c32[:, h:t])
@@ -571,12 +574,9 @@ class _Search:
         self.probed = probed
         return False, rounds, k
 
-    def neighbours(self, radius: int) -> np.ndarray:
-        """The valid windows within radius frames of the best one, but itself (a window's
-        neighbours in time lie near it, yet often in other lists)."""
-        f = self.best[1]
-        if f < 0:
-            return np.empty(0, dtype=np.int64)
+    def neighbours(self, f: int, radius: int) -> np.ndarray:
+        """The valid windows within radius frames of frame f, but f (a window's neighbours
+        in time lie near it, yet often in other lists)."""
         lo, hi = max(0, f - radius), min(self.windows.valid.size, f + radius + 1)
         keep = self.windows.valid[lo:hi].copy()
         keep[f - lo] = False
@@ -740,12 +740,12 @@ def index_search_many(
     Per query: the ``near`` lists nearest it; the first round over those holding nprobe
     lists' worth of eligible windows and the ``by_bound`` lists of the least bound (in
     the scaled modes of the near lists, by _lists_bound; in the fixed modes of all
-    lists, by _bound_lists), then the windows within ``walk`` frames of its best.  When
-    no other window of those lists can beat the best (queries near the data), done;
-    otherwise index_search's rounds: the near lists whose bound is below the best, a
-    larger k, then (oracle_fallback) the oracle.  ``traces``: one dict per query, as
-    index_search's trace.  k, nprobe, near, max_probe, by_bound and walk default to the
-    mode's POLICY.
+    lists, by _bound_lists), with the windows within ``walk`` frames of its window of
+    least index distance.  When no other window of those lists can beat the best
+    (queries near the data), done; otherwise index_search's rounds: the near lists whose
+    bound is below the best, a larger k, then (oracle_fallback) the oracle.  ``traces``:
+    one dict per query, as index_search's trace.  k, nprobe, near, max_probe, by_bound
+    and walk default to the mode's POLICY.
     """
     given = dict(near=near, nprobe=nprobe, max_probe=max_probe, k=k, by_bound=by_bound,
                  walk=walk)
@@ -793,12 +793,11 @@ def index_search_many(
         for j, cand, first in zip(live, lists, firsts):
             frames, rest = searches[j].retrieve(cand[:first], k)
             searches[j].probed = first
+            if walk > 0 and frames.size:  # (faiss answers the least index distance first)
+                frames = np.concatenate([frames, searches[j].neighbours(frames[0], walk)])
             found.append(frames)
             rests.append(rest)
         _score([searches[j] for j in live], found)
-        if walk > 0 and live:
-            walked = [searches[j] for j in live]
-            _score(walked, [s.neighbours(walk) for s in walked])
         for n, j in enumerate(live):
             s, i = searches[j], members[j]
             bounded, rounds, k_used = True, 1, k
