@@ -79,9 +79,10 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 #   the optimum's list may rank thousands of lists down by centroid distance (with lists
 #   of fixed_list_size, 99% lie among the nearest 2,000 windows' lists), but far fewer
 #   down by _two_block_bound, and a window's neighbours in time often lie in other lists:
-#   96 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  Of
-#   4,000 queries 18 answers had cost up to 17.9% more than the optimum without the last
-#   two, none with them (a walk of 0: 8, up to 11.6%).
+#   80 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  Of
+#   4,000 queries 18 answers had cost up to 17.9% more than the optimum with 96 lists'
+#   worth and neither of the last two, none now (with 96 and a walk of 0: 9, up to 11.6%;
+#   with 80 and 48 bounds: 3, up to 13.9%).
 # Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates in the
 # fixed modes (all 38 of a scaled mode's), as two blocks: the first _HEAD and the rest: on
 # those 4,000 queries 32 of the 100 ranked lists as well as all of them, in 0.9 times the
@@ -90,8 +91,8 @@ _HEAD, _RANK = 16, 32
 POLICY = {
     (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, by_bound=0, walk=0),
-    (False, True): dict(near=256, nprobe=96, max_probe=256, k=16, by_bound=64, walk=8),
-    (False, False): dict(near=256, nprobe=96, max_probe=256, k=16, by_bound=64, walk=8),
+    (False, True): dict(near=256, nprobe=80, max_probe=256, k=16, by_bound=64, walk=8),
+    (False, False): dict(near=256, nprobe=80, max_probe=256, k=16, by_bound=64, walk=8),
 }
 
 
@@ -685,7 +686,7 @@ def _bound_lists(mi: ModeIndex, head: np.ndarray, tail: np.ndarray, taken: np.nd
     the bound ranks the outlying lists better, the centroid distance the rest."""
     bound = _two_block_bound(mi, head, tail)
     bound[taken] = np.inf
-    count = min(count, int(np.isfinite(bound).sum()))
+    count = min(count, bound.size - taken.size)  # (empty lists among them: inf, last)
     if count <= 0:
         return np.empty(0, dtype=np.int64)
     lowest = np.argpartition(bound, count - 1)[:count]
