@@ -115,17 +115,18 @@ def test_lists_count_their_ids_in_any_range_as_a_binary_search_of_the_keys(synth
             assert np.array_equal(mi._below(int(x), lists), want), (name, x)
 
 
-def _list_members(mi):
-    """Each list's stored y rows (float32, as faiss holds them)."""
-    import faiss
+def _list_members(index, mi):
+    """Each list's members' y rows (float64, from the database's windows)."""
+    from phasematch.matching.index import _mode_rows, _y_make
 
-    inv, d = mi.ivf.invlists, mi.ivf.d
-    out = []
-    for lst in range(mi.ivf.nlist):
-        n = inv.list_size(lst)
-        codes = faiss.rev_swig_ptr(inv.get_codes(lst), n * d * 4) if n else b""
-        out.append(np.frombuffer(bytes(codes), dtype=np.float32).reshape(n, d))
-    return out
+    db = index.database
+    x = _mode_rows(db, db.windows(mi.scaled), mi.frame, mi.posed, index.config)
+    y = _y_make(x - mi.mean, mi.basis, mi.layout)
+    if mi.fweight > 0:
+        y = np.concatenate([y, mi.fweight * np.log(mi.frequency)[:, None]], axis=1)
+    n = mi.frame.size
+    lists, ids = mi.keys // n, mi.keys % n
+    return [y[ids[lists == lst]] for lst in range(mi.ivf.nlist)]
 
 
 @pytest.mark.parametrize("name", ["fixed", "fixed_pose", "cycle_pose"])
@@ -142,7 +143,7 @@ def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name)
 
     s, _, index = synth
     mi = index.modes[name]
-    members = _list_members(mi)
+    members = _list_members(index, mi)
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 8, fps=30.0,
                                        scaled=mi.scaled, seed=41)
     searches = _searches(index, queries, list(poses) if mi.posed else [None] * len(queries))
@@ -474,6 +475,26 @@ def test_saved_files_load_without_pickle(synth, tmp_path):
         a = index_search(index, query, pose, exact=False)
         b = index_search(loaded, query, pose, exact=False)
         assert a.frame == b.frame and a.cost == b.cost
+
+
+def test_the_index_codes_differ_from_y_by_at_most_the_code_error(synth):
+    """The IVF holds y as fp16 codes: each index distance's bound takes off code_error,
+    which must cover every window's rounding (the exact search's proof rests on it)."""
+    import faiss
+
+    _, _, index = synth
+    for name, mi in index.modes.items():
+        members = _list_members(index, mi)
+        inv, most = mi.ivf.invlists, 0.0
+        for lst, rows in enumerate(members):
+            size = inv.list_size(lst)
+            assert size == len(rows)
+            if size:
+                codes = np.array(faiss.rev_swig_ptr(inv.get_codes(lst), size * inv.code_size))
+                decoded = mi.ivf.sq.decode(codes.reshape(size, inv.code_size))
+                most = max(most, float(np.sqrt(np.square(decoded - rows).sum(1).max())))
+        assert 0 < most <= mi.code_error * (1 + 1e-3) + 1e-9, name
+        assert mi.code_error < 1e-3 * mi.norm_max, name  # fp16: about 2^-11 of |y|
 
 
 def test_every_inverted_list_holds_its_ids_ascending(synth, tmp_path):

@@ -8,8 +8,10 @@ coordinates in bands of further axes (1.5d-2d, 2d-3d, 3d-4d) and the norm of
 the rest; in the scaled modes also c log f, with c chosen so that
 (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every
 eligible pair.  Per band ||a| - |b|| <= |a - b|, so an index distance plus
-lambda2 (scaled modes) is a lower bound of the exact cost, at d + 5 or d + 6
-floats per window (memory bandwidth, not arithmetic, sets the cost of a scan).
+lambda2 (scaled modes) is a lower bound of the exact cost.  The IVF holds y as
+fp16 codes, d + 5 or d + 6 halves per window (memory bandwidth, not arithmetic,
+sets the cost of a scan), so the root of an index distance, less the codes'
+largest rounding error, bounds |y_q - y|.
 
 Each list bounds all its members too: y is cut into blocks (coordinates 0-2,
 2-4, 4-8, ..., each norm) and per block the triangle inequality gives
@@ -59,7 +61,7 @@ __all__ = [
     "index_verify",
 ]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (False, True),
           "fixed": (False, False)}
 # The latency policy's defaults (see index_search_many) by mode (frequency scaling, start
@@ -100,7 +102,7 @@ POLICY = {
 class ModeIndex:
     scaled: bool
     posed: bool
-    ivf: faiss.IndexIVFFlat  # over y (d + m + 1 dims); ids are ranks in frequency order
+    ivf: faiss.IndexIVF  # y (d + m + 1 dims) as fp16 codes; ids are ranks in frequency order
     mean: np.ndarray  # (X,) float64
     basis: np.ndarray  # (X, A) float64, orthonormal principal axes, descending variance
     layout: np.ndarray  # (m + 1,) int64: d, then band edges up to A (see _layout_make)
@@ -113,6 +115,7 @@ class ModeIndex:
     fmin: np.ndarray  # (nlist,) float64
     fmax: np.ndarray  # (nlist,) float64
     norm_max: float  # max |y| over the database, sets the rounding tolerance
+    code_error: float  # max |y - its fp16 code| over the database (index distances: codes')
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see _fweight)
     _sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
     # scaled modes, to count a list's ids below any id x (see _below): the list of every id,
@@ -334,15 +337,23 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
 
     quantizer = faiss.IndexFlatL2(width)  # not used by the search (lists are preassigned)
     quantizer.add(centroids.astype(np.float32))
-    ivf = faiss.IndexIVFFlat(quantizer, width, nlist, faiss.METRIC_L2)
-    ivf.is_trained = True
+    # fp16 codes: a scan reads half the bytes (1.5x as fast over a fixed mode's lists), and
+    # the rounding, at most code_error, is taken off each index distance's bound
+    ivf = faiss.IndexIVFScalarQuantizer(quantizer, width, nlist, faiss.ScalarQuantizer.QT_fp16,
+                                        faiss.METRIC_L2, False)
+    ivf.is_trained = True  # (fp16 codes need no training)
     ids = np.arange(n, dtype=np.int64)  # held: swig_ptr does not keep its array alive
     ivf.add_core(n, faiss.swig_ptr(y), faiss.swig_ptr(ids), faiss.swig_ptr(assign))
+    code_error = 0.0
+    for s in range(0, n, chunk):
+        part = y[s : s + chunk]
+        decoded = ivf.sq.decode(ivf.sq.compute_codes(part)).astype(np.float64)
+        code_error = max(code_error, float(np.sqrt(np.square(decoded - part).sum(1).max())))
     norm_max = float(np.sqrt(np.square(y.astype(np.float64)).sum(1).max()))
     return ModeIndex(scaled=scaled, posed=posed, ivf=ivf, mean=mean, basis=basis,
                      layout=layout, frame=frame, frequency=freq, edges=edges,
                      centroids=centroids, keys=keys, radius=radius, fmin=fmin, fmax=fmax,
-                     norm_max=norm_max, fweight=fweight)
+                     norm_max=norm_max, code_error=code_error, fweight=fweight)
 
 
 def build_index(
@@ -514,7 +525,8 @@ class _Search:
         self.candidates += frames.size
         if not got.all():
             return frames, np.inf
-        return frames, max(0.0, np.sqrt(max(0.0, float(dist[-1]))) - self.tol) ** 2 + self.floor
+        gap = np.sqrt(max(0.0, float(dist[-1]))) - self.tol - mi.code_error
+        return frames, max(0.0, gap) ** 2 + self.floor
 
     def keep_best(self, frames: np.ndarray, phase, pose, freq, eligible) -> None:
         """Keep the cheapest of frames (cost terms from cost_rows; ties: lowest frame)."""
@@ -904,7 +916,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
         for key in _MODE_ARRAYS:
             np.save(out / f"{name}_{key}.npy", getattr(mi, key), allow_pickle=False)
             files.append(f"{name}_{key}.npy")
-        modes[name] = {"norm_max": mi.norm_max, "fweight": mi.fweight}
+        modes[name] = {"norm_max": mi.norm_max, "code_error": mi.code_error,
+                       "fweight": mi.fweight}
     meta = {
         "format": "phasematch.matching",
         "format_version": FORMAT_VERSION,
@@ -923,8 +936,12 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
     the pages a search touches become resident: the server's memory and start time)."""
     src = Path(directory)
     meta = json.loads((src / "matching.json").read_text())
-    if meta.get("format") != "phasematch.matching" or meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{src}: not a phasematch matching index of version {FORMAT_VERSION}")
+    if meta.get("format") != "phasematch.matching":
+        raise ValueError(f"{src}: not a phasematch matching index")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{src}: matching index format {meta.get('format_version')}, this "
+                         f"phasematch reads {FORMAT_VERSION}: rebuild the bundle's indices "
+                         f"with `phasematch reindex` (same model, no training)")
 
     def load(name: str) -> np.ndarray:
         a = np.load(src / f"{name}.npy", allow_pickle=False, mmap_mode="r" if mmap else None)
@@ -947,7 +964,9 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
                   for key in _MODE_ARRAYS}
         info = meta["modes"][name]
         modes[name] = ModeIndex(scaled=scaled, posed=posed, ivf=ivf,
-                                norm_max=float(info["norm_max"]), fweight=float(info["fweight"]),
+                                norm_max=float(info["norm_max"]),
+                                code_error=float(info["code_error"]),
+                                fweight=float(info["fweight"]),
                                 **arrays)
     return MatchIndex(database=db, config=MatchConfig(**meta["match_config"]), modes=modes)
 
