@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -45,10 +46,14 @@ def dog_alone(bundle: str, out: Path) -> None:
     code = ("import sys; from phasematch.database_builder.build import assemble_bundle; "
             "assemble_bundle(sys.argv[1], {'dog': sys.argv[2]}, source_bundle=sys.argv[3], "
             "log=lambda m: None)")
-    subprocess.run([sys.executable, "-c", code, str(out), str(SHARED / "dog"), bundle], check=True)
+    child = subprocess.Popen([sys.executable, "-c", code, str(out), str(SHARED / "dog"), bundle])
+    _, status, usage = os.wait4(child.pid, 0)  # this child's own peak (RUSAGE_CHILDREN: any
+    child.returncode = os.waitstatus_to_exitcode(status)  # child's, the export's included)
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, child.args)
     wall = time.perf_counter() - t0
     seconds = json.loads((out / "manifest.json").read_text())["databases"]["dog"]["build_seconds"]
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    peak = usage.ru_maxrss / 1024
     print(f"  dog database alone (fresh process, dog-only reindex): embed + windows + index {seconds:.1f} s, "
           f"whole command {wall:.1f} s, peak memory (max RSS) {peak:.0f} MB")
 
@@ -81,7 +86,8 @@ def main() -> None:
         print(f"\nbuild total {time.perf_counter() - start:.1f} s (export, both databases, verify)")
         for name, d in manifest["databases"].items():
             print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
-        print(f"  peak memory (max RSS) {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+        print(f"  peak memory (max RSS) of this process, torch export included: "
+              f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
         dog_alone(args.out, Path(tmp) / "dog-alone")
 
