@@ -477,6 +477,18 @@ def test_saved_files_load_without_pickle(synth, tmp_path):
         assert a.frame == b.frame and a.cost == b.cost
 
 
+def test_an_index_of_another_format_is_refused_with_a_reindex_hint(synth, tmp_path):
+    import json
+
+    _, _, index = synth
+    index_save(index, tmp_path)
+    meta = json.loads((tmp_path / "matching.json").read_text())
+    meta["format_version"] -= 1  # the float32 index of earlier bundles
+    (tmp_path / "matching.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"format \d+, this phasematch reads \d+.*reindex"):
+        index_load(tmp_path)
+
+
 def test_the_index_codes_differ_from_y_by_at_most_the_code_error(synth):
     """The IVF holds y as fp16 codes: each index distance's bound takes off code_error,
     which must cover every window's rounding (the exact search's proof rests on it)."""

@@ -84,7 +84,9 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 #   80 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  Of
 #   4,000 queries 18 answers had cost up to 17.9% more than the optimum with 96 lists'
 #   worth and neither of the last two, none now (with 96 and a walk of 0: 9, up to 11.6%;
-#   with 80 and 48 bounds: 3, up to 13.9%).
+#   with 80 and 48 bounds: 3, up to 13.9%).  Without a pose the oracle is cheaper (8-10 ms
+#   instead of 11-15), so that mode's first round is 64 lists' worth and 48 bounds: 2 of
+#   2,000 answers cost 0.16% more than the optimum, in 0.95 times the time.
 # Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates in the
 # fixed modes (all 38 of a scaled mode's), as two blocks: the first _HEAD and the rest: on
 # those 4,000 queries 32 of the 100 ranked lists as well as all of them, in 0.9 times the
@@ -94,7 +96,7 @@ POLICY = {
     (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, by_bound=0, walk=0),
     (False, True): dict(near=256, nprobe=80, max_probe=256, k=16, by_bound=64, walk=8),
-    (False, False): dict(near=256, nprobe=80, max_probe=256, k=16, by_bound=64, walk=8),
+    (False, False): dict(near=256, nprobe=64, max_probe=256, k=16, by_bound=48, walk=8),
 }
 
 
@@ -124,8 +126,8 @@ class ModeIndex:
     _cell: int = field(init=False, repr=False)
     _prefix: np.ndarray = field(init=False, repr=False)  # (n // _cell + 2, nlist) int32
     # for _centroid_dist and _bound_lists: y's coordinates up to _rank cut into two blocks
-    # at _head; per block the centroids as float32, their squared norms, and the lists'
-    # radii (-inf for an empty list)
+    # at _head; per block -2 times the centroids as float32, their squared norms, and the
+    # lists' radii (-inf for an empty list)
     _head: int = field(init=False, repr=False)
     _rank: int = field(init=False, repr=False)
     _h32: np.ndarray = field(init=False, repr=False)  # (nlist, _head) float32
@@ -144,9 +146,10 @@ class ModeIndex:
                                  int(self.edges[-1]) if self.scaled else _RANK))
         self._head, self._rank = h, t = int(self.edges[head]), int(self.edges[rank])
         c32 = self.centroids.astype(np.float32)
+        self._h32_norms = np.square(c32[:, :h]).sum(1)
+        self._t32_norms = np.square(c32[:, h:t]).sum(1)
+        c32 *= -2.0
         self._h32, self._t32 = np.ascontiguousarray(c32[:, :h]), np.ascontiguousarray(c32[:, h:t])
-        self._h32_norms = np.square(self._h32).sum(1)
-        self._t32_norms = np.square(self._t32).sum(1)
         # a block's radius: |y_H - c_H|^2 is the sum over its blocks b <= sum of radius_b^2
         r2 = np.square(self.radius)  # (an empty list: nan, then -inf, so its bound is inf)
         self._r_head = np.nan_to_num(np.sqrt(r2[:, :head].sum(1)), nan=-np.inf).astype(np.float32)
@@ -654,14 +657,13 @@ def _centroid_dist(mi: ModeIndex, y32: np.ndarray) -> tuple[np.ndarray, np.ndarr
     mi._head coordinates of y, T the next up to mi._rank (see _RANK): matrix-vector
     products (faiss's flat quantizer took 130 us over the 7,900 lists of a fixed mode),
     one query at a time so that a query's lists do not depend on the batch it came in."""
-    h = mi._head
-    head = mi._h32 @ y32[:h]
-    head *= -2.0
-    head += mi._h32_norms + y32[:h] @ y32[:h]
-    t = y32[h : mi._rank]
+    h, t = y32[: mi._head], y32[mi._head : mi._rank]
+    head = mi._h32 @ h
+    head += mi._h32_norms
+    head += h @ h
     tail = mi._t32 @ t
-    tail *= -2.0
-    tail += mi._t32_norms + t @ t
+    tail += mi._t32_norms
+    tail += t @ t
     return head, tail
 
 
