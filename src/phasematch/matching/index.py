@@ -89,8 +89,8 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 #   2,000 answers cost 0.16% more than the optimum, in 0.95 times the time.
 # Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates in the
 # fixed modes (all 38 of a scaled mode's), as two blocks: the first _HEAD and the rest: on
-# those 4,000 queries 32 of the 100 ranked lists as well as all of them, in 0.9 times the
-# time.
+# those 4,000 queries 32 of the 100 gave answers as good as all of them (with a pose one
+# mismatch fewer), in 0.9 times the time.
 _HEAD, _RANK = 16, 32
 POLICY = {
     (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
