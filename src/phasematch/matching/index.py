@@ -707,6 +707,14 @@ def _bound_lists(mi: ModeIndex, head: np.ndarray, tail: np.ndarray, taken: np.nd
     return lowest[np.argsort(bound[lowest], kind="stable")]
 
 
+def _probe_next(cand: np.ndarray, first: int, extra: np.ndarray, nlist: int) -> np.ndarray:
+    """cand with the lists extra right after its first ``first`` (moved there if later)."""
+    chosen = np.zeros(nlist, dtype=bool)
+    chosen[extra] = True
+    later = cand[first:]
+    return np.concatenate([cand[:first], extra, later[~chosen[later]]])
+
+
 def _first_round(search: _Search, count: np.ndarray, nprobe: int, max_probe: int) -> int:
     """The nearest lists holding nprobe lists' worth of eligible windows (the lists nearest
     a start pose may hold few windows of an eligible frequency)."""
@@ -788,11 +796,7 @@ def index_search_many(
             first = _first_round(s, count, nprobe, max_probe)
             if by_bound > 0 and not mi.scaled:
                 extra = s.lists_eligible(_bound_lists(mi, *dist, cand[:first], by_bound))[0]
-                chosen = np.zeros(mi.ivf.nlist, dtype=bool)
-                chosen[extra] = True
-                later = cand[first:]
-                cand = np.concatenate([cand[:first], extra, later[~chosen[later]]])
-                first += extra.size
+                cand, first = _probe_next(cand, first, extra, mi.ivf.nlist), first + extra.size
             live.append(j)
             lists.append(cand)
             firsts.append(first)
@@ -800,10 +804,9 @@ def index_search_many(
             later = [cand[first:] for cand, first in zip(lists, firsts)]
             bounds = _lists_bound([searches[j] for j in live], later)
             for n, (rest, lb) in enumerate(zip(later, bounds)):
-                take = np.zeros(rest.size, dtype=bool)
-                take[lb.argsort(kind="stable")[:by_bound]] = True  # kept nearest first
-                lists[n] = np.concatenate([lists[n][: firsts[n]], rest[take], rest[~take]])
-                firsts[n] += int(take.sum())
+                extra = rest[np.sort(lb.argsort(kind="stable")[:by_bound])]  # nearest first
+                lists[n] = _probe_next(lists[n], firsts[n], extra, mi.ivf.nlist)
+                firsts[n] += extra.size
         found, rests = [], []
         for j, cand, first in zip(live, lists, firsts):
             frames, rest = searches[j].retrieve(cand[:first], k)
