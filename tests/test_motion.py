@@ -390,7 +390,7 @@ def test_window_features_of_a_batch_equal_those_of_each_window(synth_dirs):
 def test_window_velocities_equal_local_velocities(synth_dirs, character):
     """The server's matrix form of the network input: the last `window` frames of
     local_velocities, for tails of a window and up to two more frames, one or a batch."""
-    from phasematch.motion.features import WindowVelocities, local_velocities
+    from phasematch.motion.features import WindowVelocities, local_velocities, root_speed
 
     data = CharacterData.load(character, synth_dirs[character])
     motion = read_bvh(min(synth_dirs[character].glob("*.bvh")))
@@ -407,5 +407,13 @@ def test_window_velocities_equal_local_velocities(synth_dirs, character):
         want = local_velocities(batch, info, parents, fps)[-window:]
         np.testing.assert_allclose(velocities(batch), want, rtol=1e-9,
                                    atol=1e-9 * np.abs(want).max())
+        # the encoder's layout (B, 3J, window) float32, and the window's mean root speed
+        windows, speed = velocities.network_input(batch, info.root)
+        assert windows.shape == (len(tails), 3 * pos.shape[1], window)
+        assert windows.dtype == np.float32 and windows.flags.c_contiguous
+        np.testing.assert_allclose(windows, want.reshape(window, len(tails), -1).transpose(1, 2, 0),
+                                   rtol=1e-6, atol=1e-6 * np.abs(want).max())
+        np.testing.assert_allclose(speed, root_speed(batch, info, fps)[-window:].mean(0),
+                                   rtol=1e-9)
     with pytest.raises(ValueError, match="expected 33 frames, got 32"):
         velocities(pos[:32])

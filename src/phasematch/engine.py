@@ -29,7 +29,7 @@ from phasematch.matching import (
     query_from_sequence,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
-from phasematch.motion.features import WindowVelocities, body_speed, root_speed
+from phasematch.motion.features import WindowVelocities, body_speed
 from phasematch.motion.skeleton import leg_length
 
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
@@ -245,13 +245,6 @@ class Engine:
             positions = resample_positions(positions, fps, ch.fps)
         return positions[-min(len(positions), ch.window + 2):]
 
-    @staticmethod
-    def _velocities(ch: Character, tail: np.ndarray) -> np.ndarray:
-        """(F, ..., J, 3) positions -> (..., C, T) raw velocity windows (float32)."""
-        vel = ch.window_velocities(tail.shape[0])(tail)
-        vel = vel.reshape(vel.shape[:-2] + (-1,))  # (T, ..., C)
-        return np.ascontiguousarray(np.moveaxis(vel, 0, -1), dtype=np.float32)
-
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
         return self.embed_tails(character, [self.window_tail(character, positions, fps)])[0]
 
@@ -261,8 +254,9 @@ class Engine:
         embeds the requests waiting together; a batch costs about what two single calls do)."""
         ch = self.character(character)
         if len(tails) == 1:  # as it is: the bookkeeping below costs a lone window 10%
-            windows = self._velocities(ch, tails[0])[None]
-            speeds = [np.log1p(root_speed(tails[0], ch.info, ch.fps)[-ch.window:].mean() / ch.leg)]
+            velocities = ch.window_velocities(len(tails[0]))
+            windows, speed = velocities.network_input(tails[0], ch.info.root)
+            windows, speeds = windows[None], [np.log1p(speed / ch.leg)]
         else:
             by_length: dict[int, list[int]] = {}
             for i, tail in enumerate(tails):
@@ -271,8 +265,8 @@ class Engine:
             speeds = np.empty(len(tails))
             for members in by_length.values():
                 stacked = np.stack([tails[i] for i in members], axis=1)  # (F, B, J, 3)
-                windows[members] = self._velocities(ch, stacked)
-                speed = root_speed(stacked, ch.info, ch.fps)[-ch.window:].mean(axis=0)  # (B,)
+                windows[members], speed = ch.window_velocities(len(stacked)).network_input(
+                    stacked, ch.info.root)
                 speeds[members] = np.log1p(speed / ch.leg)
         out = ch.encoder.encode(windows)
         half = ch.window // 2

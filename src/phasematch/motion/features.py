@@ -164,12 +164,25 @@ class WindowVelocities:
     def __call__(self, positions: np.ndarray) -> np.ndarray:
         """positions (n_frames, ..., J, 3) -> velocities (window, ..., J, 3) in the character
         frame, units/s."""
-        positions = np.asarray(positions, dtype=np.float64)
+        return self._local(np.asarray(positions, dtype=np.float64))[0]
+
+    def network_input(self, positions: np.ndarray, root: int) -> tuple[np.ndarray, np.ndarray]:
+        """positions (n_frames, ..., J, 3) -> the encoder's input (..., 3J, window) float32,
+        and the window's mean ground speed of joint ``root`` (...,): root_speed's, read off
+        the same differences."""
+        local, velocity = self._local(np.asarray(positions, dtype=np.float64))
+        h0, h1 = _horizontal_axes(self.up_axis)
+        speed = np.sqrt(np.square(velocity[..., root, h0]) + np.square(velocity[..., root, h1]))
+        local = local.reshape(local.shape[:-2] + (-1,))  # (window, ..., 3J)
+        return np.ascontiguousarray(np.moveaxis(local, 0, -1), dtype=np.float32), speed.mean(0)
+
+    def _local(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(velocities in the character frame, global velocities), both (window, ..., J, 3)."""
         if positions.shape[0] != self.n_frames:
             raise ValueError(f"expected {self.n_frames} frames, got {positions.shape[0]}")
         shape = (self.window,) + positions.shape[1:]
         velocity = (self.derivative @ positions.reshape(self.n_frames, -1)).reshape(shape)
-        across = np.tensordot(positions, self.across, axes=([-2], [0]))  # (F, ..., 3)
+        across = np.matmul(self.across, positions)  # (F, ..., 3): (J,) @ (F, ..., J, 3)
         across[..., self.up_axis] = 0.0
         across = (self.smoothing @ across.reshape(self.n_frames, -1)).reshape(shape[:-2] + (3,))
         forward = across @ self.forward_of
@@ -180,7 +193,7 @@ class WindowVelocities:
         rows[..., h0, :] = facing @ self.side_of
         rows[..., self.up_axis, :] = self.up
         rows[..., h1, :] = facing
-        return velocity @ np.swapaxes(rows, -1, -2)
+        return velocity @ np.swapaxes(rows, -1, -2), velocity
 
 
 def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndarray,
