@@ -608,6 +608,9 @@ def test_no_client_input_produces_a_server_error(case):
 
 
 def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order():
+    """Requests that arrive in one turn of the event loop, or while the thread is busy, are
+    the thread's, those waiting answered in one round; a lone request with the thread
+    idle is answered in the event loop's thread."""
     import asyncio
 
     from phasematch.server.matcher import MatchQueue
@@ -624,26 +627,32 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
         return int(body)
 
     def answer_batch(items):
-        rounds.append(list(items))
+        rounds.append((threading.current_thread().name, list(items)))
         return [RuntimeError("odd") if i % 2 else {"n": i} for i in items]
 
     async def main():
         q = MatchQueue(parse, answer_batch, max_batch=8)
         try:
-            head = asyncio.ensure_future(q.submit("k", b"0"))
+            head = [asyncio.ensure_future(q.submit("k", b)) for b in (b"0", b"6")]
             await asyncio.to_thread(first_parsed.wait, 10)
-            rest = [asyncio.ensure_future(q.submit("k", b)) for b in (b"1", b"bad", b"2", b"4")]
-            await asyncio.sleep(0.05)  # all four are in the queue before the first round ends
+            rest = [asyncio.ensure_future(q.submit("k", b)) for b in (b"1", b"bad", b"2")]
+            await asyncio.sleep(0.05)
+            rest.append(asyncio.ensure_future(q.submit("k", b"4")))  # a lone one, thread busy
+            await asyncio.sleep(0.05)  # all four are queued before the first round ends
             release.set()
-            return await asyncio.gather(head, *rest, return_exceptions=True)
+            out = await asyncio.gather(*head, *rest, return_exceptions=True)
+            return out, await q.submit("k", b"8")  # alone, the thread idle
         finally:
             q.close()
 
-    out = asyncio.run(main())
-    assert rounds == [[0], [1, 2, 4]]  # one round for everything that waited; "bad" never got there
-    assert out[0] == {"n": 0} and out[3] == {"n": 2} and out[4] == {"n": 4}
-    assert isinstance(out[1], RuntimeError) and str(out[1]) == "odd"
-    assert isinstance(out[2], ValueError) and str(out[2]) == "refused"
+    out, lone = asyncio.run(main())
+    thread, loop = "phasematch-match", threading.current_thread().name
+    # one round for everything that waited; "bad" never got there
+    assert rounds == [(thread, [0, 6]), (thread, [1, 2, 4]), (loop, [8])]
+    assert out[0] == {"n": 0} and out[1] == {"n": 6} and out[4] == {"n": 2}
+    assert out[5] == {"n": 4} and lone == {"n": 8}
+    assert isinstance(out[2], RuntimeError) and str(out[2]) == "odd"
+    assert isinstance(out[3], ValueError) and str(out[3]) == "refused"
 
 
 def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tmp_path, monkeypatch):
@@ -672,15 +681,17 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
 
     async def main():
         try:
-            await state.matcher.submit("k", b"")
+            await asyncio.gather(state.matcher.submit("k", b""), state.matcher.submit("k", b""))
+            await state.matcher.submit("k", b"")  # alone: answered in the event loop's thread
         finally:
             state.close()
 
-    before = blas_threads()
+    before, omp_before = blas_threads(), faiss.omp_get_max_threads()
     try:
         asyncio.run(main())
     finally:  # numpy's BLAS count is the process's: give the other tests theirs back
         threadpool_limits(max(before, default=None), user_api="blas")
+        faiss.omp_set_num_threads(omp_before)  # and this thread's OpenMP count
     # numpy's BLAS too (one count for the process): OpenBLAS split a round's products
     # over every core, its worker spinning on the core the event loop needs
-    assert seen == [(3, {3})]
+    assert seen == [(3, {3})] * 3

@@ -4,7 +4,12 @@ Requests are answered in arrival order. Each round takes every request waiting (
 `max_batch`), parses and checks each, embeds them together (one encoder call per
 character: a batch of 16 costs about four single calls) and then searches one by one.
 The event loop keeps reading requests meanwhile; under load the rounds grow and the
-per-request cost falls, at one connection a round is one request.
+per-request cost falls.
+
+A request that reaches the endpoint alone (no other in the same turn of the event loop)
+while the thread is idle is answered in the event loop itself: handing it to the thread
+and back costs two thread wake-ups (one-connection p50 1.23-1.30 ms with them, 1.16-1.18
+without, in back-to-back runs).
 """
 
 from __future__ import annotations
@@ -25,10 +30,14 @@ class MatchQueue:
                  setup: Callable[[], None] | None = None):
         """parse(kind, body) -> a prepared request (raises to refuse it);
         answer_batch(list of prepared) -> list of answers or exceptions, in order;
-        setup(): run first in the match thread (per-thread library settings)."""
+        setup(): run first in each thread that matches (per-thread library settings)."""
         self._parse, self._answer_batch, self._setup = parse, answer_batch, setup
         self.max_batch = int(max_batch)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._arrived: list = []  # this turn of the event loop's requests (see _dispatch)
+        self._queued = 0  # requests handed to the thread and not yet answered
+        self._lock = threading.Lock()
+        self._loop_setup = False
         self._thread = threading.Thread(target=self._serve, name="phasematch-match", daemon=True)
         self._thread.start()
 
@@ -36,8 +45,28 @@ class MatchQueue:
         """The answer to one body; raises what parsing or matching raised."""
         loop = asyncio.get_running_loop()
         future = loop.create_future()
-        self._queue.put((loop, future, kind, body))
+        if not self._arrived:  # after the requests that arrived in this turn have run
+            loop.call_soon(self._dispatch)
+        self._arrived.append((loop, future, kind, body))
         return await future
+
+    def _dispatch(self) -> None:
+        """This turn's requests: a lone one with the thread idle answered here, the rest
+        queued for the thread."""
+        arrived, self._arrived = self._arrived, []
+        with self._lock:
+            inline = len(arrived) == 1 and self._queued == 0
+            if not inline:
+                self._queued += len(arrived)
+        if not inline:  # (one item per turn: the thread takes a turn's requests together)
+            for i in range(0, len(arrived), self.max_batch):
+                self._queue.put(arrived[i:i + self.max_batch])
+            return
+        if not self._loop_setup and self._setup is not None:
+            self._setup()  # the event loop's thread matches too
+        self._loop_setup = True
+        (_, future, _, _), = arrived
+        _settle([(future, self._outcomes(arrived)[0])])
 
     def close(self) -> None:
         self._queue.put(_STOP)
@@ -50,7 +79,7 @@ class MatchQueue:
             item = self._queue.get()
             if item is _STOP:
                 return
-            batch, stop = [item], False
+            batch, stop = list(item), False
             while len(batch) < self.max_batch:
                 try:
                     item = self._queue.get_nowait()
@@ -59,31 +88,35 @@ class MatchQueue:
                 if item is _STOP:
                     stop = True
                     break
-                batch.append(item)
-            try:
-                self._round(batch)
-            except Exception as exc:  # a bug: every request of the round gets it (a 500)
-                log.exception("match round failed")
-                self._deliver(batch, [exc] * len(batch))
+                batch.extend(item)
+            outcomes = self._outcomes(batch)
+            with self._lock:  # before the answers go out: their clients' next requests
+                self._queued -= len(batch)  # may come back alone
+            self._deliver(batch, outcomes)
             if stop:
                 return
 
-    def _round(self, batch: list) -> None:
-        outcomes: list = [None] * len(batch)
-        ready, where = [], []
-        for i, (_, _, kind, body) in enumerate(batch):
-            try:
-                ready.append(self._parse(kind, body))
-                where.append(i)
-            except Exception as exc:  # noqa: BLE001 (a refused request: its error is its answer)
-                outcomes[i] = exc
-        if ready:
-            answers = self._answer_batch(ready)
-            if len(answers) != len(ready):
-                raise RuntimeError(f"{len(answers)} answers to {len(ready)} requests")
-            for i, outcome in zip(where, answers):
-                outcomes[i] = outcome
-        self._deliver(batch, outcomes)
+    def _outcomes(self, batch: list) -> list:
+        """The answer or exception of each request of a round."""
+        try:
+            outcomes: list = [None] * len(batch)
+            ready, where = [], []
+            for i, (_, _, kind, body) in enumerate(batch):
+                try:
+                    ready.append(self._parse(kind, body))
+                    where.append(i)
+                except Exception as exc:  # noqa: BLE001 (a refused request: its answer)
+                    outcomes[i] = exc
+            if ready:
+                answers = self._answer_batch(ready)
+                if len(answers) != len(ready):
+                    raise RuntimeError(f"{len(answers)} answers to {len(ready)} requests")
+                for i, outcome in zip(where, answers):
+                    outcomes[i] = outcome
+            return outcomes
+        except Exception as exc:  # a bug: every request of the round gets it (a 500)
+            log.exception("match round failed")
+            return [exc] * len(batch)
 
     @staticmethod
     def _deliver(batch: list, outcomes: list) -> None:
