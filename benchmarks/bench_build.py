@@ -11,7 +11,10 @@
 2. On random query frames of held-apart human clips (against the dog database) and of
    held-apart dog clips (against the dog database reindexed without them), compares the indexed search with the brute-force oracle
    in the four modes (start pose yes/no x frequency scaling yes/no): agreement, worst cost
-   excess, and single-query time (one thread) with the ratio to the oracle.
+   excess, and single-query time (one thread) with the ratio to the oracle. Timing runs in
+   --rounds rounds (each: the oracle over every query, then each policy); each side shows its
+   best round's median (and that round's p99): the machine is shared, and a burst of other
+   work in one pass moved a median by 15-25%.
 """
 
 from __future__ import annotations
@@ -67,7 +70,12 @@ def main() -> None:
     parser.add_argument("--dog-held-out", type=int, default=4,
                         help="dog clips left out of a reindexed dog database for dog -> dog queries")
     parser.add_argument("--skip-build", action="store_true", help="reuse --out")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="timing rounds per row, oracle and index interleaved; each side's "
+                        "time is its best round's median (another process only ever slows one)")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
 
     import faiss
 
@@ -135,31 +143,44 @@ def main() -> None:
                                            embeddings[c]["amplitude"], fps, f, wc, scaled=scaled)
                        for c, f in picks]
             for posed in (True, False):
-                want, t_oracle = [], []
-                for i, q in enumerate(queries):
-                    pose = poses[i] if posed else None
-                    t0 = time.perf_counter()
-                    want.append(oracle_search(dog.index.database, q, pose, dog.index.config))
-                    t_oracle.append(time.perf_counter() - t0)
                 mode = f"{'scaled' if scaled else 'fixed'}, {'pose' if posed else 'no pose'}"
-                for policy, kw in policies.items():
-                    same, worst, t_index = 0, 0.0, []
+                want, t_oracle = [], []  # the oracle's answers; its median time per round
+                t_index = {policy: [] for policy in policies}  # (median, p99) per round
+                agree = {}
+                for r in range(args.rounds):
+                    times = []
                     for i, q in enumerate(queries):
                         pose = poses[i] if posed else None
                         t0 = time.perf_counter()
-                        got = index_search(dog.index, q, pose, **kw)
-                        t_index.append(time.perf_counter() - t0)
-                        w = want[i]
-                        if got is None or w is None:
-                            same += got is None and w is None
-                            continue
-                        same += got.frame == w.frame
-                        worst = max(worst, (got.cost - w.cost) / max(abs(w.cost), 1e-12))
-                    mi, mo = np.median(t_index) * 1e3, np.median(t_oracle) * 1e3
-                    p99 = np.percentile(t_index, 99) * 1e3
+                        found = oracle_search(dog.index.database, q, pose, dog.index.config)
+                        times.append(time.perf_counter() - t0)
+                        if r == 0:
+                            want.append(found)
+                    t_oracle.append(np.median(times))
+                    for policy, kw in policies.items():
+                        same, worst, times = 0, 0.0, []
+                        for i, q in enumerate(queries):
+                            pose = poses[i] if posed else None
+                            t0 = time.perf_counter()
+                            got = index_search(dog.index, q, pose, **kw)
+                            times.append(time.perf_counter() - t0)
+                            w = want[i]
+                            if got is None or w is None:
+                                same += got is None and w is None
+                                continue
+                            same += got.frame == w.frame
+                            worst = max(worst, (got.cost - w.cost) / max(abs(w.cost), 1e-12))
+                        t_index[policy].append((np.median(times), np.percentile(times, 99)))
+                        if r == 0:  # (the answers do not change between rounds)
+                            agree[policy] = (same, worst)
+                mo = min(t_oracle) * 1e3
+                for policy in policies:
+                    (same, worst), (mi, p99) = agree[policy], min(t_index[policy])
+                    mi, p99 = mi * 1e3, p99 * 1e3
                     print(f"| {label} | {mode} | {policy} | {same / len(queries):.1%} | "
                           f"{len(queries) - same} | {worst:.2%} | {mi:.3f} | {p99:.2f} | {mo:.1f} | "
                           f"{mo / mi:.0f}x |")
+
 
 if __name__ == "__main__":
     main()
