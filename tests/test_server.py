@@ -655,6 +655,43 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
     assert isinstance(out[3], ValueError) and str(out[3]) == "refused"
 
 
+def test_a_round_waits_for_the_rest_of_the_last_rounds_burst(monkeypatch):
+    """The clients of a round of three come back together: a round that starts with two
+    waits (a gap at a time) for the third; one whose burst stops coming starts after a
+    gap with what it has."""
+    import asyncio
+
+    from phasematch.server import matcher
+
+    monkeypatch.setattr(matcher, "COALESCE_GAP_S", 0.3)  # coarse: the test sleeps 0.05 s
+    monkeypatch.setattr(matcher, "COALESCE_MAX_S", 5.0)
+    rounds = []
+
+    def answer_batch(items):
+        rounds.append(list(items))
+        return [{"n": i} for i in items]
+
+    async def main():
+        q = matcher.MatchQueue(lambda kind, body: int(body), answer_batch, max_batch=8)
+        try:
+            async def burst(*bodies, pause=0.0):
+                await asyncio.sleep(pause)
+                return await asyncio.gather(*(q.submit("k", b) for b in bodies))
+            await burst(b"1", b"2", b"3")  # one turn: the thread's, no round before it
+            # two in one turn, the third 0.05 s later: one round of three
+            await asyncio.gather(burst(b"4", b"5"), burst(b"6", pause=0.05))
+            # then two that nobody follows: a round of two, one gap later
+            t0 = asyncio.get_running_loop().time()
+            await burst(b"7", b"8")
+            return asyncio.get_running_loop().time() - t0
+        finally:
+            q.close()
+
+    waited = asyncio.run(main())
+    assert rounds == [[1, 2, 3], [4, 5, 6], [7, 8]]
+    assert 0.25 < waited < 2.0  # one gap, not the deadline
+
+
 def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tmp_path, monkeypatch):
     """OpenMP keeps its thread count per thread: the match thread must set it itself (left
     unset, every search ran a team of one thread per core that spun between searches); and

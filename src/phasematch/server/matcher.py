@@ -1,15 +1,19 @@
 """The server's one match thread: POST /v1/match bodies in, answers (or errors) out.
 
-Requests are answered in arrival order. Each round takes every request waiting (up to
-`max_batch`), parses and checks each, embeds them together (one encoder call per
-character: a batch of 16 costs about four single calls) and then searches one by one.
-The event loop keeps reading requests meanwhile; under load the rounds grow and the
-per-request cost falls.
+Each round takes every request waiting (up to `max_batch`), parses and checks each,
+embeds them together (one encoder call per character: a batch of 16 costs about four
+single calls) and then searches them together (index_search_many). The event loop keeps
+reading requests meanwhile; under load the rounds grow and the per-request cost falls.
 
-A request that reaches the endpoint alone (no other in the same turn of the event loop)
-while the thread is idle is answered in the event loop itself: handing it to the thread
-and back costs two thread wake-ups (one-connection p50 1.23-1.30 ms with them, 1.16-1.18
-without, in back-to-back runs).
+- A round waits a little for the rest of a burst: the clients of the last round got
+  their answers together and come back together. While fewer than the last round's count
+  are in, it sleeps COALESCE_GAP_S at a time as long as more keep arriving, up to
+  COALESCE_MAX_S. Measured at 16 connections: rounds of 16 instead of 8, each request
+  0.83 times the cost, 1.2-1.4 times the throughput (alternating runs).
+- A request that reaches the endpoint alone (no other in the same turn of the event
+  loop) while the thread is idle is answered in the event loop itself: handing it to the
+  thread and back costs two thread wake-ups (one-connection p50 1.27 against 1.38 ms,
+  alternating runs).
 """
 
 from __future__ import annotations
@@ -18,11 +22,14 @@ import asyncio
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 log = logging.getLogger("phasematch.server")
 
 _STOP = object()
+COALESCE_GAP_S = 0.0002  # a round's wait for more of its burst, one sleep at a time
+COALESCE_MAX_S = 0.002  # and in all
 
 
 class MatchQueue:
@@ -38,6 +45,7 @@ class MatchQueue:
         self._queued = 0  # requests handed to the thread and not yet answered
         self._lock = threading.Lock()
         self._loop_setup = False
+        self._last_round = 1  # requests in the thread's last round
         self._thread = threading.Thread(target=self._serve, name="phasematch-match", daemon=True)
         self._thread.start()
 
@@ -80,15 +88,26 @@ class MatchQueue:
             if item is _STOP:
                 return
             batch, stop = list(item), False
+            deadline = time.perf_counter() + COALESCE_MAX_S
             while len(batch) < self.max_batch:
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
-                    break
+                    # the last round's clients come back together: while they keep coming
+                    # (one gap at a time, up to the deadline), wait for the rest of them
+                    if (len(batch) >= self._last_round
+                            or time.perf_counter() + COALESCE_GAP_S > deadline):
+                        break
+                    time.sleep(COALESCE_GAP_S)
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
                 if item is _STOP:
                     stop = True
                     break
                 batch.extend(item)
+            self._last_round = len(batch)
             outcomes = self._outcomes(batch)
             with self._lock:  # before the answers go out: their clients' next requests
                 self._queued -= len(batch)  # may come back alone
