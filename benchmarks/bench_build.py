@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import subprocess
 import sys
@@ -44,21 +43,23 @@ def human_split(folder: Path, tmp: Path) -> tuple[Path, list[Path]]:
 
 
 def dog_alone(bundle: str, out: Path) -> None:
-    """The dog database built by itself in a child process: its wall time and peak RSS."""
+    """The dog database built by itself in a child process: its wall time and peak RSS.
+
+    The peak is the child's VmHWM, read by the child itself: its ru_maxrss (wait4) starts
+    from the RSS of the process it was forked from (Linux keeps the old address space's
+    high-water mark at exec), here this one's after the torch export."""
     t0 = time.perf_counter()
     code = ("import sys; from phasematch.database_builder.build import assemble_bundle; "
             "assemble_bundle(sys.argv[1], {'dog': sys.argv[2]}, source_bundle=sys.argv[3], "
-            "log=lambda m: None)")
-    child = subprocess.Popen([sys.executable, "-c", code, str(out), str(SHARED / "dog"), bundle])
-    _, status, usage = os.wait4(child.pid, 0)  # this child's own peak (RUSAGE_CHILDREN: any
-    child.returncode = os.waitstatus_to_exitcode(status)  # child's, the export's included)
-    if child.returncode:
-        raise subprocess.CalledProcessError(child.returncode, child.args)
+            "log=lambda m: None); "
+            "print(next(l for l in open('/proc/self/status') if l.startswith('VmHWM:')))")
+    out_text = subprocess.run([sys.executable, "-c", code, str(out), str(SHARED / "dog"), bundle],
+                              check=True, capture_output=True, text=True).stdout
     wall = time.perf_counter() - t0
     seconds = json.loads((out / "manifest.json").read_text())["databases"]["dog"]["build_seconds"]
-    peak = usage.ru_maxrss / 1024
-    print(f"  dog database alone (fresh process, dog-only reindex): embed + windows + index {seconds:.1f} s, "
-          f"whole command {wall:.1f} s, peak memory (max RSS) {peak:.0f} MB")
+    peak = int(out_text.split("VmHWM:")[1].split()[0]) / 1024  # kB
+    print(f"  dog database alone (fresh process, dog-only reindex): embed + windows + index "
+          f"{seconds:.1f} s, whole command {wall:.1f} s, peak memory (VmHWM) {peak:.0f} MB")
 
 
 def main() -> None:
