@@ -225,11 +225,12 @@ def _edges_make(layout: np.ndarray) -> np.ndarray:
 
 def _segments_reduce(ufunc, values: np.ndarray, starts: np.ndarray, counts: np.ndarray,
                      empty: float) -> np.ndarray:
-    """ufunc over the consecutive segments of values (sorted by list); empty lists get empty."""
+    """ufunc over the consecutive segments of values (sorted by list), in float64 (cast
+    element by element: no float64 copy of values); empty lists get empty."""
     shape = (counts.size,) + values.shape[1:]
     out = np.full(shape, empty, dtype=np.float64)
     full = counts > 0
-    out[full] = ufunc.reduceat(values, starts[full], axis=0)
+    out[full] = ufunc.reduceat(values, starts[full], axis=0, dtype=np.float64)
     return out
 
 
@@ -240,7 +241,7 @@ def _list_means(y: np.ndarray, assign: np.ndarray, nlist: int
     counts = np.bincount(assign, minlength=nlist)
     order = np.argsort(assign, kind="stable")  # ids by list, ascending within a list
     starts = np.cumsum(counts) - counts
-    means = _segments_reduce(np.add, y[order].astype(np.float64), starts, counts, 0.0)
+    means = _segments_reduce(np.add, y[order], starts, counts, 0.0)
     means /= np.maximum(counts, 1)[:, None]
     return order, counts, starts, means
 
@@ -347,12 +348,13 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
     ivf.is_trained = True  # (fp16 codes need no training)
     ids = np.arange(n, dtype=np.int64)  # held: swig_ptr does not keep its array alive
     ivf.add_core(n, faiss.swig_ptr(y), faiss.swig_ptr(ids), faiss.swig_ptr(assign))
-    code_error = 0.0
+    code_error = norm2_max = 0.0
     for s in range(0, n, chunk):
         part = y[s : s + chunk]
         decoded = ivf.sq.decode(ivf.sq.compute_codes(part)).astype(np.float64)
         code_error = max(code_error, float(np.sqrt(np.square(decoded - part).sum(1).max())))
-    norm_max = float(np.sqrt(np.square(y.astype(np.float64)).sum(1).max()))
+        norm2_max = max(norm2_max, float(np.square(part, dtype=np.float64).sum(1).max()))
+    norm_max = float(np.sqrt(norm2_max))
     return ModeIndex(scaled=scaled, posed=posed, ivf=ivf, mean=mean, basis=basis,
                      layout=layout, frame=frame, frequency=freq, edges=edges,
                      centroids=centroids, keys=keys, radius=radius, fmin=fmin, fmax=fmax,
@@ -368,7 +370,7 @@ def build_index(
     nlist: int | None = None,
     fixed_list_size: int = 22,
     seed: int = 0,
-    chunk: int = 16_384,
+    chunk: int = 4_096,
     sample: int = 32_768,
 ) -> MatchIndex:
     """The four mode indices: d = dims explicit principal axes for the frequency-scaled
@@ -379,7 +381,9 @@ def build_index(
     queries lie far from the dog's windows, where large lists' centroids misrank where
     the optimum is (rank p99 365 of 1,024 lists; with lists of 22, 99% of optima lie in
     the nearest 2,000 windows' lists), and 1% outlying windows get lists of their own.
-    lambda_pose is baked into the pose indices; the index keeps ``config``."""
+    lambda_pose is baked into the pose indices; the index keeps ``config``.  Rows go
+    through in chunks of ``chunk``: a chunk's float64 temporaries of 16,384 rows were
+    50 MB each, mapped afresh every time (the index took 1.15-1.2 times as long)."""
     modes = {}
     for scaled in (True, False):
         windows = database.windows(scaled)
