@@ -269,19 +269,24 @@ def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed:
     ends = np.cumsum(sizes)
     out = np.empty_like(assign)
     first = 0
-    for start, stop in zip(ends - sizes, ends):
-        members = order[start:stop]
-        parts = min(members.size, round(members.size / size))
-        if parts <= 1:
-            out[members], first = first, first + (members.size > 0)
-            continue
-        kmeans = faiss.Kmeans(y.shape[1], parts, niter=10, seed=seed, verbose=False,
-                              min_points_per_centroid=1)
-        kmeans.train(y[members])
-        part = kmeans.index.search(y[members], 1)[1][:, 0]
-        used, part = np.unique(part, return_inverse=True)  # (a part may end up empty)
-        out[members] = first + part
-        first += used.size
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)  # k-means of ~200 points: one thread (0.64 times the time)
+    try:
+        for start, stop in zip(ends - sizes, ends):
+            members = order[start:stop]
+            parts = min(members.size, round(members.size / size))
+            if parts <= 1:
+                out[members], first = first, first + (members.size > 0)
+                continue
+            kmeans = faiss.Kmeans(y.shape[1], parts, niter=10, seed=seed, verbose=False,
+                                  min_points_per_centroid=1)
+            kmeans.train(y[members])
+            part = kmeans.index.search(y[members], 1)[1][:, 0]
+            used, part = np.unique(part, return_inverse=True)  # (a part may end up empty)
+            out[members] = first + part
+            first += used.size
+    finally:
+        faiss.omp_set_num_threads(threads)
     if outliers > 0:
         _, counts, _, centroids = _list_means(y, out, first)
         dist = np.square(y - centroids[out]).sum(1)
