@@ -655,6 +655,41 @@ def test_the_match_queue_answers_the_requests_waiting_in_one_round_and_in_order(
     assert isinstance(out[3], ValueError) and str(out[3]) == "refused"
 
 
+def test_a_round_holds_at_most_max_batch_requests():
+    """Rounds of at most max_batch (4): what does not fit is the next round's, in order."""
+    import asyncio
+
+    from phasematch.server.matcher import MatchQueue
+
+    rounds, release = [], threading.Event()
+
+    def answer_batch(items):
+        rounds.append(list(items))
+        if len(rounds) == 1:
+            release.wait(10)  # the next two turns queue up meanwhile
+        return [{"n": i} for i in items]
+
+    async def main():
+        q = MatchQueue(lambda kind, body: int(body), answer_batch, max_batch=4)
+        try:
+            def turn(*ns):
+                return [asyncio.ensure_future(q.submit("k", str(n).encode())) for n in ns]
+            first = turn(0, 1)
+            await asyncio.sleep(0.05)
+            later = turn(2, 3, 4)
+            await asyncio.sleep(0.05)
+            later += turn(5, 6, 7)
+            await asyncio.sleep(0.05)
+            release.set()
+            return await asyncio.gather(*first, *later)
+        finally:
+            q.close()
+
+    out = asyncio.run(main())
+    assert rounds == [[0, 1], [2, 3, 4, 5], [6, 7]]
+    assert [o["n"] for o in out] == list(range(8))
+
+
 def test_a_round_waits_for_the_rest_of_the_last_rounds_burst(monkeypatch):
     """The clients of a round of three come back together: a round that starts with two
     waits (a gap at a time) for the third; one whose burst stops coming starts after a

@@ -83,11 +83,16 @@ class MatchQueue:
     def _serve(self) -> None:
         if self._setup is not None:
             self._setup()
+        carry: list = []  # what did not fit in the last round
         while True:
-            item = self._queue.get()
-            if item is _STOP:
-                return
-            batch, stop = list(item), False
+            if carry:
+                batch, carry = carry, []
+            else:
+                item = self._queue.get()
+                if item is _STOP:
+                    return
+                batch = list(item)
+            stop = False
             deadline = time.perf_counter() + COALESCE_MAX_S
             while len(batch) < self.max_batch:
                 try:
@@ -106,7 +111,9 @@ class MatchQueue:
                 if item is _STOP:
                     stop = True
                     break
-                batch.extend(item)
+                room = self.max_batch - len(batch)
+                batch.extend(item[:room])
+                carry = list(item[room:])  # (then the round is full)
             self._last_round = len(batch)
             outcomes = self._outcomes(batch)
             with self._lock:  # before the answers go out: their clients' next requests
