@@ -146,9 +146,9 @@ def main() -> None:
             for posed in (True, False):
                 mode = f"{'scaled' if scaled else 'fixed'}, {'pose' if posed else 'no pose'}"
                 want, t_oracle = [], []  # the oracle's answers; its median time per round
+                got = {policy: [] for policy in policies}  # each policy's answers
                 t_index = {policy: [] for policy in policies}  # (median, p99) per round
-                agree = {}
-                for r in range(args.rounds):
+                for r in range(args.rounds):  # (the answers do not change between rounds)
                     times = []
                     for i, q in enumerate(queries):
                         pose = poses[i] if posed else None
@@ -159,25 +159,25 @@ def main() -> None:
                             want.append(found)
                     t_oracle.append(np.median(times))
                     for policy, kw in policies.items():
-                        same, worst, times = 0, 0.0, []
+                        times = []
                         for i, q in enumerate(queries):
                             pose = poses[i] if posed else None
                             t0 = time.perf_counter()
-                            got = index_search(dog.index, q, pose, **kw)
+                            found = index_search(dog.index, q, pose, **kw)
                             times.append(time.perf_counter() - t0)
-                            w = want[i]
-                            if got is None or w is None:
-                                same += got is None and w is None
-                                continue
-                            same += got.frame == w.frame
-                            worst = max(worst, (got.cost - w.cost) / max(abs(w.cost), 1e-12))
+                            if r == 0:
+                                got[policy].append(found)
                         t_index[policy].append((np.median(times), np.percentile(times, 99)))
-                        if r == 0:  # (the answers do not change between rounds)
-                            agree[policy] = (same, worst)
                 mo = min(t_oracle) * 1e3
                 for policy in policies:
-                    (same, worst), (mi, p99) = agree[policy], min(t_index[policy])
-                    mi, p99 = mi * 1e3, p99 * 1e3
+                    same, worst = 0, 0.0
+                    for g, w in zip(got[policy], want):
+                        if g is None or w is None:
+                            same += g is None and w is None
+                            continue
+                        same += g.frame == w.frame
+                        worst = max(worst, (g.cost - w.cost) / max(abs(w.cost), 1e-12))
+                    mi, p99 = (t * 1e3 for t in min(t_index[policy]))
                     print(f"| {label} | {mode} | {policy} | {same / len(queries):.1%} | "
                           f"{len(queries) - same} | {worst:.2%} | {mi:.3f} | {p99:.2f} | {mo:.1f} | "
                           f"{mo / mi:.0f}x |")

@@ -67,8 +67,7 @@ class MatchQueue:
             if not inline:
                 self._queued += len(arrived)
         if not inline:  # (one item per turn: the thread takes a turn's requests together)
-            for i in range(0, len(arrived), self.max_batch):
-                self._queue.put(arrived[i:i + self.max_batch])
+            self._queue.put(arrived)
             return
         if not self._loop_setup and self._setup is not None:
             self._setup()  # the event loop's thread matches too
@@ -83,37 +82,33 @@ class MatchQueue:
     def _serve(self) -> None:
         if self._setup is not None:
             self._setup()
-        carry: list = []  # what did not fit in the last round
+        pending: list = []  # requests taken from the queue and not yet in a round
         while True:
-            if carry:
-                batch, carry = carry, []
-            else:
+            if not pending:
                 item = self._queue.get()
                 if item is _STOP:
                     return
-                batch = list(item)
-            stop = False
+                pending = list(item)
+            stop, slept = False, False
             deadline = time.perf_counter() + COALESCE_MAX_S
-            while len(batch) < self.max_batch:
+            while len(pending) < self.max_batch:
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
                     # the last round's clients come back together: while they keep coming
                     # (one gap at a time, up to the deadline), wait for the rest of them
-                    if (len(batch) >= self._last_round
+                    if (slept or len(pending) >= self._last_round
                             or time.perf_counter() + COALESCE_GAP_S > deadline):
                         break
                     time.sleep(COALESCE_GAP_S)
-                    try:
-                        item = self._queue.get_nowait()
-                    except queue.Empty:
-                        break
+                    slept = True
+                    continue
                 if item is _STOP:
                     stop = True
                     break
-                room = self.max_batch - len(batch)
-                batch.extend(item[:room])
-                carry = list(item[room:])  # (then the round is full)
+                pending.extend(item)
+                slept = False
+            batch, pending = pending[: self.max_batch], pending[self.max_batch :]
             self._last_round = len(batch)
             outcomes = self._outcomes(batch)
             with self._lock:  # before the answers go out: their clients' next requests
