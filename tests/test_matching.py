@@ -491,12 +491,15 @@ def test_an_index_of_another_format_is_refused_with_a_reindex_hint(synth, tmp_pa
 
 def test_the_index_codes_differ_from_y_by_at_most_the_code_error(synth):
     """The IVF holds y as fp16 codes: each index distance's bound takes off code_error,
-    which must cover every window's rounding (the exact search's proof rests on it)."""
+    which must cover every window's rounding (the exact search's proof rests on it). The
+    codes are y padded with zeros to a multiple of 8 coordinates (faiss's 8-lane scan)."""
     import faiss
 
     _, _, index = synth
     for name, mi in index.modes.items():
         members = _list_members(index, mi)
+        width = mi.centroids.shape[1]
+        assert mi.ivf.d % 8 == 0 and width <= mi.ivf.d < width + 8, name
         inv, most = mi.ivf.invlists, 0.0
         for lst, rows in enumerate(members):
             size = inv.list_size(lst)
@@ -504,7 +507,8 @@ def test_the_index_codes_differ_from_y_by_at_most_the_code_error(synth):
             if size:
                 codes = np.array(faiss.rev_swig_ptr(inv.get_codes(lst), size * inv.code_size))
                 decoded = mi.ivf.sq.decode(codes.reshape(size, inv.code_size))
-                most = max(most, float(np.sqrt(np.square(decoded - rows).sum(1).max())))
+                assert not decoded[:, width:].any(), name  # the padding: zeros, exactly
+                most = max(most, float(np.sqrt(np.square(decoded[:, :width] - rows).sum(1).max())))
         assert 0 < most <= mi.code_error * (1 + 1e-3) + 1e-9, name
         assert mi.code_error < 1e-3 * mi.norm_max, name  # fp16: about 2^-11 of |y|
 

@@ -9,9 +9,9 @@ the rest; in the scaled modes also c log f, with c chosen so that
 (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every
 eligible pair.  Per band ||a| - |b|| <= |a - b|, so an index distance plus
 lambda2 (scaled modes) is a lower bound of the exact cost.  The IVF holds y as
-fp16 codes, d + 5 or d + 6 halves per window (memory bandwidth, not arithmetic,
-sets the cost of a scan), so the root of an index distance, less the codes'
-largest rounding error, bounds |y_q - y|.
+fp16 codes, d + 5 or d + 6 halves per window padded with zeros to a multiple of 8
+(faiss's 8-lane scan), so the root of an index distance, less the codes' largest
+rounding error, bounds |y_q - y|.
 
 Each list bounds all its members too: y is cut into blocks (coordinates 0-2,
 2-4, 4-8, ..., each norm) and per block the triangle inequality gives
@@ -104,7 +104,8 @@ POLICY = {
 class ModeIndex:
     scaled: bool
     posed: bool
-    ivf: faiss.IndexIVF  # y (d + m + 1 dims) as fp16 codes; ids are ranks in frequency order
+    ivf: faiss.IndexIVF  # y (d + m + 1 dims, zero-padded to a multiple of 8) as fp16 codes;
+    # ids are ranks in frequency order
     mean: np.ndarray  # (X,) float64
     basis: np.ndarray  # (X, A) float64, orthonormal principal axes, descending variance
     layout: np.ndarray  # (m + 1,) int64: d, then band edges up to A (see _layout_make)
@@ -141,6 +142,10 @@ class ModeIndex:
 
     def __post_init__(self) -> None:
         n, nlist = max(self.frame.size, 1), self.ivf.nlist
+        width = self.centroids.shape[1]
+        if not width <= self.ivf.d < width + 8:
+            raise ValueError(f"the IVF has {self.ivf.d} dimensions, the lists' centroids {width}"
+                             " (expected those padded to a multiple of 8)")
         head, rank = (int(np.searchsorted(self.edges, at, "right")) - 1  # block edges
                       for at in (min(_HEAD, int(self.layout[0])),
                                  int(self.edges[-1]) if self.scaled else _RANK))
@@ -297,6 +302,13 @@ def _lists_split(y: np.ndarray, assign: np.ndarray, nlist: int, size: int, seed:
     return out
 
 
+def _padded(rows: np.ndarray, width: int) -> np.ndarray:
+    """rows (n, w <= width) as float32 (n, width), zeros after the first w columns."""
+    out = np.zeros((rows.shape[0], width), dtype=np.float32)
+    out[:, : rows.shape[1]] = rows
+    return out
+
+
 def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, posed: bool,
                 frame: np.ndarray, freq: np.ndarray, mean: np.ndarray, cov: np.ndarray,
                 dims: int, bands: tuple[int, ...], nlist: int | None, list_size: int,
@@ -344,18 +356,23 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
     fmin = _segments_reduce(np.minimum, freq[perm], starts, counts, np.inf)
     fmax = _segments_reduce(np.maximum, freq[perm], starts, counts, -np.inf)
 
-    quantizer = faiss.IndexFlatL2(width)  # not used by the search (lists are preassigned)
-    quantizer.add(centroids.astype(np.float32))
+    # The IVF's vectors are y padded with zeros to a multiple of 8 coordinates: faiss scans
+    # fp16 codes 8 lanes at a time only then (else one coordinate at a time: 7x slower at
+    # 38 coordinates, 9x at 100). Zeros add nothing to a distance and round exactly.
+    padded = -(-width // 8) * 8
+    quantizer = faiss.IndexFlatL2(padded)  # not used by the search (lists are preassigned)
+    quantizer.add(_padded(centroids, padded))
     # fp16 codes: a scan reads half the bytes (1.5x as fast over a fixed mode's lists), and
     # the rounding, at most code_error, is taken off each index distance's bound
-    ivf = faiss.IndexIVFScalarQuantizer(quantizer, width, nlist, faiss.ScalarQuantizer.QT_fp16,
+    ivf = faiss.IndexIVFScalarQuantizer(quantizer, padded, nlist, faiss.ScalarQuantizer.QT_fp16,
                                         faiss.METRIC_L2, False)
     ivf.is_trained = True  # (fp16 codes need no training)
     ids = np.arange(n, dtype=np.int64)  # held: swig_ptr does not keep its array alive
-    ivf.add_core(n, faiss.swig_ptr(y), faiss.swig_ptr(ids), faiss.swig_ptr(assign))
     code_error = norm2_max = 0.0
-    for s in range(0, n, chunk):
-        part = y[s : s + chunk]
+    for s in range(0, n, chunk):  # in id order: each list holds its ids ascending
+        part = _padded(y[s : s + chunk], padded)
+        ivf.add_core(part.shape[0], faiss.swig_ptr(part), faiss.swig_ptr(ids[s : s + chunk]),
+                     faiss.swig_ptr(assign[s : s + chunk]))
         decoded = ivf.sq.decode(ivf.sq.compute_codes(part)).astype(np.float64)
         code_error = max(code_error, float(np.sqrt(np.square(decoded - part).sum(1).max())))
         norm2_max = max(norm2_max, float(np.square(part, dtype=np.float64).sum(1).max()))
@@ -475,7 +492,8 @@ class _Search:
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
         self.y = y
-        self.y32 = self.y.astype(np.float32)
+        self.y32 = np.zeros(mi.ivf.d, dtype=np.float32)  # padded as the IVF's (_mode_build)
+        self.y32[: y.size] = y
         self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
         self.f_lo, self.f_hi = -np.inf, np.inf
