@@ -513,6 +513,23 @@ def test_the_index_codes_differ_from_y_by_at_most_the_code_error(synth):
         assert mi.code_error < 1e-3 * mi.norm_max, name  # fp16: about 2^-11 of |y|
 
 
+def test_a_mode_index_refuses_an_ivf_of_another_width(synth):
+    """An IVF whose vectors are not the lists' coordinates padded to a multiple of 8 (a
+    bundle's .faiss file from another index) is refused where it is loaded."""
+    import dataclasses
+
+    import faiss
+
+    _, _, index = synth
+    mi = index.modes["cycle"]
+    wide = mi.ivf.d + 8
+    other = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatL2(wide), wide, mi.ivf.nlist,
+                                          faiss.ScalarQuantizer.QT_fp16)
+    with pytest.raises(ValueError, match=f"IVF has {wide} dimensions"):
+        dataclasses.replace(mi, ivf=other)
+    assert dataclasses.replace(mi, ivf=mi.ivf).ivf is mi.ivf  # its own is accepted
+
+
 def test_every_inverted_list_holds_its_ids_ascending(synth, tmp_path):
     """The frequency range selector bisects each list (IDSelectorRange assume_sorted)."""
     import faiss

@@ -233,14 +233,33 @@ def query_from_embedding(
     f = min(max(float(frequency), config.min_hz), config.max_hz)  # frequency_clamp, on a float
     n = config.count(scaled)
     span = 1.0 if scaled else f * config.fixed_seconds
-    a = 2 * np.pi * (phase + span * (np.arange(n) / n))
+    a = _sample_steps(n) * span  # (the server builds a query per request: few numpy calls)
+    a += phase
+    a *= 2 * np.pi
     amp = np.asarray(amplitude, dtype=np.float64)
-    # manifold_point of every sample, (N, L), without broadcasting A to (N, L, 2) (the server
-    # builds a query per request)
-    p = np.multiply.outer(np.cos(a), amp[:, 0]) + np.multiply.outer(np.sin(a), amp[:, 1])
+    # manifold_point of every sample, (N, L), without broadcasting A to (N, L, 2)
+    p = np.multiply.outer(np.cos(a), amp[:, 0])
+    p += np.multiply.outer(np.sin(a), amp[:, 1])
+    p *= config.scale(scaled)
     frames = fps / f if scaled else config.fixed_seconds * fps
-    window = _with_speed((p * config.scale(scaled)).reshape(-1).astype(np.float32), speed, config)
+    extra = config.speed_coordinate(speed)
+    window = np.empty(p.size + (extra is not None), dtype=np.float32)
+    window[: p.size] = p.reshape(-1)
+    if extra is not None:
+        window[-1] = extra
     return Query(window=window, frequency=f, frames=float(frames), scaled=scaled, extrapolated=True)
+
+
+_STEPS: dict[int, np.ndarray] = {}
+
+
+def _sample_steps(n: int) -> np.ndarray:
+    """j / n for j < n (read-only; one array per n)."""
+    steps = _STEPS.get(n)
+    if steps is None:
+        steps = _STEPS[n] = np.arange(n) / n
+        steps.flags.writeable = False
+    return steps
 
 
 def query_from_sequence(

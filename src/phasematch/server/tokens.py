@@ -56,7 +56,7 @@ class TokenSigner:
         self.ttl_s = float(ttl_s)
 
     def _mac(self, payload: bytes) -> bytes:
-        return hmac.new(self._key, payload, hashlib.sha256).digest()[:MAC_BYTES]
+        return hmac.digest(self._key, payload, hashlib.sha256)[:MAC_BYTES]  # (one-shot: C only)
 
     def issue(self, c: Continuation) -> str:
         payload = orjson.dumps({"v": VERSION, "b": c.bundle, "d": c.database, "c": c.character,
