@@ -492,8 +492,7 @@ class _Search:
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
         self.y = y
-        self.y32 = np.zeros(mi.ivf.d, dtype=np.float32)  # padded as the IVF's (_mode_build)
-        self.y32[: y.size] = y
+        self.y32 = _padded(y[None], mi.ivf.d)[0]  # as the IVF's vectors (_mode_build)
         self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
         self.f_lo, self.f_hi = -np.inf, np.inf
