@@ -32,6 +32,7 @@ oracle; exact=False (the server) stops early for queries near the data, and
 from __future__ import annotations
 
 import json
+import math
 import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -485,15 +486,17 @@ def _lists_bound(searches: list[_Search], lists: list[np.ndarray]) -> list[np.nd
 class _Search:
     """One query's search state: the eligible id range, the best exact cost so far."""
 
-    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray):
-        """y: the query's index vector (see _searches)."""
+    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray,
+                 y32: np.ndarray | None = None):
+        """y: the query's index vector (see _searches); y32: y as the IVF's vectors
+        (_padded), when the caller has it."""
         db, cfg = index.database, index.config
         self.index, self.query, self.start_pose = index, query, start_pose
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
         self.y = y
-        self.y32 = _padded(y[None], mi.ivf.d)[0]  # as the IVF's vectors (_mode_build)
-        self.tol = 1e-5 * (np.sqrt(self.y @ self.y) + mi.norm_max) + 1e-9
+        self.y32 = _padded(y[None], mi.ivf.d)[0] if y32 is None else y32  # (_mode_build)
+        self.tol = 1e-5 * (math.sqrt(y @ y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
         self.f_lo, self.f_hi = -np.inf, np.inf
         if query.scaled:
@@ -656,11 +659,14 @@ def _score(searches: list[_Search], found: list[np.ndarray]) -> None:
             s.keep_best(f, *(t[lo:hi] for t in terms))
 
 
+_POLICY_NAMES = ("near", "nprobe", "max_probe", "k", "by_bound", "walk")
+
+
 def _policy(mode: tuple[bool, bool], given: dict) -> tuple[int, ...]:
     """(near, nprobe, max_probe, k, by_bound, walk): the values given, else the mode's
     POLICY."""
     return tuple(POLICY[mode][name] if given.get(name) is None else given[name]
-                 for name in ("near", "nprobe", "max_probe", "k", "by_bound", "walk"))
+                 for name in _POLICY_NAMES)
 
 
 def _candidate_lists(search: _Search, nearest: np.ndarray | None, near: int | None
@@ -764,7 +770,9 @@ def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Sea
     if mi.fweight > 0:
         f = np.array([query.frequency for query in queries])
         y = np.concatenate([y, mi.fweight * np.log(f)[:, None]], axis=1)
-    return [_Search(index, query, pose, row) for query, pose, row in zip(queries, poses, y)]
+    y32 = _padded(y, mi.ivf.d)  # (one array for all: the IVF's vectors, _mode_build)
+    return [_Search(index, query, pose, row, row32)
+            for query, pose, row, row32 in zip(queries, poses, y, y32)]
 
 
 def index_search_many(
