@@ -40,6 +40,8 @@ def main() -> int:
     p.add_argument("--windows", type=int, default=32, help="distinct windows, posted in turn")
     p.add_argument("--requests", type=int, default=3000, help="timed requests per measurement")
     args = p.parse_args()
+    if args.requests < 200:
+        p.error("--requests must be at least 200")
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
     from phasematch.server import binary, service
@@ -74,7 +76,8 @@ def main() -> int:
          "pending"),
         ("embedding", lambda r: engine.embed_tails(character, [r["pending"].tail])[0], "emb"),
         ("query", lambda r: service._query(r["pending"], r["emb"]), "query"),
-        ("search", lambda r: engine.match_queries(db, [r["query"]], [None], [1],
+        ("search", lambda r: engine.match_queries(db, [r["query"]], [r["pending"].start],
+                                                  [r["pending"].opts.k],
                                                   oracle_fallback=False)[0], "found"),
         ("answer", lambda r: service._answer(state, r["pending"], r["emb"], r["query"],
                                              r["found"]), "out"),

@@ -82,15 +82,16 @@ _MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fal
 #   the optimum's list may rank thousands of lists down by centroid distance (with lists
 #   of fixed_list_size, 99% lie among the nearest 2,000 windows' lists), but far fewer
 #   down by _two_block_bound, and a window's neighbours in time often lie in other lists:
-#   80 lists' worth, the 64 least two-block bounds of all lists, a walk of 8 frames.  Of
-#   4,000 queries 18 answers had cost up to 17.9% more than the optimum with 96 lists'
-#   worth and neither of the last two, none now (with 96 and a walk of 0: 9, up to 11.6%;
-#   with 80 and 48 bounds: 3, up to 13.9%).  Without a pose the first round is 64 lists'
-#   worth.  A second model (trained 2026-12-16) needed more bounds: with 64 and 48, 15 of
-#   1,000 human -> dog answers with a pose cost up to 7.4% more than the optimum and 2 of
-#   1,000 dog -> dog without one up to 5.9%; with 512 and 384 bounds, 1 answer of the
-#   4,000, by 0.45%, in 1.4-2.1 times the time (the bound-ranked lists are what find an
-#   outlying optimum: a nearer 512 lists, or a larger k, changed nothing).
+#   a first round of 80 lists' worth (64 without a pose), the least two-block bounds of
+#   all lists, a walk of 8 frames.  With the first model, and 64 bounds with a pose (48
+#   without), none of 4,000 answers was off the optimum; with 96 lists' worth and neither
+#   bounds nor walk, 18 were, by up to 17.9% (96 and a walk of 0: 9, up to 11.6%; 80 and
+#   48 bounds: 3, up to 13.9%).  A second model (trained 2026-12-16) needed more bounds:
+#   with 64 and 48, 19 answers of 4,000 were off, by up to 7.4% (15 of the 1,000 human ->
+#   dog queries with a pose); with 512 and 384, 1, by 0.45%, in 1.4-2.1 times the time.
+#   The bound-ranked lists are what find an outlying optimum: the 512 nearest lists, or a
+#   larger k, changed nothing.  max_probe (the cap on lists probed, the first round
+#   included) leaves the later rounds 256 more lists.
 # Lists are ranked (_centroid_dist, _bound_lists) by y's first _RANK coordinates in the
 # fixed modes (all 38 of a scaled mode's), as two blocks: the first _HEAD and the rest: on
 # those 4,000 queries 32 of the 100 gave answers as good as all of them (with a pose one
@@ -99,8 +100,8 @@ _HEAD, _RANK = 16, 32
 POLICY = {
     (True, True): dict(near=96, nprobe=20, max_probe=64, k=32, by_bound=24, walk=0),
     (True, False): dict(near=64, nprobe=12, max_probe=48, k=32, by_bound=0, walk=0),
-    (False, True): dict(near=256, nprobe=80, max_probe=256, k=16, by_bound=512, walk=8),
-    (False, False): dict(near=256, nprobe=64, max_probe=256, k=16, by_bound=384, walk=8),
+    (False, True): dict(near=256, nprobe=80, max_probe=768, k=16, by_bound=512, walk=8),
+    (False, False): dict(near=256, nprobe=64, max_probe=640, k=16, by_bound=384, walk=8),
 }
 
 
