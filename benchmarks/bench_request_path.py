@@ -84,32 +84,30 @@ def main() -> int:
     ]
     stages = [name for name, _, _ in steps]
 
-    def request(i: int, repeat: bool, turn: dict, again: dict) -> int:
+    def request(i: int, turn: dict, again: dict | None = None) -> int:
+        """One request's stages, each timed into turn (and run again into again)."""
         r = {"body": bodies[i % len(bodies)]}
         t0 = time.perf_counter_ns()
         for name, fn, key in steps:
             t = time.perf_counter_ns()
             r[key] = fn(r)
             turn[name].append(time.perf_counter_ns() - t)
-            if repeat:  # the same stage again, its code and data now in cache
+            if again is not None:  # the same stage again, its code and data now in cache
                 t = time.perf_counter_ns()
                 fn(r)
                 again[name].append(time.perf_counter_ns() - t)
         return time.perf_counter_ns() - t0
 
     n = args.requests
-    turn, again, whole = {s: [] for s in stages}, {s: [] for s in stages}, []
     for i in range(200):  # warm-up
-        request(i, False, turn, again)
-    turn = {s: [] for s in stages}
+        request(i, {s: [] for s in stages})
+    turn, again = {s: [] for s in stages}, {s: [] for s in stages}
     encoder_ns.clear()
-    for i in range(n):
-        whole.append(request(i, False, turn, again))
+    whole = [request(i, turn) for i in range(n)]
     encoder_turn = list(encoder_ns)
-    repeat_turn = {s: [] for s in stages}
     encoder_ns.clear()
     for i in range(n):
-        request(i, True, repeat_turn, again)
+        request(i, {s: [] for s in stages}, again)
     encoder_again = encoder_ns[1::2]  # each request's second embedding
 
     def p50(v):

@@ -491,15 +491,14 @@ class _Search:
     """One query's search state: the eligible id range, the best exact cost so far."""
 
     def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray,
-                 y32: np.ndarray | None = None):
-        """y: the query's index vector (see _searches); y32: y as the IVF's vectors
-        (_padded), when the caller has it."""
+                 y32: np.ndarray):
+        """y: the query's index vector, y32 the same as the IVF's vectors (see _searches)."""
         db, cfg = index.database, index.config
         self.index, self.query, self.start_pose = index, query, start_pose
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
         self.y = y
-        self.y32 = _padded(y[None], mi.ivf.d)[0] if y32 is None else y32  # (_mode_build)
+        self.y32 = y32
         self.tol = 1e-5 * (math.sqrt(y @ y) + mi.norm_max) + 1e-9
         self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
         self.f_lo, self.f_hi = -np.inf, np.inf
