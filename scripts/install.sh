@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Install phasematch with the given extras (e.g. "server" or "build,dev").
-# Used by .ci/run, scripts/demo.sh and every RUN step of the Dockerfile.
+# Install phasematch with the given extras (e.g. "server" or "build,dev"), every
+# dependency at the exact version of requirements/lock.txt (scripts/lock.sh makes it).
+# Used by .ci/run, scripts/demo.sh and every RUN step of the Dockerfile; it installs into
+# whichever python3 comes first on PATH (activate a virtual environment first).
 #   scripts/install.sh EXTRAS [--editable]
 set -euo pipefail
 extras=${1:?usage: scripts/install.sh EXTRAS [--editable]}
@@ -10,4 +12,5 @@ if [ "${2:-}" = "--editable" ]; then
 else
   target=("$root[$extras]")
 fi
-python3 -m pip install --quiet --disable-pip-version-check --no-cache-dir "${target[@]}"
+python3 -m pip install --quiet --disable-pip-version-check --no-cache-dir \
+  --constraint "$root/requirements/lock.txt" "${target[@]}"
