@@ -22,6 +22,7 @@ from phasematch.motion.rotations import (
 
 _POS = ("Xposition", "Yposition", "Zposition")
 _ROT = ("Xrotation", "Yrotation", "Zrotation")
+MAX_FPS = 10_000
 
 
 class BVHError(ValueError):
@@ -279,6 +280,10 @@ def _parse_motion_header(lines: list[str], i: int, path) -> tuple[int, float, in
         raise BVHError(path, i, f"frame time {value!r} is not a number") from None
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise BVHError(path, i, f"frame time must be positive, got {value}")
+    # 1/frame_time overflows for subnormal times, and a window of a second would hold that
+    # many frames: refuse rates no capture system records (the server takes up to 1000 fps)
+    if frame_time < 1.0 / MAX_FPS:
+        raise BVHError(path, i, f"frame time {value} s is a rate above {MAX_FPS} fps")
     return n_frames, _fps_from_frame_time(frame_time), i
 
 

@@ -53,5 +53,6 @@ def decode_match(body: bytes) -> tuple[BinaryHeader, np.ndarray]:
                        f"{header.frames} frames x {header.joint_count} joints x 3, got {len(data)}")
     # float64 now: the header's length leaves the floats unaligned, which slows every numpy
     # pass over them, and the engine computes in float64 anyway
-    positions = np.frombuffer(data, dtype="<f4").astype(np.float64)
+    with np.errstate(invalid="ignore"):  # signalling NaNs: refused later as not finite
+        positions = np.frombuffer(data, dtype="<f4").astype(np.float64)
     return header, positions.reshape(header.frames, header.joint_count, 3)

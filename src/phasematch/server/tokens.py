@@ -15,6 +15,7 @@ import base64
 import hashlib
 import hmac
 import json
+import math
 import time
 from dataclasses import dataclass
 
@@ -46,6 +47,28 @@ def _unb64(text: str) -> bytes:
     return base64.urlsafe_b64decode(text + "=" * (-len(text) % 4))
 
 
+def _parse(payload: bytes) -> Continuation:
+    """The payload's fields, each of its own type; raises ValueError, KeyError, TypeError.
+
+    Only this server signs payloads, but a key shared with an older or buggy issuer must not
+    turn a token into a 500: an infinite clip index (OverflowError) or a NaN time (which no
+    TTL comparison ever expires) are refused like any other malformed token."""
+    d = json.loads(payload)
+    if not isinstance(d, dict) or d.get("v") != VERSION:
+        raise ValueError("version")
+    strings = [d["b"], d["d"], d["c"]]
+    clip, numbers = d["i"], [d["f"], d["t"]]
+    if not all(isinstance(x, str) for x in strings):
+        raise TypeError("a string field is not a string")
+    if isinstance(clip, bool) or not isinstance(clip, int):
+        raise TypeError("the clip index is not an integer")
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+               for x in numbers):
+        raise ValueError("a number field is not a finite number")
+    return Continuation(bundle=strings[0], database=strings[1], character=strings[2],
+                        clip=clip, frame=float(numbers[0]), issued=float(numbers[1]))
+
+
 def _bad(detail: str) -> ApiError:
     return ApiError(400, "bad_token", detail)
 
@@ -75,12 +98,8 @@ class TokenSigner:
         if not hmac.compare_digest(sig, self._mac(payload)):
             raise _bad("the continuation token has an invalid signature")
         try:
-            d = json.loads(payload)
-            c = Continuation(bundle=str(d["b"]), database=str(d["d"]), character=str(d["c"]),
-                             clip=int(d["i"]), frame=float(d["f"]), issued=float(d["t"]))
-            if d.get("v") != VERSION:
-                raise ValueError("version")
-        except (ValueError, KeyError, TypeError):
+            c = _parse(payload)
+        except (ValueError, KeyError, TypeError, RecursionError):
             raise _bad("the continuation token is malformed") from None
         now = time.time() if now is None else now
         if c.bundle != bundle:
