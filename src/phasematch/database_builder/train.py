@@ -23,6 +23,7 @@ from phasematch.database_builder.data import (
     load_character,
     split_clips,
 )
+from phasematch.database_builder.distributed import Ranks
 from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig, usage_divergence
 
 CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
@@ -94,17 +95,64 @@ def _batch(arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
     return x, pose, s
 
 
-def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
-                  frame_last: np.ndarray, out, device: torch.device) -> torch.Tensor:
-    """Mean 1 - cos(2 pi (phi(t + dt) - phi(t) - f(t) dt)) / (2 pi^2) (about the squared
-    circular error in cycles), dt = advance_seconds: f must agree with the phase's own advance."""
-    shift = max(1, round(arr.fps * model.config.advance_seconds))
+def _advance_batch(arr: CharacterArrays, pivots: np.ndarray, frame_clip: np.ndarray,
+                   frame_last: np.ndarray, advance_seconds: float, device: torch.device):
+    """The windows advance_seconds later (B, C, T), kept in each pivot's clip, and the true
+    time between the pairs (B,) s: the phase-advance loss's second half."""
+    shift = max(1, round(arr.fps * advance_seconds))
     later = np.minimum(pivots + shift, frame_last[pivots])  # (B,)
     x2 = torch.from_numpy(arr.windows(later, frame_clip=frame_clip)).to(device)  # (B, C, T)
-    phase2 = model.encoders[name](x2)["phase"]  # (B,)
     dt = torch.from_numpy((later - pivots) / arr.fps).float().to(device)  # (B,) s
+    return x2, dt
+
+
+def _advance_term(model: VQPAE, name: str, x2: torch.Tensor, dt: torch.Tensor, out) -> torch.Tensor:
+    """Mean 1 - cos(2 pi (phi(t + dt) - phi(t) - f(t) dt)) / (2 pi^2) (about the squared
+    circular error in cycles), dt = advance_seconds: f must agree with the phase's own advance."""
+    phase2 = model.encoders[name](x2)["phase"]  # (B,)
     d = phase2 - out.phase - out.frequency * dt  # (B,) cycles
     return (1 - torch.cos(2 * math.pi * d)).mean() / (2 * math.pi ** 2)
+
+
+def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndarray,
+                  frame_clip: np.ndarray, frame_last: np.ndarray, out, device) -> torch.Tensor:
+    """_advance_term of the given pivots' windows (the pair built here)."""
+    x2, dt = _advance_batch(arr, pivots, frame_clip, frame_last, model.config.advance_seconds,
+                            torch.device(device))
+    return _advance_term(model, name, x2, dt, out)
+
+
+class StepLoss(torch.nn.Module):
+    """One step's loss over every character's batch in ONE forward: DistributedDataParallel
+    expects one forward per backward, each using every parameter (a forward per character
+    would touch only that character's encoder and decoder)."""
+
+    def __init__(self, model: VQPAE, share_weight: float):
+        super().__init__()
+        self.model = model
+        self.share_weight = share_weight
+
+    def forward(self, batches: dict) -> tuple[torch.Tensor, dict, torch.Tensor | None]:
+        """batches: name -> (x, pose, speed, advance pair or None). Returns the step's loss,
+        each character's model output, and the usage divergence (None when off)."""
+        model, cfg = self.model, self.model.config
+        losses, usages, outs = [], [], {}
+        for n, (x, pose, speed, advance) in batches.items():
+            out_n = model(x, n, pose, speed)
+            outs[n] = out_n
+            loss_n = out_n.loss
+            if advance is not None:
+                loss_n = loss_n + cfg.advance_weight * _advance_term(model, n, *advance, out_n)
+            losses.append(loss_n)
+            if self.share_weight:
+                usages.append(model.quantizer.soft_usage(out_n.raw_amplitude, cfg.share_sharpness))
+        loss = torch.stack(losses).mean()
+        divergence = None
+        if self.share_weight:
+            # a statistic of the batch: with several ranks each rank's B windows, not B x N
+            divergence = usage_divergence(usages)
+            loss = loss + self.share_weight * divergence
+        return loss, outs, divergence
 
 
 @torch.no_grad()
@@ -195,11 +243,19 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     """Train and return the final checkpoint dict (also written to cfg.out every epoch)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
+    if cfg.device == "cuda" and not torch.cuda.is_available():
         raise TrainingError("--device cuda asked for, but torch sees no CUDA device")
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    ranks = Ranks.from_env(cfg.device)  # torchrun: join the process group
+    try:
+        return _train(cfg, ranks, log=log if ranks.main else (lambda m: None), prepared=prepared)
+    finally:
+        ranks.close()
+
+
+def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) -> dict:
+    device = ranks.device(cfg.device)
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
+    rng = np.random.default_rng(cfg.seed)  # the same global batches on every rank
     prep = prepared or prepare(cfg, log=log)
     out = Path(cfg.out)
     log_path = out.with_suffix(".log.json")
@@ -207,7 +263,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     # foreach: one kernel per step for all parameters (the per-tensor loop costs on CPU)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.learning_rate, foreach=True)
     step, epoch, history = 0, 0, []
-    if cfg.resume and out.exists():
+    if cfg.resume and out.exists():  # every rank loads it (a shared disk across machines)
         ckpt = load_checkpoint(out)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -222,6 +278,15 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                   if cfg.model.advance_weight else None for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
     share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
+    step_loss = StepLoss(model, share_weight)
+    if ranks.enabled:
+        # broadcast_buffers=False: the quantizer's usage counts and recent outputs are each
+        # rank's own bookkeeping (Ranks.reinit_codes combines them), not rank 0's copy
+        step_loss = torch.nn.parallel.DistributedDataParallel(
+            step_loss, device_ids=[device.index] if device.type == "cuda" else None,
+            broadcast_buffers=False)
+        log(f"data-parallel: {ranks.world} ranks ({'nccl' if device.type == 'cuda' else 'gloo'}), "
+            f"{B} windows per character per rank, {B * ranks.world} per step")
     steps_per_epoch = cfg.steps_per_epoch or max(
         math.ceil(len(p) / B) for p in prep.train_pivots.values())
     eval_sets = {n: {
@@ -246,8 +311,9 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
 
     def checkpoint() -> dict:
         payload = _checkpoint_payload(model, optimizer, cfg, prep, step, epoch, history, rng)
-        save_checkpoint(out, payload)
-        log_path.write_text(json.dumps(history, indent=1))
+        if ranks.main:  # rank 0 alone writes: the others hold the same weights
+            save_checkpoint(out, payload)
+            log_path.write_text(json.dumps(history, indent=1))
         return payload
 
     try:
@@ -259,59 +325,55 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     try:
         while epoch < cfg.epochs and stop_reason is None:
             bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                       disable=not cfg.progress, leave=False, mininterval=0.5) if tqdm else None
+                       disable=not (cfg.progress and ranks.main), leave=False, mininterval=0.5) if tqdm else None
             running = {n: 0.0 for n in names}
             for i in range(steps_per_epoch):
-                losses, usages = [], []
+                batches, pivots = {}, {}
                 for n in names:
-                    pivots = rng.choice(prep.train_pivots[n], B)
-                    x, pose, speed = _batch(prep.arrays[n], pivots, frame_clips[n], device,
+                    # the global batch (the same draw on every rank), this rank's slice
+                    pivots[n] = rng.choice(prep.train_pivots[n], B * ranks.world)[ranks.my_slice(B)]
+                    x, pose, speed = _batch(prep.arrays[n], pivots[n], frame_clips[n], device,
                                             speeds[n])
-                    out_n = model(x, n, pose, speed)
-                    if not torch.isfinite(out_n.loss):
-                        raise TrainingError(
-                            f"non-finite loss ({out_n.loss.item()}) for {n} at epoch {epoch + 1}, "
-                            f"step {step}, batch of pivots {pivots[:8].tolist()}...; "
-                            f"the last good checkpoint is {out}")
-                    loss_n = out_n.loss
-                    if cfg.model.advance_weight:
-                        loss_n = loss_n + cfg.model.advance_weight * _advance_loss(
-                            model, n, prep.arrays[n], pivots, frame_clips[n], frame_last[n],
-                            out_n, device)
-                    losses.append(loss_n)
-                    if share_weight:
-                        usages.append(model.quantizer.soft_usage(
-                            out_n.raw_amplitude, cfg.model.share_sharpness))
-                    recon = out_n.recon_loss.item()
+                    advance = _advance_batch(prep.arrays[n], pivots[n], frame_clips[n],
+                                             frame_last[n], cfg.model.advance_seconds, device
+                                             ) if cfg.model.advance_weight else None
+                    batches[n] = (x, pose, speed, advance)
+                loss, outs, divergence = step_loss(batches)
+                finite = {n: bool(torch.isfinite(o.loss)) for n, o in outs.items()}
+                stop_now = interrupted["flag"] or bool(budget_s and time.monotonic() - started >= budget_s)
+                # one all-reduce: a rank that stops, or saw a NaN, stops every rank
+                bad, stop_now = ranks.any([not all(finite.values()), stop_now], device)
+                if bad:
+                    n = next((n for n, ok in finite.items() if not ok), names[0])
+                    where = f"for {n}" if not all(finite.values()) else f"on another rank than {ranks.rank}"
+                    raise TrainingError(
+                        f"non-finite loss {where} at epoch {epoch + 1}, step {step}, batch of "
+                        f"pivots {pivots[n][:8].tolist()}...; the last good checkpoint is {out}")
+                for n, o in outs.items():
+                    recon = o.recon_loss.item()
                     running[n] = 0.98 * running[n] + 0.02 * recon if i else recon
-                loss = torch.stack(losses).mean()
-                if share_weight:
-                    divergence = usage_divergence(usages)
-                    loss = loss + share_weight * divergence
+                if divergence is not None:
                     running["share"] = (0.98 * running["share"] + 0.02 * divergence.item()
                                         if i else divergence.item())
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                loss.backward()  # DDP: the gradients averaged over the ranks here
                 optimizer.step()
                 step += 1
                 if step % cfg.model.reinit_every == 0:
-                    model.reinit_unused_codes()
+                    ranks.reinit_codes(model)
                 if bar:
                     bar.update(1)
                     bar.set_postfix({(f"{n}_recon" if n in names else n): f"{v:.3f}"
                                      for n, v in running.items()})
-                if interrupted["flag"]:
-                    stop_reason = "interrupted"
-                    break
-                if budget_s and time.monotonic() - started >= budget_s:
-                    stop_reason = "time budget"
+                if stop_now:
+                    stop_reason = "interrupted" if interrupted["flag"] else "time budget"
                     break
             if bar:
                 bar.close()
             epoch += 1
             record = {"epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - started, 1),
                       "characters": {}}
-            for n in names:
+            for n in names if ranks.main else ():  # the others go on to the next step
                 tr = evaluate(model, prep.arrays[n], eval_sets[n]["train"], device)
                 va = evaluate(model, prep.arrays[n], eval_sets[n]["val"], device)
                 record["characters"][n] = {"train": tr, "val": va}
@@ -319,7 +381,8 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                     f"{va.get('recon', float('nan')):.4f} (mean baseline {va.get('mean_baseline', tr['mean_baseline']):.4f}) "
                     f"vq {tr['vq']:.4f} codes {tr['codes_used']} perplexity {tr['perplexity']:.2f} "
                     f"f median {tr['frequency_median']:.2f} Hz")
-            shared = set.intersection(*(set(record["characters"][n]["train"]["codes"]) for n in names))
+            shared = set.intersection(*(set(c["train"]["codes"])
+                                        for c in record["characters"].values())) if ranks.main else set()
             record["shared_codes"] = len(shared)
             if len(names) > 1:
                 log(f"epoch {epoch}: {len(shared)} codebook entries used by every character")
