@@ -41,8 +41,9 @@ class Server:
 
 @contextmanager
 def run_server(bundle: Path, log_dir: Path, *, secret: str | None = SECRET,
-               admin: str | None = ADMIN, workers: int = 1, extra_env: dict | None = None):
-    port = free_port()
+               admin: str | None = ADMIN, workers: int = 1, extra_env: dict | None = None,
+               port: int | None = None):
+    port = port or free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PHASEMATCH_")}
     env["PHASEMATCH_THREADS"] = "1"
     if secret:
