@@ -12,6 +12,7 @@ Bundle layout (DESIGN section 4):
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -25,6 +26,7 @@ import numpy as np
 
 from phasematch import __version__
 from phasematch.bundle import (
+    BundleError,
     publish,
     remove_stale_temporaries,
     save_array,
@@ -142,6 +144,13 @@ def _versions() -> dict[str, str]:
             "numpy": np.__version__}
 
 
+def _os_error(exc: OSError) -> str:
+    what = exc.strerror or str(exc)
+    where = f" ({exc.filename})" if exc.filename else ""
+    hint = "; free some space and build again" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else ""
+    return f"{what}{where}{hint}"
+
+
 def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     checkpoint: str | os.PathLike | None = None,
                     source_bundle: str | os.PathLike | None = None,
@@ -208,6 +217,10 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
         report = verify_bundle(tmp, sample=verify_sample)
         log(f"verified: {report['summary']}")
         publish(tmp, out)
+    except OSError as exc:  # a full disk, a quota, an I/O error: one clear line, not a trace
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise BundleError(f"{out}: writing the bundle failed: {_os_error(exc)}; nothing was "
+                          "published (the bundle already there, if any, is unchanged)") from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

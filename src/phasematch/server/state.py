@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import secrets
 import threading
 import time
@@ -15,7 +16,7 @@ import faiss
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from phasematch.bundle import BundleError
+from phasematch.bundle import BundleError, read_manifest
 from phasematch.engine import Engine
 from phasematch.matching import index_search, query_from_embedding
 from phasematch.server.metrics import Metrics
@@ -35,6 +36,7 @@ class Loaded:
     clip_ids: dict[str, dict[str, int]]  # database -> clip name -> index
     probes: dict[str, object]  # database -> self-test Query
     loaded_at: float = field(default_factory=time.time)
+    manifest_stat: tuple | None = None  # what manifest.json was on disk when loaded
 
     @property
     def version(self) -> str:
@@ -58,11 +60,43 @@ def load(path: str | Path, threads: int = 1) -> Loaded:
                                             np.asarray(emb["amplitude"][f]), db.fps,
                                             db.index.database.window_config, scaled=True,
                                             speed=float(db.body_speed[f]))
-    loaded = Loaded(engine=engine, path=Path(path), clip_ids=clip_ids, probes=probes)
+    loaded = Loaded(engine=engine, path=Path(path), clip_ids=clip_ids, probes=probes,
+                    manifest_stat=_stat(Path(path) / "manifest.json"))
     problem = self_test(loaded)
     if problem:
         raise BundleError(f"{path}: self-test failed: {problem}")
     return loaded
+
+
+def _stat(path: Path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def disk_state(loaded: Loaded) -> tuple[str, str | None]:
+    """("as loaded" | "replaced" | "removed", a sentence or None): whether the served bundle's
+    directory still holds the bundle this process loaded. The server answers from what it
+    loaded either way (its files stay open or mapped), so this is news for the operator, not
+    a reason to be unready: publishing a new bundle at the served path replaces it."""
+    now = _stat(loaded.path / "manifest.json")
+    if now is None:
+        return "removed", (f"the bundle directory {loaded.path} is gone from disk: serving "
+                           f"bundle {loaded.version[:12]} from memory; a reload of that path "
+                           "would be refused")
+    if now == loaded.manifest_stat:
+        return "as loaded", None
+    try:
+        on_disk = read_manifest(loaded.path).get("bundle_hash")
+    except BundleError:
+        on_disk = None
+    if on_disk == loaded.version:
+        return "as loaded", None
+    what = f"bundle {on_disk[:12]}" if on_disk else "no readable bundle"
+    return "replaced", (f"{loaded.path} now holds {what}: serving bundle {loaded.version[:12]} "
+                        "as loaded; reload (SIGHUP or POST /v1/admin/reload) to switch")
 
 
 def search_threads(threads: int) -> None:

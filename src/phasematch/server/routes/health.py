@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 
 from phasematch.server.deps import StateDep
-from phasematch.server.state import self_test
+from phasematch.server.state import disk_state, self_test
 
 router = APIRouter(tags=["health"])
 
@@ -17,6 +17,10 @@ async def healthz() -> dict:
 
 
 @router.get("/readyz", summary="A bundle is loaded and answers a self-test query",
+            description="200 `{status: ready, bundle, disk}` where `disk` is `as loaded`, "
+            "`replaced` (the served path now holds another bundle: reload to switch) or "
+            "`removed` (the directory is gone; the server answers from memory), with a "
+            "`detail` sentence unless `as loaded`.",
             responses={503: {"description": "not ready"}})
 async def readyz(state: StateDep) -> JSONResponse:
     loaded = state.current
@@ -25,7 +29,11 @@ async def readyz(state: StateDep) -> JSONResponse:
     problem = self_test(loaded)
     if problem:
         return JSONResponse({"error": "not_ready", "detail": problem}, status_code=503)
-    return JSONResponse({"status": "ready", "bundle": loaded.version})
+    disk, detail = disk_state(loaded)
+    body = {"status": "ready", "bundle": loaded.version, "disk": disk}
+    if detail:
+        body["detail"] = detail
+    return JSONResponse(body)
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
