@@ -33,6 +33,19 @@ def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
         raise MatchRequestError("out_of_range", f"positions exceed {MAX_ABS_POSITION:g} in magnitude")
 
 
+def pad_to_window(loaded: Loaded, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
+    """A window shorter than one second (and its two edge frames) with its oldest frame
+    repeated in front, as the SDK's Stream sends a stream's first second: the character
+    stood still before. Other shapes pass unchanged (window_tail names what is wrong)."""
+    ch = loaded.engine.characters.get(character)
+    if ch is None or positions.ndim != 3 or not len(positions) or not np.isfinite(fps) or fps <= 0:
+        return positions
+    keep = int(np.ceil((ch.window + 1) * fps / ch.fps - 1e-9)) + 1
+    if len(positions) >= keep:
+        return positions
+    return np.concatenate([np.repeat(positions[:1], keep - len(positions), axis=0), positions])
+
+
 def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions
                   ) -> tuple[tuple[int, float] | None, Session | None]:
     """The target frame to continue from (None: a new stream), and the request's session."""
@@ -89,6 +102,7 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
     start, session = resolve_start(state, loaded, opts)
     loaded.engine.start_pose(loaded.engine.databases[opts.database], start)  # a frame outside its clip
     check_positions(loaded, opts.character, positions, opts.joints)
+    positions = pad_to_window(loaded, opts.character, positions, opts.fps)
     tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
     return Pending(loaded, opts, tail, start, session)
 
@@ -186,6 +200,7 @@ def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,
           joints: list[str] | None) -> dict:
     loaded = state.current
     check_positions(loaded, character, positions, joints)
+    positions = pad_to_window(loaded, character, positions, fps)
     t0 = time.perf_counter()
     emb = loaded.engine.embed(character, positions, fps)
     state.metrics.labelled(state.metrics.engine, "-", "embed").observe(time.perf_counter() - t0)
