@@ -178,7 +178,8 @@ def test_embed_returns_phase_frequency_code_amplitude_and_manifold(api, biped_po
 
 def test_health_readiness_and_metrics(api, info, biped_positions):
     assert api.get("/healthz").json() == {"status": "ok"}
-    assert api.get("/readyz").json() == {"status": "ready", "bundle": info["bundle"]}
+    assert api.get("/readyz").json() == {"status": "ready", "bundle": info["bundle"],
+                                         "disk": "as loaded"}
     api.post("/v1/match", json=match_body(window(biped_positions, 60)))
     text = api.get("/metrics").text
     assert 'phasematch_requests_total{method="POST",route="/v1/match",status="200"}' in text
@@ -431,6 +432,9 @@ def test_match_rejects_positions_that_are_not_numbers_and_bodies_that_are_not_ob
     assert_error(api.post("/v1/match", json=match_body(rows)), 422, "not_finite")
     rows[2][1][0] = {"x": 1}
     assert_error(api.post("/v1/match", json=match_body(rows)), 422, "bad_shape")
+    for value in ("1.5", True):  # numpy would take them as numbers; the schema says number
+        rows[2][1][0] = value
+        assert_error(api.post("/v1/match", json=match_body(rows)), 422, "bad_shape")
     assert_error(api.post("/v1/match", json=[match_body(good)]), 422, "invalid_request")
     assert_error(api.post("/v1/match", json=match_body([])), 422, "invalid_request")
     body = match_body(good)
@@ -438,8 +442,16 @@ def test_match_rejects_positions_that_are_not_numbers_and_bodies_that_are_not_ob
     assert_error(api.post("/v1/match", json=body), 422, "invalid_request")
 
 
-def test_match_rejects_fewer_frames_than_one_window(api, good):
-    assert_error(api.post("/v1/match", json=match_body(good[-10:])), 422, "too_few_frames")
+def test_a_window_shorter_than_one_second_is_padded_like_the_sdk_pads_it(api, good):
+    """Its oldest frame repeated in front (the SDK's Stream does so for a stream's first
+    second): the same answer as the padded window sent whole."""
+    short = good[-10:]
+    padded = np.concatenate([np.repeat(short[:1], 33 - len(short), axis=0), short])
+    a, b = (api.post("/v1/match", json=match_body(w)) for w in (short, padded))
+    assert a.status_code == 200 and b.status_code == 200, (a.text, b.text)
+    assert a.json()["results"] == b.json()["results"]
+    one = api.post("/v1/match", json=match_body(good[-1:]))
+    assert one.status_code == 200, one.text
 
 
 def test_match_rejects_nan_positions(api, good):

@@ -63,8 +63,12 @@ async def _sighup(state: ServerState) -> None:
 
 
 def _openapi_with_match_request(app: FastAPI):
-    """POST /v1/match reads its body itself (JSON or binary); add its JSON schema."""
+    """POST /v1/match reads its body itself (JSON or binary): add its JSON schema; every
+    error as `{error, detail}`; with a bundle loaded, what it accepts (server.openapi)."""
+    from phasematch.server.openapi import declare_bundle, declare_errors
+
     original = app.openapi
+    live: dict = {}  # bundle hash -> its document (a reload changes characters, clips)
 
     def openapi():
         if app.openapi_schema is None:
@@ -74,6 +78,15 @@ def _openapi_with_match_request(app: FastAPI):
             for name, sub in defs.pop("$defs", {}).items():
                 components.setdefault(name, sub)
             components["MatchRequest"] = defs
-        return app.openapi_schema
+            app.openapi_schema = declare_errors(schema)
+        state = app.state.server
+        loaded = state.current
+        if loaded is None:
+            return app.openapi_schema
+        if loaded.version not in live:
+            live.clear()
+            live[loaded.version] = declare_bundle(app.openapi_schema, loaded,
+                                                  state.settings.max_k)
+        return live[loaded.version]
 
     return openapi

@@ -4,8 +4,21 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
+# strict: a number is not a string and 0 is not false; lax pydantic took "1" for k and 0 for
+# frequency_scaling, so the schema's types were not what the server enforced
+STRICT = True
+
+
+def _integral(value):
+    """8.0 is an integer to JSON Schema (and so to generated clients): take it as 8."""
+    if type(value) is float and value.is_integer():
+        return int(value)
+    return value
+
+
+JsonInt = Annotated[int, BeforeValidator(_integral)]
 MAX_K = 100  # hard cap; PHASEMATCH_MAX_K (default 10) sets the served limit
 MAX_FRAMES = 4096
 MAX_JOINTS = 512
@@ -19,8 +32,8 @@ Positions = Annotated[
 
 
 class StartRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    clip: Annotated[int, Field(ge=0)] | Annotated[str, Field(min_length=1, max_length=256)] = Field(
+    model_config = ConfigDict(extra="forbid", strict=STRICT)
+    clip: Annotated[JsonInt, Field(ge=0)] | Annotated[str, Field(min_length=1, max_length=256)] = Field(
         description="target clip playing now: its name or index in the database")
     frame: float = Field(ge=0, le=1e9, description="frame within that clip (fractional allowed)")
 
@@ -28,7 +41,7 @@ class StartRequest(BaseModel):
 class MatchOptions(BaseModel):
     """Everything of a match request but the positions (the header of the binary body)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=STRICT)
     character: str = Field(min_length=1, max_length=128, description="source character")
     database: str = Field(min_length=1, max_length=128, description="target database")
     fps: float = Field(gt=0, le=1000, description="frame rate of `positions`")
@@ -42,7 +55,7 @@ class MatchOptions(BaseModel):
                                 description="server-side stream from POST /v1/sessions (instead "
                                             "of a token or start)")
     frequency_scaling: bool = True
-    k: int = Field(1, ge=1, le=MAX_K, description="number of results, best first (at most the server's PHASEMATCH_MAX_K, default 10)")
+    k: JsonInt = Field(1, ge=1, le=MAX_K, description="number of results, best first (at most the server's PHASEMATCH_MAX_K, default 10)")
 
 
 class MatchRequest(MatchOptions):
@@ -50,8 +63,8 @@ class MatchRequest(MatchOptions):
 
 
 class BinaryHeader(MatchOptions):
-    frames: int = Field(ge=1, le=MAX_FRAMES)
-    joint_count: int = Field(ge=1, le=MAX_JOINTS)
+    frames: JsonInt = Field(ge=1, le=MAX_FRAMES)
+    joint_count: JsonInt = Field(ge=1, le=MAX_JOINTS)
 
 
 class CostPublic(BaseModel):
@@ -89,7 +102,7 @@ class MatchPublic(BaseModel):
 
 
 class EmbedRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=STRICT)
     character: str = Field(min_length=1, max_length=128)
     fps: float = Field(gt=0, le=1000)
     positions: Positions
@@ -128,7 +141,7 @@ class DatabasesPublic(BaseModel):
 
 
 class SessionRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=STRICT)
     character: str = Field(min_length=1, max_length=128, description="source character")
     database: str = Field(min_length=1, max_length=128, description="target database")
 
@@ -141,7 +154,7 @@ class SessionPublic(BaseModel):
 
 
 class ReloadRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=STRICT)
     bundle: str | None = Field(None, max_length=4096, description="bundle directory (default: re-read the current one)")
 
 

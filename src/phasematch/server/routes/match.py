@@ -19,6 +19,7 @@ from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, Matc
 router = APIRouter(prefix="/match", tags=["match"])
 
 ERRORS = {400: {"description": "malformed binary body or continuation token"},
+          404: {"description": "unknown session (`session`: expired, closed or on another worker)"},
           413: {"description": "body larger than the limit"},
           415: {"description": "neither JSON nor the binary body"},
           422: {"description": "invalid request (shape, NaN, unknown character, ...)"}}
@@ -33,6 +34,21 @@ REQUEST_BODY = {
 }
 
 
+def _numbers_only(rows) -> bool:
+    """Every coordinate a JSON number: numpy converts true and "1.5" without a word (the
+    schema says number). One pass over the nested lists, about 60 us for a window."""
+    try:
+        for frame in rows:
+            for joint in frame:
+                for v in joint:
+                    # None: numpy's NaN, refused below as not finite, by name
+                    if type(v) is not float and type(v) is not int and v is not None:
+                        return False
+    except TypeError:
+        return False
+    return True
+
+
 def as_positions(rows) -> np.ndarray:
     """Parsed JSON positions -> (frames, joints, 3) float64; raises ApiError naming the problem."""
     try:
@@ -41,6 +57,9 @@ def as_positions(rows) -> np.ndarray:
         raise ApiError(422, "bad_shape", "positions must be a frames x joints x 3 array of "
                        "numbers with the same number of joints in every frame") from None
     shape = positions.shape
+    if positions.ndim == 3 and not _numbers_only(rows):
+        raise ApiError(422, "bad_shape", "positions must be numbers (not strings or booleans, "
+                       "which numpy would convert)")
     if (positions.ndim != 3 or shape[2] != 3 or not 1 <= shape[0] <= MAX_FRAMES
             or not 1 <= shape[1] <= MAX_JOINTS):
         raise ApiError(422, "invalid_request", f"positions: expected frames (1 to {MAX_FRAMES}) "

@@ -1,0 +1,57 @@
+"""The OpenAPI schema tells the truth: `schemathesis run URL/openapi.json --checks all`, the
+command a user runs, passes against a live server (bounded examples, fixed seed), with the
+repository's schemathesis.toml. And the live schema states the loaded bundle's values."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+pytest.importorskip("schemathesis")
+pytest_plugins = ["server_fixtures"]  # server
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = 20  # per operation; the long runs: the same command with -n 200
+
+
+def test_the_live_schema_names_the_bundle_characters_databases_and_limits(server):
+    schema = httpx.get(server.url + "/openapi.json", timeout=30).json()
+    info = httpx.get(server.url + "/v1/databases", timeout=30).json()
+    components = schema["components"]["schemas"]
+    match = components["MatchRequest"]
+    assert match["properties"]["character"]["enum"] == list(info["characters"])
+    assert match["properties"]["database"]["enum"] == list(info["databases"])
+    branches = {b["properties"]["character"]["const"]: b["properties"]
+                for b in match["allOf"][0]["anyOf"]}
+    for name, ch in info["characters"].items():
+        joints = branches[name]["positions"]["items"]
+        assert joints["minItems"] == joints["maxItems"] == len(ch["joints"])
+        assert branches[name]["fps"] == {"minimum": ch["fps"] / 2, "maximum": ch["fps"] * 4}
+    # every error is the {error, detail} shape; FastAPI's own error schema is gone
+    assert "HTTPValidationError" not in components and "Error" in components
+    for item in schema["paths"].values():
+        for op in item.values():
+            for status, response in op["responses"].items():
+                if status[0] in "45":
+                    assert response["content"]["application/json"]["schema"] == {
+                        "$ref": "#/components/schemas/Error"}, (op["summary"], status)
+            if "requestBody" in op:
+                assert {"400", "413", "422"} <= set(op["responses"]), op["summary"]
+
+
+def test_schemathesis_with_every_check_passes_against_a_live_server(server, tmp_path):
+    cmd = [sys.executable, "-m", "schemathesis.cli", "run", server.url + "/openapi.json",
+           "--checks", "all", "--max-examples", str(EXAMPLES), "--seed", "1", "--no-color",
+           "--request-timeout", "30"]
+    # from the repository root: schemathesis reads schemathesis.toml there
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600,
+                         check=False)
+    report = run.stdout + run.stderr
+    (tmp_path / "schemathesis.log").write_text(report)
+    assert run.returncode == 0, report[-6000:]
+    assert " passed" in report and "failure" not in report.split("SUMMARY")[-1].lower(), \
+        report[-3000:]
