@@ -88,15 +88,23 @@ def test_bvh_inputs_that_once_failed_are_refused_cleanly(text):
 def served(server_bundles):
     """A real ServerState on the synthetic bundle, in-process (no HTTP: the fuzzer reaches
     the parser and the match path directly, hundreds of examples a second)."""
+    import faiss
+    from threadpoolctl import threadpool_limits
+
     from phasematch.server.metrics import Metrics
     from phasematch.server.settings import Settings
     from phasematch.server.state import ServerState
 
     state = ServerState(Settings(bundle=server_bundles["bundle"], secret="fuzz-secret-0123456789abcdef"),
                         Metrics())
-    state.start()
-    yield state
+    omp = faiss.omp_get_max_threads()
+    # load() sets faiss's OpenMP and numpy's BLAS thread counts for this (pytest's) thread:
+    # give the later tests the counts they had (test_server checks the match thread's)
+    with threadpool_limits(limits=None, user_api="blas"):
+        state.start()
+        yield state
     state.close()
+    faiss.omp_set_num_threads(omp)
 
 
 def documented(exc: BaseException) -> bool:
