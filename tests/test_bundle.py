@@ -86,7 +86,7 @@ def test_corruption_is_caught_by_verify_and_by_loading(damage, tiny_bundle, tmp_
     with pytest.raises(BundleError):
         Engine(copy)
     result = _cli("verify", str(copy))
-    assert result.returncode == 1 and "FAILED" in result.stderr
+    assert result.returncode == 2 and "FAILED" in result.stderr
 
 
 def test_reindex_removes_clips_without_training(tiny_bundle, synth_dirs, tmp_path):
@@ -170,14 +170,14 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
 def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):
     result = _cli("reindex", str(tiny_bundle), "--character", f"quad={synth_dirs['quadruped']}",
                   "--out", str(tmp_path / "x"))
-    assert result.returncode == 1 and "biped" in result.stderr
+    assert result.returncode == 2 and "biped" in result.stderr
 
 
 def test_build_reports_unknown_character_and_empty_folder(tiny_model, synth_dirs, tmp_path):
     (tmp_path / "empty").mkdir()
     result = _cli("build", "--model", str(tiny_model), "--character", f"cat={synth_dirs['biped']}",
                   "--out", str(tmp_path / "b"), "--quiet")
-    assert result.returncode == 1 and "no character 'cat'" in result.stderr
+    assert result.returncode == 2 and "no character 'cat'" in result.stderr
     result = _cli("build", "--model", str(tiny_model), "--character", f"quad={tmp_path / 'empty'}",
                   "--out", str(tmp_path / "b"), "--quiet")
     assert result.returncode != 0 and "no .bvh files" in result.stderr

@@ -369,7 +369,7 @@ def test_cli_errors_exit_nonzero(synth, tmp_path, capsys):
         (["export", str(synth["path"]), "--out", str(tmp_path / "c"), "--opset", "12"], "opset 12"),
     ]
     for argv, message in cases:
-        assert main(argv) == 1
+        assert main(argv) == 2
         err = capsys.readouterr().err
         assert "phasematch export: error:" in err and message in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["text.pt"]

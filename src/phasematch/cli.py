@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+from phasematch.errors import UsageError, error_message, positive
+
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = [
     "phasematch.database_builder.commands",
@@ -95,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "gait label, frequency (Hz) and phase (cycles).")
     p.add_argument("out_dir")
     p.add_argument("--character", choices=["biped", "quadruped"], default="biped")
-    p.add_argument("--clips", type=int, default=6, help="number of clips (default 6)")
+    p.add_argument("--clips", type=positive(int), default=6, help="number of clips (default 6)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_synth)
 
@@ -110,15 +112,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean the user's input or environment is wrong (a file, a field,
+    a name): one line and exit code 2, never a traceback."""
     from phasematch.bundle import BundleError
+    from phasematch.clients._exceptions import PhasematchError
     from phasematch.motion import BVHError, SkeletonError
 
+    errors: list[type[BaseException]] = [UsageError, BVHError, SkeletonError, BundleError,
+                                         PhasematchError, OSError]
+    for module, name in [("phasematch.engine", "MatchRequestError"),  # the server extra
+                         ("phasematch.database_builder.train", "TrainingError"),  # build extra
+                         ("phasematch.exporter", "ExportError")]:
+        try:
+            errors.append(getattr(importlib.import_module(module), name))
+        except ModuleNotFoundError:  # an extra that is not installed raises none of them
+            pass
+    return tuple(errors)
+
+
+def main(argv: list[str] | None = None) -> int:
+    # Whole lines reach a pipe, a file or a container log as they are printed.
+    sys.stdout.reconfigure(line_buffering=True)
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (BVHError, SkeletonError, BundleError, FileNotFoundError) as exc:
-        print(f"phasematch {args.command}: error: {exc}", file=sys.stderr)
+    except user_errors() as exc:
+        print(f"phasematch {args.command}: error: {error_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

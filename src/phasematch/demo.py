@@ -9,6 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from phasematch.errors import positive
+
 
 def run_demo(out: Path, *, minutes: float, max_steps: int, clips: int, serve: bool,
              port: int, quiet: bool) -> int:
@@ -63,9 +65,9 @@ def register(sub) -> None:
         description="Generates synthetic biped and quadruped clips, trains a small VQ-PAE "
         "(a few minutes on 2 cores), builds and verifies a bundle, then serves it.")
     p.add_argument("--out", default="demo", help="working folder (default ./demo)")
-    p.add_argument("--minutes", type=float, default=3.0, help="training time budget (default 3)")
-    p.add_argument("--steps", type=int, default=3000, help="at most this many training steps")
-    p.add_argument("--clips", type=int, default=8, help="synthetic clips per character")
+    p.add_argument("--minutes", type=positive(float), default=3.0, help="training time budget (default 3)")
+    p.add_argument("--steps", type=positive(int), default=3000, help="at most this many training steps")
+    p.add_argument("--clips", type=positive(int), default=8, help="synthetic clips per character")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--no-serve", action="store_true", help="stop once the bundle is published")
     p.add_argument("--quiet", action="store_true")

@@ -10,6 +10,7 @@ def _replay(args: argparse.Namespace) -> int:
     from phasematch.clients._exceptions import PhasematchError  # light: no httpx
     from phasematch.clients.replay import (
         EngineMatcher,
+        check_joints,
         guess_source,
         load_source,
         run_replay,
@@ -36,8 +37,11 @@ def _replay(args: argparse.Namespace) -> int:
             return 2
         from phasematch.motion import read_bvh
 
-        source = args.source_character or guess_source(engine, read_bvh(args.source))
-        fps = engine.character(source).fps
+        clip = read_bvh(args.source)
+        source = args.source_character or guess_source(engine, clip)
+        character = engine.character(source)
+        check_joints(args.source, clip.skeleton.names, source, character.skeleton.names)
+        fps = character.fps
         motion = load_source(args.source, fps)
         positions = motion.global_positions()
         matcher = EngineMatcher(engine, source, args.target, positions, fps, online=args.online,

@@ -19,7 +19,13 @@ from phasematch.bundle import BundleError, load_array, read_manifest
 from phasematch.clients._client import Client
 from phasematch.clients._exceptions import PhasematchError
 from phasematch.clients._wire import Payload
-from phasematch.clients.replay import Segment, TargetDatabase, load_source, online_window
+from phasematch.clients.replay import (
+    Segment,
+    TargetDatabase,
+    check_joints,
+    load_source,
+    online_window,
+)
 from phasematch.motion import Skeleton, SkeletonInfo, read_bvh
 
 __all__ = ["RemoteSetupError", "ServerMatcher", "remote_setup", "target_from_bundle"]
@@ -107,11 +113,16 @@ def remote_setup(args):
         if version != info.bundle:
             raise RemoteSetupError(f"{args.bundle} is bundle {version[:12]}, the server serves "
                                    f"{info.bundle[:12]}: give the bundle the server serves")
-        source = args.source_character or info.character_for(read_bvh(args.source).skeleton.names)
-        if source is None or source not in info.characters:
+        joints = read_bvh(args.source).skeleton.names
+        source = args.source_character or info.character_for(joints)
+        if source is None:
             raise RemoteSetupError(f"{args.source}: no character of the server has this skeleton "
                                    f"({', '.join(info.characters)}); pass --source-character")
+        if source not in info.characters:
+            raise RemoteSetupError(f"the server has no character {source!r} "
+                                   f"(it has {', '.join(info.characters)})")
         ch = info.characters[source]
+        check_joints(args.source, joints, source, list(ch.joints))
         motion = load_source(args.source, ch.fps)
         matcher = ServerMatcher(client, source, args.target, motion.global_positions(), ch.fps,
                                 frequency_scaling=not args.no_frequency_scaling, window=ch.window)

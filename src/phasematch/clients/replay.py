@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from phasematch.motion import Motion, Skeleton, SkeletonInfo, read_bvh, resample
+from phasematch.motion import Motion, Skeleton, SkeletonError, SkeletonInfo, read_bvh, resample
 from phasematch.motion.features import facing_directions
 from phasematch.motion.rotations import (
     quat_conj,
@@ -235,8 +235,30 @@ def guess_source(engine, motion: Motion) -> str:
     for name, ch in engine.characters.items():
         if ch.skeleton.names == motion.skeleton.names:
             return name
-    raise ValueError(f"{motion.name}: no character of the bundle has this skeleton "
-                     f"({', '.join(engine.characters)}); pass --source-character")
+    raise SkeletonError(f"{motion.name}: no character of the bundle has this skeleton "
+                        f"({', '.join(engine.characters)}); pass --source-character")
+
+
+def check_joints(path: str | Path, joints: list[str], character: str, expected: list[str]) -> None:
+    """Refuse a source clip whose joint names are not the character's skeleton's: the
+    encoder reads joints by position, so another skeleton would play garbage silently."""
+    joints, expected = list(joints), list(expected)
+    if joints == expected:
+        return
+
+    def listed(names: list[str]) -> str:
+        return ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+
+    extra = [n for n in joints if n not in expected]
+    missing = [n for n in expected if n not in joints]
+    if not extra and not missing:
+        detail = "the same names in another order"
+    else:
+        detail = "; ".join(part for part in (
+            f"not in {character}: {listed(extra)}" if extra else "",
+            f"missing: {listed(missing)}" if missing else "") if part)
+    raise SkeletonError(f"{path}: its {len(joints)} joints are not the skeleton of character "
+                        f"{character!r} ({len(expected)} joints; {detail})")
 
 
 def load_source(path: str | Path, fps: float) -> Motion:

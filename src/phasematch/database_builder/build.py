@@ -34,6 +34,7 @@ from phasematch.bundle import (
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
 from phasematch.matching import MatchConfig, WindowConfig, build_database, build_index, index_save
 from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
+from phasematch.progress import progress_bar
 
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
 
@@ -74,9 +75,8 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
     with ThreadPoolExecutor(max(1, workers)) as pool:
         parts = pool.map(encode, steps)  # in order
         if progress:
-            from tqdm import tqdm
-            parts = tqdm(parts, total=len(steps), desc=f"embed {arr.name}", unit="batch",
-                         leave=False)
+            parts = progress_bar(parts, total=len(steps), desc=f"embed {arr.name}", unit="batch",
+                             leave=False)
         parts = list(parts)
     return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from phasematch.errors import UsageError, error_message, positive
+
 
 def character_arg(text: str) -> tuple[str, str]:
     """NAME=DIR, as in --character dog=../shared/data/dog."""
@@ -26,14 +28,14 @@ def _characters(pairs: list[tuple[str, str]]) -> dict[str, str]:
 def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--character", action="append", type=character_arg, required=True,
                    metavar="NAME=DIR", help="a character and its folder of BVH clips (repeat)")
-    p.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
-    p.add_argument("--steps-per-epoch", type=int, default=None,
+    p.add_argument("--epochs", type=positive(int), default=10, help="epochs (default 10)")
+    p.add_argument("--steps-per-epoch", type=positive(int), default=None,
                    help="steps per epoch (default: one pass over the largest character)")
-    p.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+    p.add_argument("--time-budget", type=positive(float), default=None, metavar="MIN",
                    help="stop after this many minutes, with a checkpoint")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=positive(int), default=None,
                    help="training and embedding threads (default: all cores)")
     p.add_argument("--no-mirror", action="store_true", help="do not add mirrored clips")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -106,7 +108,7 @@ def training_config(args: argparse.Namespace, out: str):
     try:
         model = VQPAEConfig().with_overrides(getattr(args, "set", []))
     except ValueError as exc:
-        raise SystemExit(f"phasematch: error: {exc}") from None
+        raise UsageError(str(exc)) from None
     return TrainConfig(model=model,
         characters=_characters(args.character), out=out, epochs=args.epochs,
         steps_per_epoch=args.steps_per_epoch, time_budget_min=args.time_budget,
@@ -115,13 +117,9 @@ def training_config(args: argparse.Namespace, out: str):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from phasematch.database_builder.train import TrainingError, train
+    from phasematch.database_builder.train import train
 
-    try:
-        train(training_config(args, args.out))
-    except TrainingError as exc:
-        print(f"phasematch train: error: {exc}", file=sys.stderr)
-        return 1
+    train(training_config(args, args.out))
     return 0
 
 
@@ -160,8 +158,8 @@ def _build(args: argparse.Namespace) -> int:
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
                         window_config=window_config(args))
     except (TrainingError, BundleError, ValueError) as exc:
-        print(f"phasematch build: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"phasematch build: error: {error_message(exc)}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -172,8 +170,8 @@ def _verify(args: argparse.Namespace) -> int:
     try:
         report = verify_bundle(args.bundle, sample=args.sample)
     except BundleError as exc:
-        print(f"phasematch verify: FAILED: {exc}", file=sys.stderr)
-        return 1
+        print(f"phasematch verify: FAILED: {error_message(exc)}", file=sys.stderr)
+        return 2
     print(f"{args.bundle}: OK (bundle {report['bundle_hash'][:12]}; {report['summary']})")
     return 0
 
@@ -195,8 +193,8 @@ def _reindex(args: argparse.Namespace) -> int:
                         match_config=match_config(args, manifest.get("match_config")),
                         window_config=window_config(args, manifest.get("window_config")))
     except (BundleError, ValueError) as exc:
-        print(f"phasematch reindex: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"phasematch reindex: error: {error_message(exc)}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -216,7 +214,7 @@ def register_bundle_commands(sub) -> None:
 
     p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")
     p.add_argument("bundle")
-    p.add_argument("--sample", type=int, default=50, help="searches checked against the oracle")
+    p.add_argument("--sample", type=positive(int), default=50, help="searches checked against the oracle")
     p.set_defaults(func=_verify)
 
     p = sub.add_parser(

@@ -7,6 +7,7 @@ import torch
 
 from phasematch.database_builder.data import CharacterArrays
 from phasematch.model import VQPAE
+from phasematch.progress import progress_bar
 
 
 @torch.no_grad()
@@ -20,8 +21,7 @@ def embed_frames(model: VQPAE, arr: CharacterArrays, *, batch: int = 2048,
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("phase", "frequency", "amplitude", "code", "manifold")}
     steps = range(0, len(frames), batch)
     if progress:
-        from tqdm import tqdm
-        steps = tqdm(steps, desc=f"embed {arr.name}", unit="batch", leave=False)
+        steps = progress_bar(steps, desc=f"embed {arr.name}", unit="batch", leave=False)
     for i in steps:
         x = torch.from_numpy(arr.windows(frames[i:i + batch], frame_clip=frame_clip)).to(device)
         enc = model.encode(x, arr.name)

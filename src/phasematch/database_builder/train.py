@@ -24,6 +24,7 @@ from phasematch.database_builder.data import (
     split_clips,
 )
 from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig, usage_divergence
+from phasematch.progress import progress_bar
 
 CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
 
@@ -158,7 +159,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a damaged file
-        raise TrainingError(f"{path}: not a readable checkpoint ({exc})") from None
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise TrainingError(f"{path}: not a readable checkpoint ({reason})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise TrainingError(f"{path}: checkpoint format {found!r}, expected {CHECKPOINT_FORMAT!r}")
@@ -250,16 +252,12 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
         log_path.write_text(json.dumps(history, indent=1))
         return payload
 
-    try:
-        from tqdm import tqdm
-    except ImportError:  # the build extra brings tqdm; work without it anyway
-        tqdm = None
     payload = None
     model.train()
     try:
         while epoch < cfg.epochs and stop_reason is None:
-            bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                       disable=not cfg.progress, leave=False, mininterval=0.5) if tqdm else None
+            bar = progress_bar(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                           unit="step", enabled=cfg.progress, leave=False)
             running = {n: 0.0 for n in names}
             for i in range(steps_per_epoch):
                 losses, usages = [], []
@@ -296,8 +294,8 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                 step += 1
                 if step % cfg.model.reinit_every == 0:
                     model.reinit_unused_codes()
-                if bar:
-                    bar.update(1)
+                bar.update(1)
+                if cfg.progress:
                     bar.set_postfix({(f"{n}_recon" if n in names else n): f"{v:.3f}"
                                      for n, v in running.items()})
                 if interrupted["flag"]:
@@ -306,8 +304,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                 if budget_s and time.monotonic() - started >= budget_s:
                     stop_reason = "time budget"
                     break
-            if bar:
-                bar.close()
+            bar.close()
             epoch += 1
             record = {"epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - started, 1),
                       "characters": {}}

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from phasematch.errors import positive
+
 EXIT_THRESHOLD = 3
 
 
@@ -59,7 +61,7 @@ def register(sub) -> None:
                    help="held-out BVH clips of one character (not in the bundle's databases)")
     p.add_argument("--json", metavar="OUT", help="write the full report as JSON")
     p.add_argument("--source-character", help="the queries' character (default: by skeleton)")
-    p.add_argument("--max-clips", type=int, metavar="N",
+    p.add_argument("--max-clips", type=positive(int), metavar="N",
                    help="evaluate N clips spread evenly over the folder's sorted file list")
     p.add_argument("--database-truth", action="append", metavar="DIR",
                    help="folder with the .truth.json files of a synthetic database's clips "
@@ -86,7 +88,7 @@ def register(sub) -> None:
         "codebook entry), phase_frequency.png, codebook_usage.png and match_costs.png to --out.")
     p.add_argument("bundle", metavar="BUNDLE")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--clips", type=int, default=4, metavar="N",
+    p.add_argument("--clips", type=positive(int), default=4, metavar="N",
                    help="clips in the phase/frequency figure (default 4)")
     p.add_argument("--database-truth", action="append", metavar="DIR",
                    help="folder of .truth.json files of synthetic database clips: shade their gaits")

@@ -38,6 +38,7 @@ import numpy as np
 
 from phasematch.evaluation.cadence import cadence_track
 from phasematch.motion.skeleton import leg_length
+from phasematch.progress import progress_bar
 
 NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5
@@ -482,8 +483,7 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
     failed: dict[str, list[str]] = {}
     steps = clips
     if progress:
-        from tqdm import tqdm
-        steps = tqdm(clips, desc="evaluate", unit="clip", file=sys.stderr, mininterval=1.0)
+        steps = progress_bar(clips, desc="evaluate", unit="clip")
     for q in steps:
         emb = engine.embed_clip_frames(q.character, q.positions)
         for name in engine.databases:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from phasematch.errors import error_message, positive
 from phasematch.exporter import MIN_OPSET
 
 
@@ -76,8 +77,8 @@ def _export(args: argparse.Namespace) -> int:
         print(f"phasematch export: error: {exc}", file=sys.stderr)
         return 1
     except ExportError as exc:
-        print(f"phasematch export: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"phasematch export: error: {error_message(exc)}", file=sys.stderr)
+        return 2
     if manifest["parity"]:
         for name, r in manifest["parity"]["characters"].items():
             print(format_line(name, r))
@@ -102,7 +103,7 @@ def register(sub) -> None:
                    help="characters to export (default: every one in the checkpoint)")
     p.add_argument("--opset", type=int, default=17, help=f"ONNX opset (default 17, at least {MIN_OPSET})")
     p.add_argument("--no-parity", action="store_true", help="skip the onnxruntime/torch comparison")
-    p.add_argument("--parity-windows", type=int, default=1000, metavar="N",
+    p.add_argument("--parity-windows", type=positive(int), default=1000, metavar="N",
                    help="windows per character for the comparison (default 1000)")
     p.add_argument("--data", action="append", type=_data_arg, metavar="NAME=DIR",
                    help="BVH folder of a character for the comparison windows (default: the "

@@ -1,6 +1,15 @@
 """Motion data: BVH I/O, kinematics, skeleton detection, mirroring, resampling, features."""
 
-from phasematch.motion.bvh import BVHError, LoadedClips, Motion, Skeleton, load_folder, parse_bvh, read_bvh, write_bvh
+from phasematch.motion.bvh import (
+    BVHError,
+    LoadedClips,
+    Motion,
+    Skeleton,
+    load_folder,
+    parse_bvh,
+    read_bvh,
+    write_bvh,
+)
 from phasematch.motion.dataset import CharacterData, Clip, guess_units, parse_labels
 from phasematch.motion.features import ClipFeatures, Normalizer, compute_features
 from phasematch.motion.skeleton import SkeletonError, SkeletonInfo, detect

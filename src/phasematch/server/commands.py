@@ -7,6 +7,8 @@ import os
 import secrets
 import sys
 
+from phasematch.errors import positive
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -19,8 +21,8 @@ def register(sub) -> None:
                    help="bundle directory (default: $PHASEMATCH_BUNDLE)")
     p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--workers", type=positive(int), default=None, help="worker processes (default 1)")
+    p.add_argument("--threads", type=positive(int), default=None,
                    help="onnxruntime/faiss threads per worker (default 1)")
     p.add_argument("--log-level", default=None, help="uvicorn log level (default info)")
     p.set_defaults(func=_serve)
@@ -40,7 +42,9 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
-        print(f"phasematch serve: error: {exc.errors()[0]['msg']}", file=sys.stderr)
+        first = exc.errors()[0]
+        field = ".".join(str(part) for part in first["loc"]) or "settings"
+        print(f"phasematch serve: error: {field}: {first['msg']}", file=sys.stderr)
         return 2
     if settings.bundle is None:
         print("phasematch serve: error: give BUNDLE or set PHASEMATCH_BUNDLE", file=sys.stderr)
