@@ -13,6 +13,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY src ./src
 COPY scripts ./scripts
+COPY requirements ./requirements
 # PyPI's Linux torch wheel is the CUDA build (several GB); pass an index of CPU-only
 # wheels here to keep the build stage small. RUN steps see build arguments as env vars.
 ARG PIP_EXTRA_INDEX_URL=
@@ -25,6 +26,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY src ./src
 COPY scripts ./scripts
+COPY requirements ./requirements
 RUN scripts/install.sh server
 RUN useradd --create-home --uid 10001 phasematch
 COPY --from=build --chown=phasematch /bundle /bundle

@@ -5,7 +5,7 @@
 #   pip install pip-tools && scripts/lock.sh [--upgrade]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-pip-compile --custom-compile-command scripts/lock.sh --all-extras --strip-extras --no-emit-index-url --no-emit-find-links --quiet \
+CUSTOM_COMPILE_COMMAND=scripts/lock.sh pip-compile --all-extras --strip-extras --no-emit-index-url --no-emit-find-links --quiet \
   --output-file requirements/lock.txt "$@" pyproject.toml
 # A local torch CPU build resolves as 2.13.0+cpu; "==2.13.0" admits it and PyPI's build alike.
 sed -i -E 's/^(torch==[0-9.]+)\+cpu$/\1/' requirements/lock.txt

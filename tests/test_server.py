@@ -767,3 +767,24 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
     # numpy's BLAS too (one count for the process): OpenBLAS split a round's products
     # over every core, its worker spinning on the core the event loop needs
     assert seen == [(3, {3})] * 3
+
+
+# ------------------------------------------------------------------ the docs page
+
+
+def test_the_docs_page_renders_with_no_request_leaving_the_server(server):
+    """/docs is Swagger UI from the swagger-ui-bundle package: every file it loads comes
+    from the server itself (a CDN would leave it blank offline)."""
+    from browser import chromium_page
+
+    with chromium_page() as page:
+        requested, failed, errors = [], [], []
+        page.on("request", lambda r: requested.append(r.url))
+        page.on("requestfailed", lambda r: failed.append(r.url))
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.goto(server.url + "/docs")
+        page.wait_for_selector(".swagger-ui .info .title", timeout=30_000)
+        assert "phasematch" in page.inner_text(".swagger-ui .info .title")
+        assert page.locator(".opblock").count() >= 5  # the operations, read from /openapi.json
+    assert requested and all(u.startswith(server.url) for u in requested), requested
+    assert not failed and not errors, (failed, errors)

@@ -6,7 +6,9 @@ The embedded default a new user runs first (scripts/demo.sh installs, then calls
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
+import tempfile
 from pathlib import Path
 
 from phasematch.errors import positive
@@ -31,20 +33,35 @@ def run_demo(out: Path, *, minutes: float, max_steps: int, clips: int, serve: bo
                       model=_demo_model_config()))
     bundle = out / "bundle"
     assemble_bundle(bundle, characters, checkpoint=checkpoint, progress=not quiet)
-    source = sorted(data["biped"].glob("*.bvh"))[0]
-    print(f"""
-ready. Bundle: {bundle}
-  curl -s http://127.0.0.1:{port}/v1/databases | python3 -m json.tool
-  python3 -c "import json; from phasematch.motion import read_bvh; p=read_bvh('{source}').global_positions()[-32:]; print(json.dumps({{'character':'biped','database':'quadruped','fps':30,'positions':p.tolist()}}))" > /tmp/phasematch-window.json
-  curl -s -X POST http://127.0.0.1:{port}/v1/match -H 'content-type: application/json' -d @/tmp/phasematch-window.json
-  API docs: http://127.0.0.1:{port}/docs
-  phasematch replay {source} --target quadruped --bundle {bundle} --out /tmp/quadruped.bvh --log /tmp/quadruped.json
-""")
+    print(ready_message(bundle, sorted(data["biped"].glob("*.bvh"))[0], port))
     if not serve:
         return 0
     from phasematch.cli import main as cli_main
 
     return cli_main(["serve", str(bundle), "--host", "127.0.0.1", "--port", str(port)])
+
+
+def ready_message(bundle: Path, source: Path, port: int) -> str:
+    """What to try once the server is up: every command runs as printed from any folder and
+    any shell (absolute paths; this environment's python and phasematch, no activation)."""
+    python = Path(sys.executable)
+    tool = python.with_name("phasematch")
+    phasematch = shlex.quote(str(tool)) if tool.exists() else f"{shlex.quote(str(python))} -m phasematch.cli"
+    window = Path(tempfile.gettempdir()) / "phasematch-window.json"
+    script = ('import json, sys; from phasematch.motion import read_bvh; '
+              'p = read_bvh(sys.argv[1]).global_positions()[-32:]; '
+              'print(json.dumps({"character": "biped", "database": "quadruped", "fps": 30, '
+              '"positions": p.tolist()}))')
+    url = f"http://127.0.0.1:{port}"
+    q = shlex.quote
+    return f"""
+ready. Bundle: {bundle}
+  curl -s {url}/v1/databases | {q(str(python))} -m json.tool
+  {q(str(python))} -c {q(script)} {q(str(source))} > {q(str(window))}
+  curl -s -X POST {url}/v1/match -H 'content-type: application/json' -d @{q(str(window))}
+  API docs: {url}/docs
+  {phasematch} replay {q(str(source))} --target quadruped --bundle {q(str(bundle))} --out {q(str(window.with_name("quadruped.bvh")))} --log {q(str(window.with_name("quadruped.json")))}
+"""
 
 
 def _demo_model_config():
@@ -55,7 +72,7 @@ def _demo_model_config():
 
 
 def _demo(args: argparse.Namespace) -> int:
-    return run_demo(Path(args.out), minutes=args.minutes, max_steps=args.steps, clips=args.clips,
+    return run_demo(Path(args.out).resolve(), minutes=args.minutes, max_steps=args.steps, clips=args.clips,
                     serve=not args.no_serve, port=args.port, quiet=args.quiet)
 
 

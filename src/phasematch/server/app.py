@@ -9,6 +9,7 @@ import logging
 import signal
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from phasematch.server.errors import install_handlers
 from phasematch.server.metrics import Metrics
@@ -39,8 +40,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             state.close()
 
     state = ServerState(settings, metrics)
-    app = FastAPI(title="phasematch", version="1", lifespan=lifespan,
-                  description="Cross-morphology motion matching on a learned phase manifold.")
+    # /docs and /redoc with their scripts from the fastapi-offline package: FastAPI's own
+    # pages load them from a CDN, and stay blank on a machine without Internet access.
+    app = FastAPIOffline(title="phasematch", version="1", lifespan=lifespan,
+                         description="Cross-morphology motion matching on a learned phase "
+                         "manifold.")
     app.state.server = state
     install_handlers(app)
     app.include_router(api_router)
