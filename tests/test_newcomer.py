@@ -44,6 +44,17 @@ def new_shell_env() -> dict[str, str]:
     return env
 
 
+def packages_but_phasematch(view: Path) -> Path:
+    """A folder of links to this environment's installed packages, phasematch left out (the
+    clone installs its own; pip would take this one for the clone's)."""
+    view.mkdir()
+    for root in map(Path, site.getsitepackages()):
+        for entry in root.iterdir():
+            if "phasematch" not in entry.name and not (view / entry.name).exists():
+                (view / entry.name).symlink_to(entry)
+    return view
+
+
 def test_the_readme_commands_are_the_demo_and_the_test_command_ci_runs():
     demo, tests = readme_commands()
     assert demo == "bash scripts/demo.sh"
@@ -58,7 +69,7 @@ def test_a_fresh_clone_runs_the_demo_and_every_command_it_prints(tmp_path):
     venv = clone / ".venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     inner = next((venv / "lib").glob("python3*/site-packages"))
-    (inner / "outer-environment.pth").write_text("\n".join(site.getsitepackages()) + "\n")
+    (inner / "outer-environment.pth").write_text(f"{packages_but_phasematch(tmp_path / 'outer')}\n")
 
     port = free_port()
     demo = readme_commands()[0] + f" --minutes 0.2 --steps 60 --clips 4 --port {port}"
