@@ -1,0 +1,74 @@
+"""Every command answers a user's mistake with one line naming the file, field or name,
+and exit code 2: never a traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+
+def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "phasematch.cli", *args], capture_output=True,
+                          text=True, timeout=300, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, synth_dirs):
+    root = tmp_path_factory.mktemp("mistakes")
+    (root / "empty").mkdir()
+    (root / "garbage.pt").write_text("not a checkpoint")
+    (root / "truncated.bvh").write_text(
+        "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n")
+    (root / "a-file").write_text("x")
+    quad = sorted(synth_dirs["quadruped"].glob("*.bvh"))[0]
+    biped = sorted(synth_dirs["biped"].glob("*.bvh"))[0]
+    return {"root": root, "quad": quad, "biped": biped}
+
+
+# (command line with {placeholders}, words the one line must hold)
+MISTAKES = [
+    ("inspect {root}/truncated.bvh", ["truncated.bvh", "line"]),
+    ("synth {root}/a-file --clips 2", ["a-file"]),
+    ("synth {root}/s --clips 0", ["--clips"]),
+    ("train --character biped={root}/empty --out {root}/m.pt", ["empty", ".bvh"]),
+    ("train --character biped={biped_dir} --set nosuch=1 --out {root}/m.pt", ["nosuch"]),
+    ("train --character biped={biped_dir} --time-budget -1", ["--time-budget"]),
+    ("build --character biped={biped_dir} --model {root}/garbage.pt --out {root}/b",
+     ["garbage.pt", "checkpoint"]),
+    ("verify {root}/empty", ["empty"]),
+    ("reindex {bundle} --character biped={biped_dir} --out {root}/b2", ["quad"]),
+    ("export {root}/garbage.pt --out {root}/e", ["garbage.pt"]),
+    ("serve {root}/empty", ["empty"]),
+    ("serve {bundle} --port 99999", ["port"]),
+    ("replay {root}/truncated.bvh --target quad --bundle {bundle} --out {root}/o.bvh",
+     ["truncated.bvh"]),
+    ("replay {biped} --target cat --bundle {bundle} --out {root}/o.bvh", ["cat"]),
+    ("replay {biped} --target quad --source-character cat --bundle {bundle} --out {root}/o.bvh",
+     ["cat"]),
+    ("replay {quad} --target quad --source-character biped --bundle {bundle} --out {root}/o.bvh",
+     ["biped", "joints", "Tail"]),
+    ("replay {biped} --target quad --bundle {bundle} --out {root}/no/such/dir/o.bvh",
+     ["no/such/dir"]),
+    ("loadtest --url http://127.0.0.1:9 --source {biped} --requests 5", ["127.0.0.1:9"]),
+    ("evaluate {bundle} --queries {root}/empty", ["empty"]),
+    ("plot {root}/empty --out {root}/p", ["empty"]),
+    ("demo --out {root}/a-file --no-serve", ["a-file"]),
+]
+
+
+@pytest.mark.parametrize("line, words", MISTAKES, ids=[m[0].split()[0] + "-" + str(i)
+                                                       for i, m in enumerate(MISTAKES)])
+def test_a_users_mistake_is_one_line_and_exit_code_2(line, words, files, synth_dirs, tiny_bundle,
+                                                      tmp_path):
+    values = {**files, "bundle": tiny_bundle, "biped_dir": synth_dirs["biped"]}
+    result = _cli(*line.format(**values).split(), cwd=tmp_path)
+    command = line.split()[0]
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    errors = [row for row in result.stderr.splitlines() if f"phasematch {command}:" in row
+              or row.startswith(f"usage: phasematch {command}")]
+    last = result.stderr.strip().splitlines()[-1]
+    assert errors and last.startswith(f"phasematch {command}: "), result.stderr
+    assert all(word in last for word in words), last
