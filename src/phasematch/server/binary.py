@@ -8,6 +8,16 @@
                frame-major (frame, joint, xyz), the last frame is now
 
 `encode_match(header, positions)` builds one (used by the tests, benchmark and clients).
+
+The binary motion answer (GET /v1/databases/{database}/clips/{clip}/motion):
+
+    offset 0   4 bytes   magic b"PMM1"
+    offset 4   uint32 LE n, the header length (a multiple of 4: the JSON is padded with spaces)
+    offset 8   n bytes   UTF-8 JSON header: the JSON answer's fields but its arrays, plus
+                         "arrays": [{"name", "shape"}, ...] in the order they follow
+    offset 8+n each array as float32 little-endian, C order, one after the other
+
+`encode_motion(header, arrays)` writes one, `decode_motion(body)` reads one.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ from phasematch.server.errors import ApiError, validation_detail
 from phasematch.server.schemas import BinaryHeader
 
 MAGIC = b"PMB1"
+MOTION_MAGIC = b"PMM1"
 MEDIA_TYPE = "application/octet-stream"
 _PREFIX = struct.Struct("<4sI")
 
@@ -55,3 +66,31 @@ def decode_match(body: bytes) -> tuple[BinaryHeader, np.ndarray]:
     # pass over them, and the engine computes in float64 anyway
     positions = np.frombuffer(data, dtype="<f4").astype(np.float64)
     return header, positions.reshape(header.frames, header.joint_count, 3)
+
+
+def encode_motion(header: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    blocks = {k: np.ascontiguousarray(v, dtype="<f4") for k, v in arrays.items()}
+    head = dict(header, arrays=[{"name": k, "shape": list(v.shape)} for k, v in blocks.items()])
+    text = json.dumps(head, separators=(",", ":")).encode()
+    # padded so every array starts 4-byte aligned: a browser's Float32Array can view the
+    # response's ArrayBuffer in place (it refuses unaligned offsets)
+    text += b" " * (-len(text) % 4)
+    return _PREFIX.pack(MOTION_MAGIC, len(text)) + text + b"".join(b.tobytes() for b in blocks.values())
+
+
+def decode_motion(body: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """The header and the arrays of a binary motion answer; ValueError if malformed."""
+    if len(body) < _PREFIX.size or body[:4] != MOTION_MAGIC:
+        raise ValueError("not a binary motion answer (no b'PMM1' prefix)")
+    _, n = _PREFIX.unpack_from(body)
+    header = json.loads(body[_PREFIX.size:_PREFIX.size + n])
+    offset, arrays = _PREFIX.size + n, {}
+    for entry in header.pop("arrays"):
+        count = int(np.prod(entry["shape"]))
+        if offset + 4 * count > len(body):
+            raise ValueError(f"array {entry['name']!r} runs past the end of the body")
+        arrays[entry["name"]] = np.frombuffer(body, "<f4", count, offset).reshape(entry["shape"])
+        offset += 4 * count
+    if offset != len(body):
+        raise ValueError(f"{len(body) - offset} bytes after the last array")
+    return header, arrays

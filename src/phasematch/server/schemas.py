@@ -149,3 +149,59 @@ class ReloadPublic(BaseModel):
     bundle: str
     previous: str | None
     path: str
+
+
+class SkeletonPublic(BaseModel):
+    names: list[str] = Field(description="joint names, in the order of every joint array")
+    parents: list[int] = Field(description="parent index of each joint, -1 for the root")
+    offsets: list[list[float]] = Field(description="rest offset of each joint from its parent")
+    channels: list[list[str]] = Field(description="BVH channels of each joint, in file order")
+    end_sites: dict[str, list[float]] = Field(description="joint index -> end-site offset")
+
+
+class SkeletonInfoPublic(BaseModel):
+    root: int = Field(description="the joint whose ground projection is the character's position")
+    pairs: list[list[int]] = Field(description="(left, right) joint index pairs")
+    feet: list[int] = Field(description="joints whose ground contacts are footfalls")
+    up_axis: int = Field(description="0, 1 or 2: the vertical axis of the positions")
+
+
+class ClipPublic(BaseModel):
+    index: int = Field(description="`clip_index` of match answers")
+    name: str
+    frames: int
+    fps: float
+    mirrored: bool
+    labels: dict[str, str | int | float] = Field(description="parsed from the clip's file name")
+
+
+class ClipsPublic(BaseModel):
+    database: str
+    fps: float
+    frames: int = Field(description="frames of all clips together")
+    skeleton: SkeletonPublic
+    skeleton_info: SkeletonInfoPublic
+    clips: list[ClipPublic]
+    bundle: str
+
+
+class MotionPublic(BaseModel):
+    """A clip's motion (the JSON form; the binary form carries the same arrays as float32)."""
+
+    database: str
+    clip: str
+    clip_index: int
+    frames: int
+    fps: float
+    joints: list[str]
+    parents: list[int]
+    positions: list[list[list[float]]] = Field(description="frames x joints x 3 global joint "
+                                               "positions, the character's units")
+    phase: list[float] = Field(description="per frame: phase (cycles) of its centred window")
+    frequency: list[float] = Field(description="per frame: frequency (Hz)")
+    amplitude: list[list[list[float]]] = Field(description="per frame: L x 2 amplitude (A0, A1)")
+    rotations: list[list[list[float]]] | None = Field(
+        None, description="with `local=true`: frames x joints x 4 local rotations (w, x, y, z)")
+    translations: list[list[list[float]]] | None = Field(
+        None, description="with `local=true`: frames x joints x 3 local translations")
+    bundle: str
