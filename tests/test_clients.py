@@ -296,11 +296,35 @@ def test_replay_cli_through_the_server_writes_the_target_bvh(server, bundles, so
     assert json.loads(log.read_text())["source_character"] == "biped"
 
 
-def test_replay_cli_refuses_a_server_without_a_bundle(server, source, tmp_path):
-    result = subprocess.run(CLI + ["replay", str(source), "--target", "quad", "--server", server.url,
-                                   "--out", str(tmp_path / "x.bvh"), "--fast"],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "--bundle" in result.stderr
+def test_replay_cli_through_the_server_without_a_bundle_writes_the_same_bvh(server, bundles, source,
+                                                                           tmp_path):
+    """Without --bundle the target's skeleton and motion come from the motion endpoints:
+    the same file as with the bundle's own arrays."""
+    outs = {}
+    for name, extra in (("server", []), ("bundle", ["--bundle", str(bundles["bundle"])])):
+        outs[name] = tmp_path / f"{name}.bvh"
+        result = subprocess.run(CLI + ["replay", str(source), "--target", "quad", "--server",
+                                       server.url, "--out", str(outs[name]), "--fast"] + extra,
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+    assert outs["server"].read_text() == outs["bundle"].read_text()
+    assert read_bvh(outs["server"]).n_frames == read_bvh(source).n_frames
+
+
+def test_client_motion_is_the_bundles_motion_by_forward_kinematics(client, bundles):
+    from phasematch.motion import Motion
+
+    target, frames, _ = target_from_bundle(bundles["bundle"], "quad")
+    table = client.clips("quad")
+    assert [c["frames"] for c in table["clips"]] == [frames[i] for i in range(len(frames))]
+    m = client.motion("quad", table["clips"][1]["name"], local=True)
+    start = int(target.clip_starts[1])
+    rot = np.asarray(target.rotations[start:start + frames[1]], dtype=np.float64)
+    trans = np.asarray(target.translations[start:start + frames[1]], dtype=np.float64)
+    assert np.array_equal(m["rotations"], rot.astype(np.float32))
+    expected = Motion(target.skeleton, target.fps, rot, trans).global_positions()
+    assert m["positions"].shape == expected.shape
+    assert np.abs(m["positions"] - expected).max() < 1e-3 * np.abs(expected).max()
 
 
 def test_loadtest_reports_the_requests_it_sent(server, source, tmp_path):

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import numpy as np
@@ -65,6 +66,14 @@ def _parse_health(data) -> Health:
     if data.get("status") == "ready":
         return Health(ready=True, bundle=data.get("bundle"))
     return Health(ready=False, detail=data.get("detail"))
+
+
+def _parse_motion(data) -> dict:
+    if not isinstance(data, dict) or "positions" not in data:
+        raise ProtocolError("the motion answer has no positions")
+    arrays = ("positions", "phase", "frequency", "amplitude", "rotations", "translations")
+    return {k: np.asarray(v, dtype=np.float32) if k in arrays and v is not None else v
+            for k, v in data.items()}
 
 
 class _Base:
@@ -117,6 +126,14 @@ class _Base:
 
     def _databases_call(self) -> _Call:
         return _Call("GET", "/v1/databases", self._remember_databases)
+
+    def _clips_call(self, database: str) -> _Call:
+        return _Call("GET", f"/v1/databases/{quote(database, safe='')}/clips", dict)
+
+    def _motion_call(self, database: str, clip: str | int, local: bool) -> _Call:
+        path = (f"/v1/databases/{quote(database, safe='')}/clips/{quote(str(clip), safe='')}"
+                f"/motion?local={'true' if local else 'false'}")
+        return _Call("GET", path, _parse_motion)
 
     def _health_call(self) -> _Call:
         return _Call("GET", "/readyz", _parse_health, ok=frozenset({200, 503}), retry_503=False)
@@ -224,6 +241,16 @@ class Client(_Base):
     def health(self) -> Health:
         """Readiness (GET /readyz); not ready is an answer, not an exception."""
         return self._send(self._health_call())
+
+    def clips(self, database: str) -> dict:
+        """A database's skeleton and clip table (GET /v1/databases/{database}/clips), as JSON."""
+        return self._send(self._clips_call(database))
+
+    def motion(self, database: str, clip: str | int, *, local: bool = False) -> dict:
+        """A clip's motion (the JSON answer; its arrays as float32 numpy arrays): `positions`
+        (F, J, 3) global, `phase`, `frequency`, `amplitude`, and with `local` the
+        `rotations` and `translations` of every joint."""
+        return self._send(self._motion_call(database, clip, local))
 
     def stream(self, *, character: str, database: str, fps: float, joints=None,
                frequency_scaling: bool = True, payload: Payload | None = None,

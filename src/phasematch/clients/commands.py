@@ -19,8 +19,8 @@ def _replay(args: argparse.Namespace) -> int:
     from phasematch.motion import write_bvh
 
     if not args.server and not args.bundle:
-        print("phasematch replay: error: give --bundle BUNDLE (in-process), or --server URL "
-              "with --bundle BUNDLE", file=sys.stderr)
+        print("phasematch replay: error: give --bundle BUNDLE (in-process), or --server URL",
+              file=sys.stderr)
         return 2
     if args.server and args.online:
         print("phasematch replay: error: --online is the in-process imitation of --server; "
@@ -78,16 +78,17 @@ def register(sub) -> None:
         description="Simulates a game loop: feeds SOURCE frame by frame, asks for a new segment "
         "when the current one ends, plays the returned frames on the target skeleton with "
         "inertialization, and writes the result as BVH (viewable in Blender). Matching runs "
-        "in-process against --bundle, or through a running server with --server URL --bundle "
-        "BUNDLE: the server matches, the bundle (the one the server serves) provides the "
-        "target's skeleton and motion, which the server does not send. With --server, "
+        "in-process against --bundle, or through a running server with --server URL: the "
+        "server matches and sends the target's skeleton and motion (with --bundle too, "
+        "the one the server serves, those are read from the bundle instead). With --server, "
         "$PHASEMATCH_API_KEY (if set) is sent as Authorization: Bearer.")
     p.add_argument("source", metavar="SOURCE.bvh")
     p.add_argument("--target", required=True, help="the database (character) to play, e.g. dog")
     p.add_argument("--bundle", metavar="BUNDLE",
-                   help="the bundle: matched in-process, or with --server the target's motion")
+                   help="the bundle: matched in-process, or with --server the target's motion "
+                   "(default with --server: fetched from the server)")
     p.add_argument("--server", metavar="URL",
-                   help="match through a running phasematch server (needs --bundle too)")
+                   help="match through a running phasematch server")
     p.add_argument("--payload", choices=["json", "binary"], default="json",
                    help="with --server: the request body (default json)")
     p.add_argument("--out", required=True, metavar="OUT.bvh")

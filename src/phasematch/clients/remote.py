@@ -1,10 +1,11 @@
 """Replay through a running server: `phasematch replay SOURCE.bvh --target T --server URL
---bundle BUNDLE`.
+[--bundle BUNDLE]`.
 
 Matching goes through the server (POST /v1/match, the online path: the last second of
-source frames, with the previous answer's continuation token); the bundle only provides
-what the server does not serve, the target's skeleton and per-frame motion, read straight
-from its arrays (no model, no index). The bundle must be the one the server serves.
+source frames, with the previous answer's continuation token). The target's skeleton and
+per-frame local motion come from the server (GET /v1/databases/{target}/clips, and each
+played clip's .../motion?local=true, fetched once when first played), or with `--bundle`
+straight from the bundle's arrays, which must be the bundle the server serves.
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ from phasematch.clients._client import Client
 from phasematch.clients._exceptions import PhasematchError
 from phasematch.clients._wire import Payload
 from phasematch.clients.replay import Segment, TargetDatabase, load_source, online_window
-from phasematch.motion import Skeleton, SkeletonInfo, read_bvh
+from phasematch.motion import Motion, Skeleton, SkeletonInfo, read_bvh
+from phasematch.motion.transform import sample_frames
 
-__all__ = ["RemoteSetupError", "ServerMatcher", "remote_setup", "target_from_bundle"]
+__all__ = ["RemoteSetupError", "ServerMatcher", "ServerTarget", "remote_setup",
+           "target_from_bundle", "target_from_server"]
 
 
 class RemoteSetupError(PhasematchError):
@@ -90,11 +93,42 @@ def target_from_bundle(bundle: str | Path, target: str) -> tuple[TargetDatabase,
             manifest["bundle_hash"])
 
 
+class ServerTarget(TargetDatabase):
+    """A TargetDatabase whose clips' local motion is fetched from the server when first played."""
+
+    def __init__(self, client: Client, database: str, skeleton: Skeleton, info: SkeletonInfo,
+                 fps: float, clip_starts: np.ndarray):
+        super().__init__(skeleton, info, fps, clip_starts, rotations=None, translations=None)
+        self.client, self.database = client, database
+        self.clips: dict[int, Motion] = {}
+
+    def sample(self, clip_index: int, frames: np.ndarray, clip_frames: int) -> Motion:
+        clip = self.clips.get(clip_index)
+        if clip is None:
+            m = self.client.motion(self.database, clip_index, local=True)
+            if m["rotations"].shape[:2] != (clip_frames, self.skeleton.n_joints):
+                raise RemoteSetupError(f"clip {clip_index} of {self.database!r}: the server sent "
+                                       f"{m['rotations'].shape[0]} frames, its clip table says "
+                                       f"{clip_frames}")
+            clip = self.clips[clip_index] = Motion(self.skeleton, self.fps,
+                                                   m["rotations"].astype(np.float64),
+                                                   m["translations"].astype(np.float64))
+        return sample_frames(clip, frames)
+
+
+def target_from_server(client: Client, target: str) -> tuple[ServerTarget, dict[int, int]]:
+    """The target's skeleton and clip table from GET /v1/databases/{target}/clips."""
+    table = client.clips(target)
+    skeleton = Skeleton.from_dict(table["skeleton"])
+    info = SkeletonInfo.from_dict(table["skeleton_info"])
+    clips = table["clips"]
+    frames = {int(c["index"]): int(c["frames"]) for c in clips}
+    starts = np.cumsum([0] + [int(c["frames"]) for c in clips[:-1]])
+    return ServerTarget(client, target, skeleton, info, float(table["fps"]), starts), frames
+
+
 def remote_setup(args):
     """-> (matcher, target, clip_frames, motion, fps, source_character) for `replay --server`."""
-    if not args.bundle:
-        raise RemoteSetupError("--server needs --bundle too: the bundle the server serves "
-                               "provides the target's skeleton and motion")
     client = Client(base_url=args.server, timeout=30.0, retries=3,
                     api_key=os.environ.get("PHASEMATCH_API_KEY"),
                     payload=getattr(args, "payload", None) or "json")
@@ -103,8 +137,11 @@ def remote_setup(args):
         if args.target not in info.databases:
             raise RemoteSetupError(f"the server has no database {args.target!r} "
                                    f"(it has {', '.join(info.databases)})")
-        target, clip_frames, version = target_from_bundle(args.bundle, args.target)
-        if version != info.bundle:
+        if not args.bundle:
+            target, clip_frames = target_from_server(client, args.target)
+        else:
+            target, clip_frames, version = target_from_bundle(args.bundle, args.target)
+        if args.bundle and version != info.bundle:
             raise RemoteSetupError(f"{args.bundle} is bundle {version[:12]}, the server serves "
                                    f"{info.bundle[:12]}: give the bundle the server serves")
         source = args.source_character or info.character_for(read_bvh(args.source).skeleton.names)
