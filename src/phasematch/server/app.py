@@ -7,8 +7,10 @@ import asyncio
 import contextlib
 import logging
 import signal
+from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
 
 from phasematch.server.errors import install_handlers
 from phasematch.server.metrics import Metrics
@@ -19,6 +21,7 @@ from phasematch.server.settings import Settings
 from phasematch.server.state import ServerState
 
 log = logging.getLogger("phasematch.server")
+VIEWER = Path(__file__).parent / "viewer"  # the browser viewer: static ES modules, no build step
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -45,6 +48,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(api_router)
     app.include_router(health.router)
+    app.mount("/viewer", StaticFiles(directory=VIEWER, html=True), name="viewer")
     # POST /v1/match answered ahead of FastAPI's routing (see MatchEndpoint), inside Guard
     app.add_middleware(match.MatchEndpoint, path=api_router.prefix + match.router.prefix)
     app.add_middleware(Guard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
