@@ -12,12 +12,14 @@ import itertools
 import json
 import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from server_fixtures import run_server
+from server_fixtures import free_port, run_server
 
 from phasematch.motion import read_bvh
 from phasematch.server.binary import MEDIA_TYPE, decode_motion
@@ -251,3 +253,19 @@ def test_viewer_files_are_served_and_unknown_ones_refused(server):
     assert r.status_code == 200 and "javascript" in r.headers["content-type"]
     r = httpx.get(f"{server.url}/viewer/nope.js")
     assert r.status_code == 404 and r.json()["error"] == "not_found"
+
+
+def test_view_prints_the_viewer_url_once_the_bundle_is_ready(bundles):
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PHASEMATCH_")}
+    proc = subprocess.Popen([sys.executable, "-m", "phasematch.cli", "view", str(bundles["bundle"]),
+                             "--port", str(port), "--no-browser", "--source", "biped"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        line = proc.stdout.readline()  # blocks until the server announces it (or exits)
+        assert line.strip() == f"viewer: http://127.0.0.1:{port}/viewer/?source=biped"
+        r = httpx.get(line.split()[1], timeout=30)
+        assert r.status_code == 200 and "main.js" in r.text
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

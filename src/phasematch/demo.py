@@ -37,6 +37,9 @@ ready. Bundle: {bundle}
   curl -s -X POST http://127.0.0.1:{port}/v1/match -H 'content-type: application/json' -d @/tmp/phasematch-window.json
   API docs: http://127.0.0.1:{port}/docs
   phasematch replay {source} --target quadruped --bundle {bundle} --out /tmp/quadruped.bvh --log /tmp/quadruped.json
+
+Viewer (the quadruped playing beside the biped, live through /v1/match):
+  http://127.0.0.1:{port}/viewer/?source=biped&target=quadruped
 """)
     if not serve:
         return 0

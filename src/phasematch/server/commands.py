@@ -1,4 +1,5 @@
-"""`phasematch serve BUNDLE`: the HTTP service under uvicorn."""
+"""`phasematch serve BUNDLE`: the HTTP service under uvicorn; `phasematch view BUNDLE`: the
+same server, with the URL of its browser viewer printed (and opened) once it is ready."""
 
 from __future__ import annotations
 
@@ -6,19 +7,37 @@ import argparse
 import os
 import secrets
 import sys
+import threading
+import time
+import urllib.request
+import webbrowser
+
+
+def _options(p) -> None:
+    p.add_argument("bundle", nargs="?", default=None,
+                   help="bundle directory (default: $PHASEMATCH_BUNDLE)")
+    p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
 
 
 def register(sub) -> None:
+    v = sub.add_parser(
+        "view", help="serve a bundle and open its browser viewer",
+        description="`phasematch serve BUNDLE` with one worker, printing the viewer's URL "
+        "(/viewer/) once the bundle is loaded and opening it in the default browser. "
+        "The page streams a source clip to POST /v1/match and plays the target beside it.")
+    _options(v)
+    v.add_argument("--no-browser", action="store_true", help="print the URL only")
+    v.add_argument("--source", help="the source character the page starts with")
+    v.add_argument("--target", help="the target database the page starts with")
+    v.set_defaults(func=_view, workers=1, threads=None, log_level="warning")
     p = sub.add_parser(
         "serve", help="serve a bundle over HTTP (match, embed, streaming, databases)",
         description="FastAPI under uvicorn; routes under /v1, OpenAPI at /docs, plus /healthz, "
         "/readyz and /metrics. Every option can also be set with a PHASEMATCH_* environment "
         "variable (PHASEMATCH_SECRET, PHASEMATCH_ADMIN_TOKEN, PHASEMATCH_TOKEN_TTL_S, "
         "PHASEMATCH_MAX_BODY_BYTES, PHASEMATCH_THREADS, ...).")
-    p.add_argument("bundle", nargs="?", default=None,
-                   help="bundle directory (default: $PHASEMATCH_BUNDLE)")
-    p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    _options(p)
     p.add_argument("--workers", type=int, default=None, help="worker processes (default 1)")
     p.add_argument("--threads", type=int, default=None,
                    help="onnxruntime/faiss threads per worker (default 1)")
@@ -26,7 +45,35 @@ def register(sub) -> None:
     p.set_defaults(func=_serve)
 
 
-def _serve(args: argparse.Namespace) -> int:
+def viewer_url(host: str, port: int, source: str | None = None, target: str | None = None) -> str:
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host  # a bind-all address
+    shown = f"[{shown}]" if ":" in shown else shown
+    query = "&".join(f"{k}={v}" for k, v in (("source", source), ("target", target)) if v)
+    return f"http://{shown}:{port}/viewer/" + (f"?{query}" if query else "")
+
+
+def _view(args: argparse.Namespace) -> int:
+    def announce(settings) -> None:
+        # Once /readyz answers (the bundle is loaded and self-tested), or never.
+        url = viewer_url(settings.host, settings.port, args.source, args.target)
+        ready = url.split("/viewer/")[0] + "/readyz"
+        for _ in range(1200):
+            try:
+                with urllib.request.urlopen(ready, timeout=1) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.25)
+        else:
+            return
+        print(f"viewer: {url}", flush=True)
+        if not args.no_browser:
+            webbrowser.open(url)
+
+    return _serve(args, on_start=announce)
+
+
+def _serve(args: argparse.Namespace, on_start=None) -> int:
     import uvicorn
     from pydantic import ValidationError
 
@@ -50,6 +97,10 @@ def _serve(args: argparse.Namespace) -> int:
     except BundleError as exc:
         print(f"phasematch serve: error: {exc}", file=sys.stderr)
         return 2
+    if on_start is not None:
+        threading.Thread(target=on_start, args=(settings,), daemon=True).start()
+    else:
+        print(f"viewer: {viewer_url(settings.host, settings.port)}", file=sys.stderr, flush=True)
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   access_log=False, lifespan="on")
     if settings.workers == 1:
