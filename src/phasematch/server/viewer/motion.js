@@ -40,22 +40,24 @@ export function heading(track, pose) {
   return Math.atan2(-sz, sx);
 }
 
-// Per frame and foot, 1 where the foot is down: low (within a tenth of its height range
-// above its lowest) and slow (under a third of a body height per second on the ground).
+// Per frame and foot, 1 where the foot is down, by the rule of the product's cadence
+// measure (phasematch.evaluation.cadence.foot_contacts): in the lowest 35% of the foot's
+// height range (5th to 95th percentile) and slower than 35% of its 95th-percentile speed.
 function footContacts(track) {
-  const { frames, joints, data, fps } = track, feet = track.info.feet;
-  const out = feet.map(() => new Uint8Array(frames));
-  feet.forEach((j, k) => {
-    let lo = Infinity, hi = -Infinity;
-    for (let f = 0; f < frames; f++) { const y = data[3 * (f * joints + j) + 1]; lo = Math.min(lo, y); hi = Math.max(hi, y); }
-    const low = lo + 0.1 * (hi - lo), slow = track.height / 3;
+  const { frames, joints, data, fps } = track;
+  const percentile = (values, q) => { const s = Float64Array.from(values).sort(); return s[Math.min(s.length - 1, Math.floor((q / 100) * (s.length - 1)))]; };
+  return track.info.feet.map((j) => {
+    const height = new Float64Array(frames), speed = new Float64Array(frames);
     for (let f = 0; f < frames; f++) {
       const i = 3 * (f * joints + j), p = 3 * (Math.max(f - 1, 0) * joints + j);
-      const speed = Math.hypot(data[i] - data[p], data[i + 2] - data[p + 2]) * fps;
-      out[k][f] = data[i + 1] <= low && speed < slow ? 1 : 0;
+      height[f] = data[i + 1];
+      speed[f] = Math.hypot(data[i] - data[p], data[i + 1] - data[p + 1], data[i + 2] - data[p + 2]) * fps;
     }
+    const lo = percentile(height, 5), hi = percentile(height, 95), fast = percentile(speed, 95);
+    const out = new Uint8Array(frames);
+    for (let f = 0; f < frames; f++) out[f] = height[f] <= lo + 0.35 * Math.max(hi - lo, 1e-9) && speed[f] <= 0.35 * fast ? 1 : 0;
+    return out;
   });
-  return out;
 }
 
 // A rigid motion on the ground: rotate by `yaw` about Y around `pivot`, then move to `to`.
