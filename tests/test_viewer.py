@@ -269,3 +269,23 @@ def test_view_prints_the_viewer_url_once_the_bundle_is_ready(bundles):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_a_bvh_file_at_another_rate_plays_its_segments_at_the_characters_rate(page, bundles,
+                                                                             tmp_path):
+    """The server matches at the character's rate (30 fps): a 60 fps file spends two source
+    frames per output frame of a segment."""
+    from phasematch.motion import resample, write_bvh
+
+    fast = tmp_path / "fast.bvh"
+    write_bvh(resample(read_bvh(min(bundles["biped"].glob("*.bvh"))), 60.0), fast)
+    page.open("autoplay=1").wait_matches(1)
+    page.page.set_input_files("#bvh-file", str(fast))
+    page.page.wait_for_function("window.phasematchViewer.source.name === 'fast.bvh' && "
+                                "window.phasematchViewer.stream.segments.length >= 3", timeout=WAIT_MS)
+    segments = page.page.evaluate("window.phasematchViewer.stream.segments.map("
+                                  "s => [s.start, s.ratio, s.frames.length])")
+    assert all(ratio == 2 for _, ratio, _ in segments)
+    for (start, _, n), (following, _, _) in itertools.pairwise(segments):
+        assert following == start + 2 * n
+    assert page.page.is_hidden("#message") and page.errors == []

@@ -109,9 +109,12 @@ function restart(frame) {
   requestSegment();
 }
 
+// A segment's frames are output frames at the source character's rate (the server matches
+// at that rate); `ratio` source frames pass per output frame (1 but for a BVH file at
+// another rate, which the server resamples).
 function coveredUntil(stream) {
   const last = stream.segments[stream.segments.length - 1];
-  return last ? last.start + last.frames.length : stream.at;
+  return last ? last.start + last.frames.length * last.ratio : stream.at;
 }
 
 // The source frames that end at `now`: one second at the character's rate and two more for
@@ -134,7 +137,7 @@ async function requestSegment() {
   if (start >= state.source.track.frames) return;
   stream.pending = true;
   try {
-    const w = sourceWindow(start), { character, fps, joints } = state.source;
+    const w = sourceWindow(Math.round(start)), { character, fps, joints } = state.source;
     const header = { character, database: state.target, fps, joints, continuation: stream.continuation, frequency_scaling: $("scaling").checked };
     let answer;
     try {
@@ -151,7 +154,8 @@ async function requestSegment() {
     const r = answer.results[0], target = await clip(state.target, r.clip_index);
     if (epoch !== state.epoch) return;
     stream.continuation = answer.continuation;
-    stream.segments.push({ start, frames: r.frames, clipIndex: r.clip_index, clip: r.clip, rate: r.playback_rate, cost: r.cost,
+    const ratio = fps / state.info.characters[character].fps;
+    stream.segments.push({ start, ratio, frames: r.frames, clipIndex: r.clip_index, clip: r.clip, rate: r.playback_rate, cost: r.cost,
                            query: answer.query, embed, target, place: placement(stream, target.track, r.frames[0]) });
   } catch (exc) {
     if (epoch !== state.epoch) return;
@@ -184,7 +188,7 @@ function targetPose(segment, k) {
 }
 
 function segmentAt(stream, frame) {
-  return stream.segments.find((s) => frame >= s.start && frame < s.start + s.frames.length) ?? null;
+  return stream.segments.find((s) => frame >= s.start && frame < s.start + s.frames.length * s.ratio) ?? null;
 }
 
 // ------------------------------------------------------------------ playback
@@ -216,7 +220,7 @@ function advance(dt) {
 function record(stream, f) {
   const seg = segmentAt(stream, f);
   if (!seg) return;
-  const src = state.source.track, sp = poseAt(src, f), k = f - seg.start, tp = targetPose(seg, k);
+  const src = state.source.track, sp = poseAt(src, f), k = (f - seg.start) / seg.ratio, tp = targetPose(seg, k);
   const cf = Math.round(clipFrame(seg, k)), tt = seg.target.track;
   for (const [who, track, pose, i] of [["source", src, sp, f], ["target", tt, tp, Math.min(Math.max(cf, 0), tt.frames - 1)]]) {
     const trail = stream.trail[who];
@@ -250,14 +254,14 @@ function draw() {
   drawScene($("source-canvas").getContext("2d"), state.camera, scene("source", source.track, poseAt(source.track, f), "#1f4e79"));
   let tphase = null, sphase = null;
   if (seg) {
-    const k = f - seg.start, tt = seg.target.track, i = Math.min(Math.max(Math.round(clipFrame(seg, k)), 0), tt.frames - 1);
+    const k = (f - seg.start) / seg.ratio, tt = seg.target.track, i = Math.min(Math.max(Math.round(clipFrame(seg, k)), 0), tt.frames - 1);
     drawScene($("target-canvas").getContext("2d"), state.camera, scene("target", tt, targetPose(seg, k), "#a04000"));
     const L = seg.target.L, amp = (a, at) => Array.from({ length: L }, (_, l) => [a[at + 2 * l], a[at + 2 * l + 1]]);
     tphase = { phase: seg.target.phase[i], amplitude: amp(seg.target.amplitude, i * L * 2) };
     sphase = { phase: seg.embed.phase_now + (seg.embed.frequency * (f - seg.start)) / source.fps, amplitude: seg.embed.amplitude };
     $("target-caption").textContent = `target: ${state.target} · ${seg.clip} · frame ${clipFrame(seg, k).toFixed(1)} · rate ${seg.rate.toFixed(2)}×`;
     const c = seg.cost;
-    $("segment").textContent = `segment at source frame ${seg.start}: ${seg.clip} (clip ${seg.clipIndex}), frames ${seg.frames[0].toFixed(1)} → ${seg.frames[seg.frames.length - 1].toFixed(1)}, `
+    $("segment").textContent = `segment at source frame ${Math.round(seg.start)}: ${seg.clip} (clip ${seg.clipIndex}), frames ${seg.frames[0].toFixed(1)} → ${seg.frames[seg.frames.length - 1].toFixed(1)}, `
       + `playback rate ${seg.rate.toFixed(2)}; cost ${c.total.toFixed(3)} = phase ${c.phase.toFixed(3)} + pose ${c.pose.toFixed(3)} + frequency ${c.frequency.toFixed(3)} + speed ${(c.speed ?? 0).toFixed(3)}; `
       + `query ${seg.query.frequency.toFixed(2)} Hz, code ${seg.query.code}`;
   }
@@ -272,7 +276,7 @@ function drawTimeline() {
   ctx.fillRect(0, 0, width, height);
   const maxCost = Math.max(1e-9, ...stream.segments.map((s) => s.cost.total));
   for (const s of stream.segments) {
-    const x0 = x(s.start), w = Math.max(1, x(s.start + s.frames.length) - x0);
+    const x0 = x(s.start), w = Math.max(1, x(s.start + s.frames.length * s.ratio) - x0);
     ctx.fillStyle = `hsl(${hash(s.clip) % 360} 45% 88%)`;
     ctx.fillRect(x0, top, w, bar);
     let y = top + bar;
