@@ -8,9 +8,7 @@ import os
 import secrets
 import sys
 import threading
-import time
-import urllib.request
-import webbrowser
+from urllib.parse import urlencode
 
 
 def _options(p) -> None:
@@ -48,11 +46,15 @@ def register(sub) -> None:
 def viewer_url(host: str, port: int, source: str | None = None, target: str | None = None) -> str:
     shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host  # a bind-all address
     shown = f"[{shown}]" if ":" in shown else shown
-    query = "&".join(f"{k}={v}" for k, v in (("source", source), ("target", target)) if v)
+    query = urlencode([(k, v) for k, v in (("source", source), ("target", target)) if v])
     return f"http://{shown}:{port}/viewer/" + (f"?{query}" if query else "")
 
 
 def _view(args: argparse.Namespace) -> int:
+    import time
+    import urllib.request
+    import webbrowser
+
     def announce(settings) -> None:
         # Once /readyz answers (the bundle is loaded and self-tested), or never.
         url = viewer_url(settings.host, settings.port, args.source, args.target)
