@@ -105,7 +105,7 @@ function restart(frame) {
   state.epoch++;
   state.frame = frame;
   state.stream = { continuation: null, segments: [], pending: false, at: Math.floor(frame), seen: Math.floor(frame) - 1,
-                   trail: { source: [], target: [] }, marks: { source: [], target: [] }, down: { source: null, target: null }, footfalls: [] };
+                   trail: { source: [], target: [] }, marks: { source: [], target: [] }, down: { source: null, target: null }, facing: {}, footfalls: [] };
   requestSegment();
 }
 
@@ -243,8 +243,19 @@ function record(stream, f) {
 
 function scene(who, track, pose, color) {
   const stream = state.stream;
-  return { pose, parents: track.parents, root: rootGround(track, pose), height: track.height, ground: track.ground, color,
+  stream.facing[who] ??= heading(track, pose);  // the first pose drawn of this stream
+  return { pose, parents: track.parents, above: aboveRoot(track), root: rootGround(track, pose), facing: stream.facing[who], height: track.height, ground: track.ground, color,
            trail: stream.trail[who], marks: stream.marks[who].map((m) => ({ ...m, age: state.frame - m.frame })) };
+}
+
+// The joints above the character root (the human data's joint_Root, on the ground under
+// the hips): no part of the body, so their bones are not drawn.
+function aboveRoot(track) {
+  if (!track.above) {
+    track.above = new Set();
+    for (let j = track.parents[track.info.root]; j >= 0; j = track.parents[j]) track.above.add(j);
+  }
+  return track.above;
 }
 
 function draw() {

@@ -4,7 +4,9 @@
 const NEAR = 1e-3;  // of the camera distance: lines are clipped in front of the camera
 
 export class Camera {
-  constructor() { this.yaw = 0.6; this.pitch = 0.35; this.zoom = 1; }
+  // yaw is relative to each panel's `facing` (its character's heading when its stream
+  // began): both characters start seen from the same side, three quarters from the front.
+  constructor() { this.yaw = Math.PI / 2 - 0.6; this.pitch = 0.35; this.zoom = 1; }
 
   orbit(dx, dy) {
     this.yaw -= dx * 0.01;
@@ -14,10 +16,10 @@ export class Camera {
   zoomBy(factor) { this.zoom = Math.min(8, Math.max(0.2, this.zoom * factor)); }
 
   // The view of a character of `height` whose ground position is `target`.
-  view(target, height, ground, width, heightPx) {
-    const d = 3.2 * height * this.zoom, cp = Math.cos(this.pitch);
+  view(target, height, ground, width, heightPx, facing) {
+    const d = 3.2 * height * this.zoom, cp = Math.cos(this.pitch), yaw = this.yaw + facing;
     const look = [target[0], ground + 0.45 * height, target[1]];
-    const eye = [look[0] + d * cp * Math.sin(this.yaw), look[1] + d * Math.sin(this.pitch), look[2] + d * cp * Math.cos(this.yaw)];
+    const eye = [look[0] + d * cp * Math.sin(yaw), look[1] + d * Math.sin(this.pitch), look[2] + d * cp * Math.cos(yaw)];
     const f = normalize(sub(look, eye)), r = normalize(cross(f, [0, 1, 0])), u = cross(r, f);
     return { eye, f, r, u, near: NEAR * d, focal: heightPx / (2 * Math.tan(0.45)), cx: width / 2, cy: heightPx / 2 };
   }
@@ -49,13 +51,13 @@ function niceStep(x) {
   return (m < 2 ? 1 : m < 5 ? 2 : 5) * p;
 }
 
-// scene: {pose, parents, root (ground xz), height, ground, trail [[x, z]], marks [{x, z, foot, age}], color}
+// scene: {pose, parents, above (joints above the character root, not drawn), root (ground xz), facing, height, ground, trail [[x, z]], marks [{x, z, foot, age}], color}
 export function drawScene(ctx, camera, scene) {
   const { width, height: h } = ctx.canvas;
   ctx.fillStyle = "#f6f6f2";
   ctx.fillRect(0, 0, width, h);
   if (!scene.pose) return;
-  const v = camera.view(scene.root, scene.height, scene.ground, width, h), g = scene.ground;
+  const v = camera.view(scene.root, scene.height, scene.ground, width, h, scene.facing), g = scene.ground;
   const step = niceStep(scene.height / 2), n = 12;
   const x0 = Math.round(scene.root[0] / step) * step, z0 = Math.round(scene.root[1] / step) * step;
   ctx.strokeStyle = "#d4d4cc";
@@ -88,7 +90,7 @@ export function drawScene(ctx, camera, scene) {
   ctx.lineWidth = 3;
   ctx.lineCap = "round";
   ctx.beginPath();
-  scene.parents.forEach((parent, j) => { if (parent >= 0) line(ctx, v, at(parent), at(j)); });
+  scene.parents.forEach((parent, j) => { if (parent >= 0 && !scene.above.has(parent)) line(ctx, v, at(parent), at(j)); });
   ctx.stroke();
 }
 
