@@ -89,6 +89,7 @@ async function useBvhFile(file) {
   const info = await table(character);
   const track = makeTrack({ data: parsed.positions, frames: parsed.frames, joints: parsed.names.length, fps: parsed.fps, parents: parsed.parents, info: info.skeleton_info });
   $("source-character").value = character;
+  if (character === state.target) fillTargets(character);  // the file's own character: play another
   setSource({ character, name: file.name, fps: parsed.fps, joints: parsed.names, track, raw: parsed.positions });
 }
 
