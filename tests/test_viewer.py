@@ -160,6 +160,17 @@ def test_a_truncated_bvh_shows_an_error_naming_the_problem(page, bundles, tmp_pa
     assert page.errors == []
 
 
+def test_a_bvh_file_of_no_character_of_the_bundle_is_refused_by_name(page, bundles, tmp_path):
+    source = min(bundles["biped"].glob("*.bvh"))
+    other = tmp_path / "other.bvh"
+    other.write_text(source.read_text().replace("JOINT Spine", "JOINT Backbone", 1))
+    page.open().wait_matches(1)
+    page.page.set_input_files("#bvh-file", str(other))
+    message = page.message()
+    assert "other.bvh" in message and "match no character" in message and "biped: 21 joints" in message
+    assert "biped" in page.page.inner_text("#source-caption")  # the clip before it stays
+
+
 def test_a_bvh_file_plays_with_the_positions_python_computes(page, bundles):
     source = sorted(bundles["biped"].glob("*.bvh"))[1]
     page.open().wait_matches(1)

@@ -360,6 +360,7 @@ function wireControls() {
   $("target").addEventListener("change", guarded(async () => { state.target = $("target").value; await table(state.target); restart(state.frame); }));
   $("bvh-file").addEventListener("change", guarded(async () => {
     const file = $("bvh-file").files[0];
+    $("bvh-file").value = "";  // so that opening the same file again (after a fix) loads it
     if (file) await useBvhFile(file);
   }));
   for (const id of ["source-canvas", "target-canvas"]) {
