@@ -94,7 +94,9 @@ def test_a_fresh_clone_runs_the_demo_and_every_command_it_prints(tmp_path):
         block = [line.strip() for line in block[:block.index("")]]
         docs = [line.split(": ", 1)[1] for line in block if line.startswith("API docs:")]
         commands = [line for line in block if not line.startswith("API docs:")]
-        assert len(commands) >= 4 and docs, output
+        viewer = [line.strip() for line in output.splitlines()
+                  if line.strip().startswith("http") and "/viewer/" in line]
+        assert len(commands) >= 4 and docs and viewer, output
 
         elsewhere = tmp_path / "elsewhere"
         elsewhere.mkdir()
@@ -109,6 +111,7 @@ def test_a_fresh_clone_runs_the_demo_and_every_command_it_prints(tmp_path):
                 out = Path(shlex.split(command)[shlex.split(command).index("--out") + 1])
                 assert out.read_text().startswith("HIERARCHY")
         assert httpx.get(docs[0], timeout=10).status_code == 200
+        assert httpx.get(viewer[0], timeout=10).status_code == 200
     finally:
         os.killpg(proc.pid, 15)
         proc.wait(timeout=30)

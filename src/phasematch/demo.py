@@ -61,6 +61,9 @@ ready. Bundle: {bundle}
   curl -s -X POST {url}/v1/match -H 'content-type: application/json' -d @{q(str(window))}
   API docs: {url}/docs
   {phasematch} replay {q(str(source))} --target quadruped --bundle {q(str(bundle))} --out {q(str(window.with_name("quadruped.bvh")))} --log {q(str(window.with_name("quadruped.json")))}
+
+Viewer (the quadruped playing beside the biped, live through /v1/match):
+  {url}/viewer/?source=biped&target=quadruped
 """
 
 
