@@ -775,9 +775,10 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
 def test_the_docs_page_renders_with_no_request_leaving_the_server(server):
     """/docs is Swagger UI from the swagger-ui-bundle package: every file it loads comes
     from the server itself (a CDN would leave it blank offline)."""
-    from browser import chromium_page
+    from browser import chromium
 
-    with chromium_page() as page:
+    with chromium() as browser:
+        page = browser.new_page()
         requested, failed, errors = [], [], []
         page.on("request", lambda r: requested.append(r.url))
         page.on("requestfailed", lambda r: failed.append(r.url))

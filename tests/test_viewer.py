@@ -19,14 +19,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from browser import chromium
 from server_fixtures import free_port, run_server
 
 from phasematch.motion import read_bvh
 from phasematch.server.binary import MEDIA_TYPE, decode_motion
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
 WAIT_MS = 120_000
 
 
@@ -49,16 +47,8 @@ def server(bundles, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser():
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="playwright (the dev extra) is not installed")
-    if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} is absent (Debian's chromium package; .ci/run installs it)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
+    with chromium() as b:
+        yield b
 
 
 class Page:
