@@ -57,8 +57,10 @@ def packages_but_phasematch(view: Path) -> Path:
 
 def test_the_readme_commands_are_the_demo_and_the_test_command_ci_runs():
     demo, tests = readme_commands()
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
     assert demo == "bash scripts/demo.sh"
-    assert tests in (REPO / ".ci" / "run").read_text().splitlines()
+    assert tests == ".venv/bin/python -m pytest -q" and tests in ci
+    assert "scripts/install.sh build,dev --editable" in ci  # from requirements/lock.txt
 
 
 @pytest.mark.skipif(not (REPO / ".git").exists(), reason="not a git checkout: nothing to clone")

@@ -61,10 +61,3 @@ def test_every_run_step_calls_a_script_of_the_repo():
             assert (REPO / script).is_file(), script
 
 
-def test_ci_and_readme_run_the_same_tests():
-    ci = (REPO / ".ci" / "run").read_text()
-    readme = (REPO / "README.md").read_text()
-    assert "python3 -m pytest -q" in ci and "python3 -m pytest -q" in readme
-    assert "scripts/install.sh" in ci
-    first_commands = re.findall(r"```bash\n(.*?)```", readme, re.S)[0].strip().splitlines()
-    assert first_commands == ["bash scripts/demo.sh", "python3 -m pytest -q"]
