@@ -187,7 +187,7 @@ def test_the_served_bundle_removed_or_replaced_on_disk_keeps_serving_and_readyz_
 def test_a_build_that_runs_out_of_disk_space_leaves_the_old_bundle_and_says_so(
         server_bundles, tmp_path, monkeypatch, capsys, writer):
     """The disk fills up while the bundle is written (early: an array; late: the
-    manifest): one clear line, exit status 1, the published bundle untouched, no
+    manifest): one clear line, exit status 2, the published bundle untouched, no
     temporary directory left."""
     from phasematch import cli
     from phasematch.database_builder import build
@@ -208,7 +208,7 @@ def test_a_build_that_runs_out_of_disk_space_leaves_the_old_bundle_and_says_so(
     rc = cli.main(["reindex", str(current), "--character", f"biped={server_bundles['biped']}",
                    "--character", f"quad={quad}", "--out", str(current), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 1
+    assert rc == 2  # a user's environment, not a bug: one line, exit code 2 (cli.user_errors)
     assert len(err) == 1 and err[0].startswith("phasematch reindex: error: "), err
     assert "No space left on device" in err[0] and "nothing was published" in err[0], err
     assert bundle_hash(current) == before

@@ -25,6 +25,7 @@ from phasematch.database_builder.data import (
 )
 from phasematch.database_builder.distributed import Ranks
 from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig, usage_divergence
+from phasematch.progress import progress_bar
 
 CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
 
@@ -206,7 +207,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a damaged file
-        raise TrainingError(f"{path}: not a readable checkpoint ({exc})") from None
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise TrainingError(f"{path}: not a readable checkpoint ({reason})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise TrainingError(f"{path}: checkpoint format {found!r}, expected {CHECKPOINT_FORMAT!r}")
@@ -316,16 +318,12 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
             log_path.write_text(json.dumps(history, indent=1))
         return payload
 
-    try:
-        from tqdm import tqdm
-    except ImportError:  # the build extra brings tqdm; work without it anyway
-        tqdm = None
     payload = None
     model.train()
     try:
         while epoch < cfg.epochs and stop_reason is None:
-            bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                       disable=not (cfg.progress and ranks.main), leave=False, mininterval=0.5) if tqdm else None
+            bar = progress_bar(total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                               unit="step", enabled=cfg.progress and ranks.main, leave=False)
             running = {n: 0.0 for n in names}
             for i in range(steps_per_epoch):
                 batches, pivots = {}, {}
@@ -361,15 +359,14 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
                 step += 1
                 if step % cfg.model.reinit_every == 0:
                     ranks.reinit_codes(model)
-                if bar:
-                    bar.update(1)
+                bar.update(1)
+                if cfg.progress and ranks.main:
                     bar.set_postfix({(f"{n}_recon" if n in names else n): f"{v:.3f}"
                                      for n, v in running.items()})
                 if stop_now:
                     stop_reason = "interrupted" if interrupted["flag"] else "time budget"
                     break
-            if bar:
-                bar.close()
+            bar.close()
             epoch += 1
             record = {"epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - started, 1),
                       "characters": {}}

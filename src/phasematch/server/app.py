@@ -7,8 +7,11 @@ import asyncio
 import contextlib
 import logging
 import signal
+from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from phasematch.server.errors import install_handlers
 from phasematch.server.metrics import Metrics
@@ -19,6 +22,7 @@ from phasematch.server.settings import Settings
 from phasematch.server.state import ServerState
 
 log = logging.getLogger("phasematch.server")
+VIEWER = Path(__file__).parent / "viewer"  # the browser viewer: static ES modules, no build step
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -39,12 +43,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             state.close()
 
     state = ServerState(settings, metrics)
-    app = FastAPI(title="phasematch", version="1", lifespan=lifespan,
-                  description="Cross-morphology motion matching on a learned phase manifold.")
+    # /docs and /redoc with their scripts from the fastapi-offline package: FastAPI's own
+    # pages load them from a CDN, and stay blank on a machine without Internet access.
+    app = FastAPIOffline(title="phasematch", version="1", lifespan=lifespan,
+                         description="Cross-morphology motion matching on a learned phase "
+                         "manifold.")
     app.state.server = state
     install_handlers(app)
     app.include_router(api_router)
     app.include_router(health.router)
+    app.mount("/viewer", StaticFiles(directory=VIEWER, html=True), name="viewer")
     # POST /v1/match answered ahead of FastAPI's routing (see MatchEndpoint), inside Guard
     app.add_middleware(match.MatchEndpoint, path=api_router.prefix + match.router.prefix)
     app.add_middleware(Guard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
