@@ -103,6 +103,17 @@ def server_bundles(request, tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="session")
+def bundles(request) -> dict[str, Path]:
+    """The tiny bundle and its biped clips, without server_bundles' second bundle
+    (PHASEMATCH_TEST_SERVER_BUNDLES=DIR reuses a `bundle` and `biped` built earlier)."""
+    cached = os.environ.get("PHASEMATCH_TEST_SERVER_BUNDLES")
+    if cached:
+        return {"bundle": Path(cached) / "bundle", "biped": Path(cached) / "biped"}
+    return {"bundle": request.getfixturevalue("tiny_bundle"),
+            "biped": request.getfixturevalue("synth_dirs")["biped"]}
+
+
+@pytest.fixture(scope="session")
 def server_logs(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("server-logs")
 

@@ -8,7 +8,6 @@ import asyncio
 import importlib
 import itertools
 import json
-import os
 import subprocess
 import sys
 import time
@@ -20,6 +19,8 @@ import pytest
 
 pytest.register_assert_rewrite("server_fixtures")
 from server_fixtures import free_port, run_server  # noqa: E402
+
+pytest_plugins = ["server_fixtures"]  # bundles
 
 import phasematch.clients as clients  # noqa: E402
 from phasematch.clients import (  # noqa: E402
@@ -55,17 +56,6 @@ CLI = [sys.executable, "-m", "phasematch.cli"]
 
 
 # ------------------------------------------------------------------ fixtures
-
-
-@pytest.fixture(scope="module")
-def bundles(request) -> dict[str, Path]:
-    """The tiny bundle and its biped clips (PHASEMATCH_TEST_SERVER_BUNDLES=DIR reuses a
-    `bundle` and `biped` built earlier, like tests/server_fixtures.py)."""
-    cached = os.environ.get("PHASEMATCH_TEST_SERVER_BUNDLES")
-    if cached:
-        return {"bundle": Path(cached) / "bundle", "biped": Path(cached) / "biped"}
-    return {"bundle": request.getfixturevalue("tiny_bundle"),
-            "biped": request.getfixturevalue("synth_dirs")["biped"]}
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,6 @@ import os
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -25,18 +24,8 @@ from server_fixtures import free_port, run_server
 from phasematch.motion import read_bvh
 from phasematch.server.binary import MEDIA_TYPE, decode_motion
 
+pytest_plugins = ["server_fixtures"]  # bundles
 WAIT_MS = 120_000
-
-
-@pytest.fixture(scope="module")
-def bundles(request) -> dict[str, Path]:
-    """The tiny bundle and its biped clips (PHASEMATCH_TEST_SERVER_BUNDLES=DIR reuses a
-    `bundle` and `biped` built earlier, like tests/server_fixtures.py)."""
-    cached = os.environ.get("PHASEMATCH_TEST_SERVER_BUNDLES")
-    if cached:
-        return {"bundle": Path(cached) / "bundle", "biped": Path(cached) / "biped"}
-    return {"bundle": request.getfixturevalue("tiny_bundle"),
-            "biped": request.getfixturevalue("synth_dirs")["biped"]}
 
 
 @pytest.fixture(scope="module")
