@@ -208,7 +208,7 @@ def test_a_build_that_runs_out_of_disk_space_leaves_the_old_bundle_and_says_so(
     rc = cli.main(["reindex", str(current), "--character", f"biped={server_bundles['biped']}",
                    "--character", f"quad={quad}", "--out", str(current), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2  # a user's environment, not a bug: one line, exit code 2 (cli.user_errors)
+    assert rc == 2
     assert len(err) == 1 and err[0].startswith("phasematch reindex: error: "), err
     assert "No space left on device" in err[0] and "nothing was published" in err[0], err
     assert bundle_hash(current) == before
