@@ -44,11 +44,13 @@ def test_the_live_schema_names_the_bundle_characters_databases_and_limits(server
 
 
 def test_schemathesis_with_every_check_passes_against_a_live_server(server, tmp_path):
-    cmd = [sys.executable, "-m", "schemathesis.cli", "run", server.url + "/openapi.json",
+    # the repository's schemathesis.toml, run from a temporary folder: schemathesis keeps
+    # a cache (.schemathesis/) in the folder it runs in
+    cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(REPO / "schemathesis.toml"),
+           "run", server.url + "/openapi.json",
            "--checks", "all", "--max-examples", str(EXAMPLES), "--seed", "1", "--no-color",
            "--request-timeout", "30"]
-    # from the repository root: schemathesis reads schemathesis.toml there
-    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600,
+    run = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
                          check=False)
     report = run.stdout + run.stderr
     (tmp_path / "schemathesis.log").write_text(report)
