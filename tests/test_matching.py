@@ -390,11 +390,30 @@ def test_ties_go_to_the_lowest_frame():
         assert index_search(index, q, p, exact=False).frame == want.frame
 
 
-def test_nothing_eligible_gives_none(synth):
+@pytest.mark.parametrize("posed", [False, True])
+def test_nothing_within_the_ratio_answers_the_least_cost_window_of_all_flagged(synth, posed):
+    """The matcher never comes back empty: a query whose frequency is out of every window's
+    ratio gets the least-cost valid window without the filter, from the oracle and the index
+    alike, flagged with the ratio it needed."""
     s, db, index = synth
     q = query_from_embedding(0.0, 0.01, s.codebook[0], 30.0, WindowConfig(min_hz=0.01))
-    assert oracle_search(db, q) is None
-    assert index_search(index, q) is None and index_search(index, q, exact=False) is None
+    pose = s.pose[123] if posed else None
+    assert oracle_search(db, q, pose, widen=False) is None  # the filter leaves nothing
+    phase, pose_c, freq, eligible = cost_terms(q, pose, db.cycle.vectors, db.pose, db.frequency,
+                                               MatchConfig())
+    assert not eligible.any()
+    total = np.where(db.cycle.valid, phase + pose_c + freq, np.inf)
+    want = int(np.argmin(total))
+    for m in (oracle_search(db, q, pose), oracle_search(db, q, pose, screen=False),
+              index_search(index, q, pose), index_search(index, q, pose, exact=False),
+              index_search_many(index, [q], None if pose is None else [pose])[0]):
+        assert m.frame == want and m.cost == pytest.approx(total[want])
+        assert m.widened and m.widened_ratio == pytest.approx(db.frequency[want] / 0.01)
+        assert m.widened_ratio > MatchConfig().max_frequency_ratio
+    normal = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=2)[0][0]
+    assert not oracle_search(db, normal, pose).widened  # answers within the ratio: no flag
+    report = index_verify(index, [q, normal], None if pose is None else [pose, pose])
+    assert report["agreement"] == 1.0 and report["no_eligible"] == 1
 
 
 def test_fixed_windows_span_t0_and_stop_at_the_clip_end(synth):

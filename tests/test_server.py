@@ -767,3 +767,62 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
     # numpy's BLAS too (one count for the process): OpenBLAS split a round's products
     # over every core, its worker spinning on the core the event loop needs
     assert seen == [(3, {3})] * 3
+
+
+@pytest.fixture(scope="module")
+def narrow_bundle(server_bundles, tmp_path_factory) -> Path:
+    """The test bundle reindexed with one quadruped clip and a frequency-ratio cap of 1.001:
+    most biped windows then have no quadruped window within the ratio."""
+    from phasematch.database_builder.build import assemble_bundle
+    from phasematch.matching import MatchConfig
+
+    root = tmp_path_factory.mktemp("narrow")
+    quad = min(p for p in Path(server_bundles["biped"]).parent.glob("quadruped/*.bvh")
+               if "mirror" not in p.name)
+    (root / "quad").mkdir()
+    for p in quad.parent.glob(quad.stem + "*"):  # the clip and its ground truth
+        (root / "quad" / p.name).symlink_to(p)
+    out = root / "bundle"
+    assemble_bundle(out, {"biped": str(server_bundles["biped"]), "quad": str(root / "quad")},
+                    source_bundle=server_bundles["bundle"],
+                    match_config=MatchConfig(max_frequency_ratio=1.001), log=lambda m: None)
+    return out
+
+
+def test_a_window_out_of_every_ratio_is_answered_widened_by_engine_and_server(
+        narrow_bundle, server_logs, biped_positions):
+    """The matcher never comes back empty: the engine and a real server answer the least-cost
+    window without the ratio filter, flagged with the ratio it needed (JSON and binary)."""
+    from phasematch.engine import Engine
+
+    engine = Engine(narrow_bundle)
+    found = None
+    for end in range(30, len(biped_positions), 7):
+        answer = engine.match("biped", "quad", window(biped_positions, end), 30.0)
+        (best,) = answer.results
+        if best.widened:
+            found = end, best
+            break
+        assert best.widened_ratio is None
+    assert found is not None, "no biped window out of every quadruped window's ratio"
+    end, best = found
+    assert best.widened_ratio > 1.001
+    from phasematch.clients.replay import EngineMatcher, run_replay, target_from_engine
+
+    for online in (False, True):  # the replay's offline and online matchers: no crash, flagged
+        matcher = EngineMatcher(engine, "biped", "quad", biped_positions[:150], 30.0, online=online)
+        _, segments = run_replay(matcher, *target_from_engine(engine, "quad"), 150, 30.0)
+        assert any(seg.widened and seg.widened_ratio > 1.001 for seg in segments)
+    with run_server(narrow_bundle, server_logs) as s, s.client() as c:
+        r = c.post("/v1/match", json=match_body(window(biped_positions, end)))
+        assert r.status_code == 200, r.text
+        (got,) = r.json()["results"]
+        body = encode_match({"character": "biped", "database": "quad", "fps": 30.0},
+                            window(biped_positions, end))
+        binary = c.post("/v1/match", content=body, headers=BIN)
+        assert binary.status_code == 200, binary.text
+    for answer in (got, binary.json()["results"][0]):
+        assert answer["widened"] is True
+        assert answer["widened_ratio"] == pytest.approx(best.widened_ratio, rel=1e-5)
+        assert answer["clip_index"] == best.clip_index
+        assert answer["frame"] == pytest.approx(best.frame)

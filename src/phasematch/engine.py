@@ -127,6 +127,10 @@ class Result:
     playback_rate: float
     cost: dict[str, float]
     next_frame: float  # within the clip: where the following segment continues
+    # no window was within the frequency-ratio cap: the least-cost window of all, whose
+    # max(f_query / f_target, f_target / f_query) is widened_ratio (matching.widened_search)
+    widened: bool = False
+    widened_ratio: float | None = None
 
 
 @dataclass
@@ -323,7 +327,9 @@ class Engine:
             frames=np.asarray(m.frames) - start, playback_rate=float(m.rate),
             cost={"total": float(m.cost), "phase": float(m.phase_cost), "pose": float(m.pose_cost),
                   "frequency": float(m.frequency_cost), "speed": float(m.speed_cost)},
-            next_frame=float(m.frame + len(m.frames) * m.rate - start))
+            next_frame=float(m.frame + len(m.frames) * m.rate - start),
+            widened=bool(m.widened),
+            widened_ratio=None if m.widened_ratio is None else float(m.widened_ratio))
 
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
               start: tuple[int, float] | None = None, frequency_scaling: bool = True,
@@ -365,16 +371,24 @@ class Engine:
 
 def top_k(index: MatchIndex, query: Query, pose: np.ndarray | None, k: int) -> list[Match]:
     """The k best windows by the exact cost (brute force; k > 1 is for inspection)."""
-    from phasematch.matching.cost import _match_make
+    from phasematch.matching.cost import _match_make, widened_config
 
     db = index.database
     windows = db.windows(query.scaled)
     phase, pose_c, freq, eligible = cost_terms(query, pose, windows.vectors, db.pose, db.frequency,
                                                index.config)
+    widened = not (eligible & windows.valid).any() and widened_config(db, query, index.config)
+    if widened:  # none within the ratio: the least-cost windows of all (widened_search)
+        eligible = np.ones_like(eligible)
     cost = phase + pose_c + freq
     cost[~(eligible & windows.valid)] = np.inf
     order = np.argsort(cost, kind="stable")[:k]
-    return [_match_make(db, query, int(i), phase[i], pose_c[i], freq[i]) for i in order if np.isfinite(cost[i])]
+    found = [_match_make(db, query, int(i), phase[i], pose_c[i], freq[i])
+             for i in order if np.isfinite(cost[i])]
+    for m in found if widened else ():
+        f = float(db.frequency[m.frame])
+        m.widened, m.widened_ratio = True, max(query.frequency / f, f / query.frequency)
+    return found
 
 
 def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:

@@ -52,13 +52,20 @@ class MatchSegment:
     next_frame: float
     playback_rate: float
     cost: Cost
+    widened: bool = False  # no window within the frequency ratio: the least-cost one of all
+    widened_ratio: float | None = None  # its frequency ratio, when widened
 
     @classmethod
     def from_json(cls, d: dict) -> MatchSegment:
-        return _parse(cls, d, lambda d: cls(
-            clip=str(d["clip"]), clip_index=int(d["clip_index"]), frame=float(d["frame"]),
-            frames=tuple(float(x) for x in d["frames"]), next_frame=float(d["next_frame"]),
-            playback_rate=float(d["playback_rate"]), cost=Cost.from_json(d["cost"])))
+        def build(d):
+            ratio = d.get("widened_ratio")  # (servers before the fallback send neither field)
+            return cls(
+                clip=str(d["clip"]), clip_index=int(d["clip_index"]), frame=float(d["frame"]),
+                frames=tuple(float(x) for x in d["frames"]), next_frame=float(d["next_frame"]),
+                playback_rate=float(d["playback_rate"]), cost=Cost.from_json(d["cost"]),
+                widened=bool(d.get("widened", False)),
+                widened_ratio=None if ratio is None else float(ratio))
+        return _parse(cls, d, build)
 
 
 @dataclass(frozen=True)

@@ -57,7 +57,8 @@ class ServerMatcher:
         r = answer.best
         return Segment(frame, r.clip, r.clip_index, list(r.frames), r.playback_rate,
                        {"total": r.cost.total, "phase": r.cost.phase, "pose": r.cost.pose,
-                        "frequency": r.cost.frequency}, r.next_frame, answer.continuation)
+                        "frequency": r.cost.frequency}, r.next_frame, answer.continuation,
+                       widened=r.widened, widened_ratio=r.widened_ratio)
 
     def close(self) -> None:
         self.client.close()

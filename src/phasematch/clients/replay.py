@@ -46,6 +46,8 @@ class Segment:
     cost: dict[str, float]
     next_frame: float
     continuation: str | None = None
+    widened: bool = False  # no target window within the frequency ratio (the least-cost one of all)
+    widened_ratio: float | None = None
 
 
 class Matcher(Protocol):
@@ -92,12 +94,10 @@ class EngineMatcher:
             query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
                                               scaled=self.scaled)
             results = self.engine.match_query(self.db, query, self.start)
-        if not results:
-            raise RuntimeError(f"no eligible target window for source frame {frame}")
-        r = results[0]
+        r = results[0]  # never empty: with none within the ratio, the widened answer
         self.start = (r.clip_index, min(r.next_frame, self.db.clips[r.clip_index].frames - 1))
         return Segment(frame, r.clip, r.clip_index, [float(x) for x in r.frames], r.playback_rate,
-                       r.cost, r.next_frame)
+                       r.cost, r.next_frame, widened=r.widened, widened_ratio=r.widened_ratio)
 
 
 def online_window(positions: np.ndarray, frame: int, window: int) -> np.ndarray:
@@ -247,7 +247,8 @@ def load_source(path: str | Path, fps: float) -> Motion:
 def segments_log(segments: list[Segment]) -> list[dict]:
     return [{"source_frame": s.source_frame, "clip": s.clip, "clip_index": s.clip_index,
              "first_frame": s.frames[0], "frames": s.frames, "playback_rate": s.playback_rate,
-             "cost": s.cost} for s in segments]
+             "cost": s.cost, "widened": s.widened, "widened_ratio": s.widened_ratio}
+            for s in segments]
 
 
 def write_log(path: str | Path, segments: list[Segment], meta: dict) -> None:

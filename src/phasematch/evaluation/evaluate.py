@@ -410,6 +410,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
     out["cost"] = {k: _r(np.median([s.cost.get(k, 0.0) for s in segs])) if segs else None
                    for k in ("total", "phase", "pose", "frequency", "speed")}
     out["cost"]["segments"] = len(segs)
+    # segments answered with the frequency-ratio filter widened (no window within it)
+    out["cost"]["widened_segments"] = sum(bool(getattr(s, "widened", False)) for s in segs)
     rates = [s.playback_rate for s in segs]
     out["cost"]["median_playback_rate"] = _r(np.median(rates)) if rates else None
     return out
@@ -479,7 +481,6 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         log(f"warning: {w}")
 
     results: dict = {(name, s): [] for name in engine.databases for s in modes}
-    failed: dict[str, list[str]] = {}
     steps = clips
     if progress:
         from tqdm import tqdm
@@ -488,13 +489,8 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         emb = engine.embed_clip_frames(q.character, q.positions)
         for name in engine.databases:
             for scaled in modes:
-                try:
-                    played = replay(engine, q, name, emb, scaled=scaled, halflife=halflife,
-                                    smoothness=scaled)
-                except RuntimeError as exc:  # no eligible target window at some frame
-                    failed.setdefault(f"{name} {'scaled' if scaled else 'unscaled'}", []).append(
-                        f"{q.name}: {exc}")
-                    continue
+                played = replay(engine, q, name, emb, scaled=scaled, halflife=halflife,
+                                smoothness=scaled)
                 results[(name, scaled)].append((q, played))
 
     report: dict = {
@@ -503,9 +499,7 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         "clips_with_truth": sum(q.truth_phase is not None for q in clips),
         "query_seconds": _r(sum(q.n_frames / q.fps for q in clips), 1),
         "halflife": halflife, "database_truth": [str(d) for d in truth_dirs],
-        "overlap": overlap, "warnings": warnings, "failed_replays": failed, "databases": {}}
-    for key, msgs in failed.items():
-        log(f"warning: {len(msgs)} replay(s) against {key} found no eligible window, e.g. {msgs[0]}")
+        "overlap": overlap, "warnings": warnings, "databases": {}}
     for name in engine.databases:
         relation = "same" if name in sources else "cross"
         entry = {"relation": relation, "fps": engine.database(name).fps,

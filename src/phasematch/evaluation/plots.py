@@ -188,7 +188,7 @@ def plot_codebook_usage(engine, out: Path) -> Path:
 def replay_costs(engine, clips: int = 2) -> dict[tuple[str, str], dict]:
     """Cost terms of every matched segment when `clips` database clips of each character
     (as query motion, from the bundle's own playback data) are replayed against each database:
-    {(source, target): {"costs": [cost dicts], "failed": replays without an eligible window}}."""
+    {(source, target): {"costs": [cost dicts], "widened": segments answered widened}}."""
     from phasematch.clients.replay import run_replay, target_from_engine
     from phasematch.evaluation.evaluate import _shared_matcher
     from phasematch.motion import Motion
@@ -207,13 +207,10 @@ def replay_costs(engine, clips: int = 2) -> dict[tuple[str, str], dict]:
             for target in engine.databases:
                 tdb, frames = target_from_engine(engine, target)
                 m = _shared_matcher(engine, source, target, positions, sdb.fps, emb, True)
-                entry = out.setdefault((source, target), {"costs": [], "failed": 0})
-                try:
-                    _, segs = run_replay(m, tdb, frames, len(positions), sdb.fps)
-                except RuntimeError:  # no eligible window (frequencies too far apart)
-                    entry["failed"] += 1
-                    continue
+                entry = out.setdefault((source, target), {"costs": [], "widened": 0})
+                _, segs = run_replay(m, tdb, frames, len(positions), sdb.fps)
                 entry["costs"].extend(s.cost for s in segs)
+                entry["widened"] += sum(s.widened for s in segs)
     return out
 
 
@@ -229,7 +226,7 @@ def plot_costs(engine, out: Path, *, clips: int = 2) -> Path:
         hi = float(np.percentile(allv, 99)) if len(allv) else 1.0
         bins = np.linspace(0, max(hi, 1e-6) * 1.05, 30)
         for (src, tgt), v in costs.items():
-            note = f", {v['failed']} replay(s) found no window" if v["failed"] else ""
+            note = f", {v['widened']} widened" if v["widened"] else ""
             if not v["costs"]:
                 ax.plot([], [], ls=":", color="0.5", label=f"{src} -> {tgt} (no segments{note})")
                 continue

@@ -3,6 +3,9 @@
 cost_k = ||P_i - Q_k||^2 + lambda_pose ||J_start - J_k||^2
          + lambda_frequency * max(f_i / f_k, f_k / f_i)
 over valid windows k with max(f_i / f_k, f_k / f_i) <= max_frequency_ratio.
+When no valid window is within that ratio, the answer is never empty: it is the least-cost
+window without the ratio filter (``widened_search``), flagged ``widened`` with the ratio it
+needed (``widened_ratio``).
 Without a start pose the pose term is 0; without frequency scaling the
 windows are fixed-length and there is neither a frequency term nor an
 exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
@@ -12,7 +15,7 @@ exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,6 +30,7 @@ __all__ = [
     "cost_terms",
     "match_playback",
     "oracle_search",
+    "widened_search",
 ]
 
 
@@ -88,6 +92,10 @@ class Match:
     query_frames: float  # L_i
     frames: np.ndarray  # (round(L_i),) fractional database frames to play, k .. < k + L_k
     speed_cost: float = 0.0  # lambda_speed (s_i - s_k)^2, not part of phase_cost
+    # True: no window was within max_frequency_ratio, so this is the least-cost window of
+    # all (widened_search); widened_ratio is its max(f_i / f_k, f_k / f_i), the cap it needed
+    widened: bool = False
+    widened_ratio: float | None = None
 
 
 def build_database(
@@ -222,8 +230,11 @@ def oracle_search(
     *,
     screen: bool = True,
     chunk: int = 16_384,
+    widen: bool = True,
 ) -> Match | None:
-    """Brute force over all valid windows, chunked; None when no window is eligible.
+    """Brute force over all valid windows, chunked.  When no window is eligible:
+    widened_search's answer (widen=True), or None (widen=False; also when the mode has no
+    valid window at all).
 
     screen=False evaluates ``cost_terms`` on every row.  screen=True (same
     answer, several times faster) first bounds every row's cost with float32
@@ -247,7 +258,7 @@ def oracle_search(
             if cost[i] < best[0]:
                 best = (cost[i], s + i, phase[i], pose[i], freq[i])
         if best[1] < 0:
-            return None
+            return widened_search(database, query, start_pose, config) if widen else None
         return _match_make(database, query, best[1], *best[2:])
 
     u = 2.0**-24
@@ -287,7 +298,7 @@ def oracle_search(
         keep_lower.append(lower[pick])
     frames = np.concatenate(keep_rows)[np.concatenate(keep_lower) <= upper]
     if frames.size == 0:
-        return None
+        return widened_search(database, query, start_pose, config) if widen else None
     phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[frames],
                                              database.pose[frames], database.frequency[frames],
                                              config)
@@ -295,5 +306,36 @@ def oracle_search(
     cost[~eligible] = np.inf
     i = int(np.lexsort((frames, cost))[0])
     if not np.isfinite(cost[i]):
-        return None
+        return widened_search(database, query, start_pose, config) if widen else None
     return _match_make(database, query, int(frames[i]), phase[i], pose[i], freq[i])
+
+
+def widened_config(database: MatchDatabase, query: Query, config: MatchConfig
+                   ) -> MatchConfig | None:
+    """config with its frequency-ratio cap widened to admit every valid window of the
+    query's mode (None when the mode has no valid window at all, or does not filter)."""
+    windows = database.windows(query.scaled)
+    if not query.scaled or not windows.valid.any():
+        return None
+    f = database.frequency[windows.valid]
+    widest = float(np.max(np.maximum(query.frequency / f, f / query.frequency)))
+    # (1 + 1e-9): the comparison in cost_rows is <=, in float64 on the same values
+    return replace(config, max_frequency_ratio=max(widest * (1 + 1e-9),
+                                                   config.max_frequency_ratio))
+
+
+def widened_search(database: MatchDatabase, query: Query, start_pose: np.ndarray | None = None,
+                   config: MatchConfig = MatchConfig()) -> Match | None:
+    """The least-cost valid window without the frequency-ratio filter, flagged widened: the
+    answer when none is within the ratio (the index's too, so both stay equal).  The
+    frequency term still counts, so the nearest frequencies win unless the phase or pose
+    terms outweigh it.  A brute-force scan: it runs only when the filter leaves nothing."""
+    wide = widened_config(database, query, config)
+    if wide is None:
+        return None
+    found = oracle_search(database, query, start_pose, wide, widen=False)
+    if found is not None:
+        f = float(database.frequency[found.frame])
+        found.widened = True
+        found.widened_ratio = max(query.frequency / f, f / query.frequency)
+    return found

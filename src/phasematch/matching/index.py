@@ -48,6 +48,7 @@ from .cost import (
     _query_check,
     cost_rows,
     oracle_search,
+    widened_search,
 )
 from .windows import Query, WindowConfig, Windows
 
@@ -824,11 +825,15 @@ def index_search_many(
         width = min(mi.ivf.nlist, max(near, nprobe))
         live, lists, firsts = [], [], []
         for j, s in enumerate(searches):
-            if s.lo >= s.hi:
-                continue  # no eligible window: None
+            if s.lo >= s.hi:  # no eligible window: the oracle's widened answer
+                out[members[j]] = widened_search(index.database, s.query, s.start_pose,
+                                                 index.config)
+                continue
             dist = _centroid_dist(mi, s.y32)
             cand, count = _candidate_lists(s, _nearest_lists(dist[0] + dist[1], width), near)
-            if cand.size == 0:
+            if cand.size == 0:  # (none among the near lists; the caller's near was small)
+                out[members[j]] = oracle_search(index.database, s.query, s.start_pose,
+                                                index.config)
                 continue
             first = _first_round(s, count, nprobe, max_probe)
             if by_bound > 0 and not mi.scaled:
@@ -885,7 +890,9 @@ def index_search(
     oracle_fallback: bool = True,
     trace: dict | None = None,
 ) -> Match | None:
-    """Best window through the mode's index; None when no window is eligible.
+    """Best window through the mode's index.  When no window is within the frequency
+    ratio, the oracle's widened answer (cost.widened_search); None only for a mode
+    without valid windows.
 
     exact=True (the default; verify): the answer is the oracle's.  Probes the
     lists nearest the query holding nprobe lists' worth of eligible windows,
@@ -912,10 +919,10 @@ def index_search(
                                             dict(nprobe=nprobe, max_probe=max_probe, k=k))
     search = _searches(index, [query], [start_pose])[0]
     if search.lo >= search.hi:
-        return None
+        return widened_search(index.database, query, start_pose, index.config)
     lists, count = _candidate_lists(search, None, None)
     if lists.size == 0:
-        return None
+        return widened_search(index.database, query, start_pose, index.config)
     first = _first_round(search, count, nprobe, max_probe)
     bounded, rounds, k = search.run(lists, first, k, k_max, max_probe, max_rounds)
     if trace is not None:
@@ -1020,7 +1027,8 @@ def index_verify(
     **search,
 ) -> dict:
     """Index against oracle on the given queries: agreement (same frame),
-    worst relative cost excess, fallbacks, and queries with no eligible window."""
+    worst relative cost excess, fallbacks, and queries with no eligible window (answered
+    widened, both sides)."""
     same = none = fallbacks = certified = 0
     worst = 0.0
     for i, query in enumerate(queries):
@@ -1034,7 +1042,8 @@ def index_verify(
             same += want is None and got is None
             none += want is None
             continue
-        same += got.frame == want.frame
+        same += got.frame == want.frame and got.widened == want.widened
+        none += want.widened
         worst = max(worst, (got.cost - want.cost) / max(abs(want.cost), 1e-12))
     n = len(queries)
     return {"queries": n, "agreement": same / max(n, 1), "worst_excess": worst,

@@ -72,6 +72,10 @@ class ResultPublic(BaseModel):
     next_frame: float = Field(description="where the following segment continues")
     playback_rate: float
     cost: CostPublic
+    widened: bool = Field(False, description="true when no window was within the frequency "
+                          "ratio cap (1.5): this is the least-cost window without that filter")
+    widened_ratio: float | None = Field(None, description="when widened: max(f_query / f_target, "
+                                        "f_target / f_query) of this window, the ratio it needed")
 
 
 class QueryPublic(BaseModel):

@@ -160,8 +160,10 @@ def _query(pending: Pending, emb: Embedding):
 def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results) -> dict:
     loaded, opts = pending.loaded, pending.opts
     if not results:
-        raise MatchRequestError("no_match", f"no window of {opts.database!r} is within the "
-                                "frequency ratio of this query")
+        # (no window within the frequency ratio is answered widened: empty only when the
+        # database has no window that ends inside its clip)
+        raise MatchRequestError("no_match", f"the database {opts.database!r} has no window "
+                                "to play in this mode (every clip is shorter than one)")
     state.metrics.labelled(state.metrics.cost, opts.database).observe(results[0].cost["total"])
     best = results[0]
     session = pending.session
@@ -174,7 +176,9 @@ def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results
         "results": [{"clip": r.clip, "clip_index": r.clip_index, "frame": float(r.frame),
                      "frames": np.asarray(r.frames, dtype=np.float64).round(4).tolist(),
                      "next_frame": float(r.next_frame), "playback_rate": float(r.playback_rate),
-                     "cost": {k: float(v) for k, v in r.cost.items()}} for r in results],
+                     "cost": {k: float(v) for k, v in r.cost.items()},
+                     "widened": bool(r.widened), "widened_ratio": r.widened_ratio}
+                    for r in results],
         "query": {"phase": float(emb.phase_now), "frequency": float(query.frequency),
                   "code": int(emb.code), "cycle_frames": float(query.frames)},
         "continuation": token,
