@@ -11,9 +11,9 @@ import pytest
 
 from phasematch.cli import main
 from phasematch.evaluation.cadence import footfall_frequency
-from phasematch.motion.skeleton import leg_length
 from phasematch.evaluation.evaluate import check_thresholds, circular_difference, evaluate
 from phasematch.motion import compute_features, detect
+from phasematch.motion.skeleton import leg_length
 from phasematch.motion.synthetic import generate_clip, write_dataset
 
 
@@ -61,7 +61,7 @@ def evaluated(tiny_bundle, synth_dirs, held_out, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval") / "report.json"
     rc = main(["evaluate", str(tiny_bundle), "--queries", str(held_out), "--json", str(out),
                "--database-truth", str(synth_dirs["biped"]), "--database-truth", str(synth_dirs["quadruped"]),
-               "--min-label-accuracy", "0", "--max-clip-share", "1", "--no-progress"])
+               "--min-label-accuracy", "0", "--max-clip-share", "1", "--no-progress", "--online"])
     return rc, json.loads(out.read_text())
 
 
@@ -86,6 +86,16 @@ def test_evaluate_reports_every_metric(evaluated):
         s = entry["smoothness"]
         assert {"jump", "jump_no_inertialization", "motion_elsewhere", "ratio"} <= set(s)
         assert s["transitions"] > 0 and s["motion_elsewhere"] > 0
+        for mode in ("scaled", "online"):  # footfalls from the motion, offline and online
+            steps = entry[mode]["footfalls"]["all"]
+            assert steps["clips"] == 2 and 0 <= steps["cadence_hit"] <= 1
+            assert 0 <= steps["offset_median"] <= 0.5 and steps["footfalls"] > 0
+        assert entry["replayed"] == {"scaled": 2, "unscaled": 2, "online": 2}
+    tables = report["tables"]
+    assert set(tables["avgpose_error"]) == set(tables["manifold_overlap"]) == {"biped", "quad"}
+    for name, t1 in tables["avgpose_error"].items():
+        assert t1["frames"] > 0 and 0 < t1["median_cm"] and np.isfinite(t1["mean_cm"])
+        assert 0 <= tables["manifold_overlap"][name]["overlap"] <= 1
     label = report["databases"]["biped"]["scaled"]["label_retrieval"]
     assert label["label_source"] == "ground-truth gait per frame"
     assert label["frames"] > 0 and 0 <= label["accuracy"] <= 1
@@ -157,3 +167,39 @@ def test_phase_plot_shows_cyclic_gaits_first():
     # one clip per label, walk and run first, then the other labels, then the remaining clips
     assert order[:4] == [2, 4, 0, 6]
     assert sorted(order) == [0, 2, 3, 4, 5, 6]
+
+
+def test_table_1_is_the_mean_joint_distance_and_table_2_the_share_of_shared_codes(tiny_bundle):
+    """Against known answers: an average-pose network off by (3, 4, 0) cm on every joint has
+    a 5 cm error; codes used by the other character count, the others do not."""
+    from phasematch.engine import Engine
+    from phasematch.evaluation.tables import avgpose_error, manifold_overlap
+    from phasematch.motion import Motion, compute_features
+
+    engine = Engine(tiny_bundle)
+    ch, db = engine.character("quad"), engine.database("quad")
+
+    class Offset:  # the clip's own local positions, shifted: stands in for the network
+        def __init__(self):
+            self.calls = []
+
+        def predict(self, manifold):
+            clip, start = self.calls.pop(0)
+            n = len(manifold)
+            m = Motion(ch.skeleton, clip.fps, np.asarray(db.rotations[start:start + n], np.float64),
+                       np.asarray(db.translations[start:start + n], np.float64))
+            local = compute_features(m.global_positions(), ch.info, ch.skeleton.parents,
+                                     clip.fps).local_positions.astype(np.float64)
+            return (local + np.array([3.0, 4.0, 0.0])).reshape(n, -1)
+
+    fake = Offset()
+    fake.calls = [(c, int(s)) for c, s in zip(db.clips, db.clip_starts)]
+    ch.avgpose = fake
+    t1 = avgpose_error(engine, "quad", batch=10**9)
+    assert t1["mean_cm"] == pytest.approx(5.0) and t1["frames"] == sum(c.frames for c in db.clips)
+
+    engine.databases["biped"].embedding["code"] = np.array([0, 0, 1, 2])
+    engine.databases["quad"].embedding["code"] = np.array([1, 3, 3, 3, 2])
+    t2 = manifold_overlap(engine)
+    assert t2["biped"] == {"overlap": 0.5, "codes_used": 3, "codes_shared": 2, "frames": 4}
+    assert t2["quad"] == {"overlap": 0.4, "codes_used": 3, "codes_shared": 2, "frames": 5}

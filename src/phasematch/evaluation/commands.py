@@ -16,7 +16,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     report = evaluate(args.bundle, args.queries, source_character=args.source_character,
                       max_clips=args.max_clips, database_truth=args.database_truth,
                       halflife=args.halflife, compare_unscaled=not args.no_unscaled,
-                      progress=not args.no_progress)
+                      online=args.online or args.online_only, offline=not args.online_only,
+                      tables=not args.no_tables, progress=not args.no_progress)
     checks = check_thresholds(report, min_label_accuracy=args.min_label_accuracy,
                               min_speed_spearman=args.min_speed_spearman,
                               max_cadence_error=args.max_cadence_error,
@@ -68,6 +69,13 @@ def register(sub) -> None:
                    help="inertialization half-life of the replay (default 0.1 s)")
     p.add_argument("--no-unscaled", action="store_true",
                    help="skip the comparison replays without frequency scaling (halves the time)")
+    p.add_argument("--online", action="store_true",
+                   help="also replay through the server's path (each query the last second of "
+                        "source frames, as a client posts it): the \"online\" column")
+    p.add_argument("--online-only", action="store_true",
+                   help="only the server's path (no offline replays)")
+    p.add_argument("--no-tables", action="store_true",
+                   help="skip the paper's Table 1 (average-pose error) and Table 2 (overlap)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--min-label-accuracy", type=float, metavar="X",
                    help="fail (exit 3) when label retrieval on the source's own database is below X")

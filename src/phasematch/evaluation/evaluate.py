@@ -22,7 +22,16 @@ comparison, without it. Per database the report has:
   offset (the circular mean of the differences) between the two characters' phase zeros;
 - smoothness: mean joint-position jump (global positions of the output) at segment
   transitions with inertialization (default half-life) and without (half-life 0),
-  against the mean per-frame joint motion elsewhere.
+  against the mean per-frame joint motion elsewhere;
+- footfalls from the motion (`footfalls`), per content label (walks and runs apart):
+  the share of clips whose played target's strike rate (one hind foot, strike to strike)
+  is within 10% of the source's (one foot), a target that does not step a miss; the
+  footfall timing offset in source steps (median per clip, then over clips).
+
+Modes: "scaled" (offline, frequency scaling), "unscaled" (offline, fixed windows) and,
+with online=True, "online": the server's own path (each query the last second of source
+frames, embedded at its centre and extrapolated, `EngineMatcher(online=True)`).
+The paper's tables (`tables`): the average-pose network's error and the manifold overlap.
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from phasematch.evaluation.cadence import cadence_track
+from phasematch.evaluation.footfalls import cadence_hit, clip_footfalls, footfall_offsets
 from phasematch.motion.skeleton import leg_length
 
 NO_LABEL = None
@@ -97,6 +107,7 @@ class QueryClip:
     labels: list  # (F,) label per frame (content label or ground-truth gait), None where unknown
     content: str | None  # the file name's content label (dataset-N_... names only)
     truth_phase: np.ndarray | None  # (F,) cycles, ground truth resampled to fps
+    steps: dict | None = None  # footfalls.clip_footfalls of the clip's motion
 
     @property
     def n_frames(self) -> int:
@@ -145,7 +156,8 @@ def load_query(engine, path: Path, source: str | None) -> QueryClip:
         labels = [None if g == "transition" else g for g in _truth_at(truth["gait"], n, ch.fps, truth["fps"])]
         truth_phase = np.array(_truth_at(truth["phase"], n, ch.fps, truth["fps"]), dtype=np.float64)
     return QueryClip(path.stem, path, source, ch.fps, positions, feats.root_speed, cadence, labels,
-                     content, truth_phase)
+                     content, truth_phase,
+                     clip_footfalls(feats, ch.info, leg_length(ch.skeleton, ch.info)))
 
 
 class DatabaseTruth:
@@ -215,6 +227,7 @@ class Played:
     positions: np.ndarray  # (F, J, 3) output global positions
     cadence: list = field(default_factory=list)
     smooth: dict | None = None
+    steps: dict | None = None  # footfalls.clip_footfalls of the output motion
 
 
 def _shared_matcher(engine, source: str, target: str, positions: np.ndarray, fps: float,
@@ -243,13 +256,20 @@ def play_segments(target_db, clip_frames: dict, segments: list, n_frames: int, f
 
 
 def replay(engine, query: QueryClip, target: str, embedding: dict, *, scaled: bool,
-           halflife: float, smoothness: bool) -> Played:
-    from phasematch.clients.replay import run_replay, target_from_engine
+           halflife: float, smoothness: bool, online: bool = False) -> Played:
+    """online: the server's path (the last second of source frames per query) instead of
+    the offline Algorithm 1 over the clip's centred embeddings."""
+    from phasematch.clients.replay import EngineMatcher, run_replay, target_from_engine
     from phasematch.motion import compute_features
 
     db = engine.database(target)
     tdb, clip_frames = target_from_engine(engine, target)
-    matcher = _shared_matcher(engine, query.character, target, query.positions, query.fps, embedding, scaled)
+    if online:
+        matcher = EngineMatcher(engine, query.character, target, query.positions, query.fps,
+                                online=True, frequency_scaling=scaled)
+    else:
+        matcher = _shared_matcher(engine, query.character, target, query.positions, query.fps,
+                                  embedding, scaled)
     motion, segments = run_replay(matcher, tdb, clip_frames, query.n_frames, query.fps, halflife=halflife)
     clips, frames = [], []
     for seg in segments:
@@ -264,6 +284,7 @@ def replay(engine, query: QueryClip, target: str, embedding: dict, *, scaled: bo
     feats = compute_features(played.positions, ch.info, ch.skeleton.parents, query.fps)
     played.cadence = cadence_track(feats.foot_heights, feats.foot_speeds, query.fps,
                                    size=leg_length(ch.skeleton, ch.info))
+    played.steps = clip_footfalls(feats, ch.info, leg_length(ch.skeleton, ch.info))
     if smoothness:
         transitions = [s.source_frame for s in segments[1:]]
         hard = play_segments(tdb, clip_frames, segments, query.n_frames, query.fps, 0.0)
@@ -405,6 +426,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
                         "reason": "no synthetic query with ground truth and database truth "
                                   "(pass --database-truth DIR)"}
 
+    out["footfalls"] = footfall_metrics(items)
+
     # cost terms of the matched segments
     segs = [s for _, p in items for s in p.segments]
     out["cost"] = {k: _r(np.median([s.cost.get(k, 0.0) for s in segs])) if segs else None
@@ -414,6 +437,40 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
     out["cost"]["widened_segments"] = sum(bool(getattr(s, "widened", False)) for s in segs)
     rates = [s.playback_rate for s in segs]
     out["cost"]["median_playback_rate"] = _r(np.median(rates)) if rates else None
+    return out
+
+
+def footfall_metrics(items: list[tuple[QueryClip, Played]]) -> dict:
+    """Per content label (and "all"): strike-rate agreement and footfall timing offset
+    (module footfalls), over the clips whose source steps."""
+    groups: dict = {}
+    for q, p in items:
+        if q.steps is None or p.steps is None:
+            continue
+        hit = cadence_hit(q.steps["rate"], p.steps["rate"])
+        offsets = footfall_offsets(q.steps["footfalls"], p.steps["footfalls"])
+        for label in {"all", q.content or "all"}:
+            g = groups.setdefault(label, {"hits": [], "ratios": [], "medians": [], "offsets": [],
+                                          "not_stepping": 0})
+            if hit is not None:
+                g["hits"].append(hit)
+                if p.steps["rate"] is None:
+                    g["not_stepping"] += 1
+                else:
+                    g["ratios"].append(p.steps["rate"] / q.steps["rate"])
+            if len(offsets):
+                g["medians"].append(float(np.median(offsets)))
+                g["offsets"].append(offsets)
+    out = {}
+    for label, g in sorted(groups.items()):
+        pooled = np.concatenate(g["offsets"]) if g["offsets"] else np.zeros(0)
+        out[label] = {
+            "cadence_hit": _r(np.mean(g["hits"])) if g["hits"] else None,
+            "clips": len(g["hits"]), "target_not_stepping": g["not_stepping"],
+            "median_rate_ratio": _r(np.median(g["ratios"])) if g["ratios"] else None,
+            "offset_median": _r(np.median(g["medians"])) if g["medians"] else None,
+            "offset_pooled_median": _r(np.median(pooled)) if len(pooled) else None,
+            "offset_clips": len(g["medians"]), "footfalls": len(pooled)}
     return out
 
 
@@ -437,8 +494,11 @@ def smoothness_metrics(items: list[tuple[QueryClip, Played]], halflife: float) -
 
 def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str | None = None,
              max_clips: int | None = None, database_truth: list | None = None,
-             halflife: float = 0.1, compare_unscaled: bool = True, progress: bool = False,
+             halflife: float = 0.1, compare_unscaled: bool = True, online: bool = False,
+             offline: bool = True, tables: bool = True, progress: bool = False,
              log=lambda m: print(m, file=sys.stderr)) -> dict:
+    """online: also the server's path ("online" mode); offline=False leaves out the offline
+    modes (then online is implied); tables: the paper's Table 1 and Table 2."""
     from phasematch.engine import Engine
     from phasematch.motion import BVHError, SkeletonError
 
@@ -463,7 +523,15 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
     if not clips:
         raise ValueError(f"{folder}: no usable query clip ({'; '.join(warnings)})")
     sources = sorted({q.character for q in clips})
-    modes = [True, False] if compare_unscaled else [True]
+    # mode name -> (frequency scaling, online)
+    modes = {"scaled": (True, False), "unscaled": (False, False), "online": (True, True)}
+    if not offline:
+        online, compare_unscaled = True, False
+        del modes["scaled"]
+    if not compare_unscaled:
+        del modes["unscaled"]
+    if not online:
+        del modes["online"]
 
     overlap: dict[str, list[str]] = {}
     truths: dict[str, DatabaseTruth | None] = {}
@@ -486,12 +554,12 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         from tqdm import tqdm
         steps = tqdm(clips, desc="evaluate", unit="clip", file=sys.stderr, mininterval=1.0)
     for q in steps:
-        emb = engine.embed_clip_frames(q.character, q.positions)
+        emb = engine.embed_clip_frames(q.character, q.positions) if offline else None
         for name in engine.databases:
-            for scaled in modes:
+            for mode, (scaled, on) in modes.items():
                 played = replay(engine, q, name, emb, scaled=scaled, halflife=halflife,
-                                smoothness=scaled)
-                results[(name, scaled)].append((q, played))
+                                smoothness=mode == "scaled", online=on)
+                results[(name, mode)].append((q, played))
 
     report: dict = {
         "bundle": str(bundle), "bundle_hash": engine.version, "queries": str(folder),
@@ -503,19 +571,30 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
     for name in engine.databases:
         relation = "same" if name in sources else "cross"
         entry = {"relation": relation, "fps": engine.database(name).fps,
-                 "replayed": {("scaled" if s else "unscaled"): len(results[(name, s)]) for s in modes},
+                 "replayed": {m: len(results[(name, m)]) for m in modes},
                  "clips": len(engine.database(name).clips),
                  "database_truth": bool(truths[name] and truths[name].available)}
-        for scaled in modes:
-            entry["scaled" if scaled else "unscaled"] = mode_metrics(
-                engine, name, relation, results[(name, scaled)], truths[name], set(overlap.get(name, [])))
-        entry["smoothness"] = smoothness_metrics(results[(name, True)], halflife)
+        for mode in modes:
+            entry[mode] = mode_metrics(engine, name, relation, results[(name, mode)], truths[name],
+                                       set(overlap.get(name, [])))
+        if "scaled" in modes:
+            entry["smoothness"] = smoothness_metrics(results[(name, "scaled")], halflife)
         report["databases"][name] = entry
+    if tables:
+        from phasematch.evaluation.tables import avgpose_error, manifold_overlap
+
+        report["tables"] = {"avgpose_error": {n: avgpose_error(engine, n) for n in engine.databases},
+                            "manifold_overlap": manifold_overlap(engine)}
     report["seconds"] = _r(time.perf_counter() - started, 1)
     return report
 
 
 # ---------------------------------------------------------------- thresholds and table
+
+
+def _main(entry: dict) -> dict:
+    """The mode thresholds apply to: offline with frequency scaling, else the online path."""
+    return entry["scaled"] if "scaled" in entry else entry["online"]
 
 
 def check_thresholds(report: dict, *, min_label_accuracy: float | None = None,
@@ -535,13 +614,13 @@ def check_thresholds(report: dict, *, min_label_accuracy: float | None = None,
     cross = [n for n, e in dbs.items() if e["relation"] == "cross"]
     specs = [
         ("--min-label-accuracy", min_label_accuracy, same,
-         lambda e: e["scaled"]["label_retrieval"]["accuracy"], lambda v, t: v >= t, "label accuracy"),
+         lambda e: _main(e)["label_retrieval"]["accuracy"], lambda v, t: v >= t, "label accuracy"),
         ("--min-speed-spearman", min_speed_spearman, cross,
-         lambda e: e["scaled"]["speed"]["spearman"], lambda v, t: v >= t, "speed Spearman"),
+         lambda e: _main(e)["speed"]["spearman"], lambda v, t: v >= t, "speed Spearman"),
         ("--max-cadence-error", max_cadence_error, cross,
-         lambda e: e["scaled"]["cadence"]["error"], lambda v, t: v <= t, "|median cadence ratio - 1|"),
+         lambda e: _main(e)["cadence"]["error"], lambda v, t: v <= t, "|median cadence ratio - 1|"),
         ("--max-clip-share", max_clip_share, cross,
-         lambda e: e["scaled"]["gait"]["top_clip_share"], lambda v, t: v <= t, "top clip share"),
+         lambda e: _main(e)["gait"]["top_clip_share"], lambda v, t: v <= t, "top clip share"),
     ]
     for flag, limit, names, get, ok_fn, what in specs:
         if limit is None:
@@ -562,10 +641,11 @@ def _f(x, fmt="{:.3f}") -> str:
 def markdown(report: dict) -> str:
     cols = []
     for name, e in report["databases"].items():
-        for mode in ("scaled", "unscaled"):
+        for mode in ("scaled", "unscaled", "online"):
             if mode in e:
-                cols.append((name, e["relation"], mode, e[mode], e["smoothness"]))
-    head = "| metric | " + " | ".join(f"{n} ({rel}, {'scaled' if m == 'scaled' else 'no scaling'})"
+                cols.append((name, e["relation"], mode, e[mode], e.get("smoothness")))
+    names = {"scaled": "scaled", "unscaled": "no scaling", "online": "online, scaled"}
+    head = "| metric | " + " | ".join(f"{n} ({rel}, {names[m]})"
                                       for n, rel, m, _, _ in cols) + " |"
     rows = [head, "|---|" + "---|" * len(cols)]
 
@@ -582,11 +662,21 @@ def markdown(report: dict) -> str:
     row("run: target speed / Spearman", lambda m, s, mode:
         f"{_f(m['gait']['run_target_speed'], '{:.1f}')} / {_f(m['gait']['run_spearman'])}")
     row("top source clip share", lambda m, s, mode: _f(m["gait"]["top_clip_share"]))
+    labels = sorted({k for _, _, _, m, _ in cols for k in m.get("footfalls", {})} - {"all"})
+    for label in [*labels, "all"]:
+        def steps(m, s, mode, label=label):
+            g = m.get("footfalls", {}).get(label)
+            return "-" if g is None else (
+                f"{_f(g['cadence_hit'], '{:.0%}')} of {g['clips']} "
+                f"(x{_f(g['median_rate_ratio'], '{:.2f}')}, {g['target_not_stepping']} still) / "
+                f"{_f(g['offset_median'], '{:.2f}')}")
+        row(f"{label}: strike rate within 10% (median ratio) / footfall offset, steps", steps)
     row("phase error, cycles (raw / aligned)", lambda m, s, mode:
         f"{_f(m['phase']['median_error'])} / {_f(m['phase']['median_error_aligned'])}")
     row("median cost (phase / pose / freq / speed)", lambda m, s, mode:
         f"{_f(m['cost']['phase'])} / {_f(m['cost']['pose'])} / {_f(m['cost']['frequency'])} / "
         f"{_f(m['cost']['speed'])}")
+    row("widened segments", lambda m, s, mode: str(m["cost"].get("widened_segments", 0)))
     row("transition jump / elsewhere (inertialized)", lambda m, s, mode: "" if mode != "scaled" else
         f"{_f(s['jump'], '{:.2f}')} / {_f(s['motion_elsewhere'], '{:.2f}')} (x{_f(s['ratio'], '{:.2f}')})")
     row("transition jump, no inertialization", lambda m, s, mode: "" if mode != "scaled" else
@@ -595,8 +685,20 @@ def markdown(report: dict) -> str:
              f"{', '.join(report['source_characters'])} from {report['queries']}, "
              f"bundle {report['bundle_hash'][:12]}, {report['seconds']} s")
     lines = [title, "", *rows]
+    tables = report.get("tables")
+    if tables:
+        lines += ["", "| paper's tables | " + " | ".join(tables["avgpose_error"]) + " |",
+                  "|---|" + "---|" * len(tables["avgpose_error"]),
+                  "| Table 1: average-pose error, mean (median) cm per frame | " + " | ".join(
+                      f"{v['mean_cm']:.2f} ({v['median_cm']:.2f})"
+                      for v in tables["avgpose_error"].values()) + " |",
+                  "| Table 2: manifold overlap (codes shared of used) | " + " | ".join(
+                      f"{tables['manifold_overlap'][n]['overlap']:.1%} "
+                      f"({tables['manifold_overlap'][n]['codes_shared']} of "
+                      f"{tables['manifold_overlap'][n]['codes_used']})"
+                      for n in tables["avgpose_error"]) + " |"]
     for name, e in report["databases"].items():
-        per = e["scaled"]["gait"]["per_label"]
+        per = e[cols[0][2]]["gait"]["per_label"] if cols else {}
         if per:
             lines.append("")
             lines.append(f"{name}, per label (scaled): " + "; ".join(

@@ -1,0 +1,80 @@
+"""Footfalls from the motion (evaluation.footfalls) on synthetic gaits with known cadence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from phasematch.evaluation.footfalls import (
+    cadence_hit,
+    clip_footfalls,
+    footfall_offsets,
+    stepping_feet,
+)
+from phasematch.motion import compute_features, detect
+from phasematch.motion.skeleton import leg_length
+from phasematch.motion.synthetic import generate_clip
+
+
+def footfalls(character: str, gait: str, *, seed: int = 3, cadence: dict | None = None,
+              frames: slice = slice(None)):
+    motion, truth = generate_clip(character, [gait], seed=seed, segment_seconds=8,
+                                  cadence=cadence)
+    info = detect(motion)
+    positions = motion.global_positions()[frames]
+    feats = compute_features(positions, info, motion.skeleton.parents, motion.fps)
+    found = clip_footfalls(feats, info, leg_length(motion.skeleton, info))
+    return found, float(np.median(truth["frequency"])), motion, info, feats
+
+
+@pytest.mark.parametrize(("character", "gait"), [("biped", "walk"), ("biped", "run"),
+                                                  ("quadruped", "walk"), ("quadruped", "trot")])
+def test_the_strike_rate_is_the_stride_frequency(character, gait):
+    found, frequency, *_ = footfalls(character, gait)
+    assert found["rate"] == pytest.approx(frequency, rel=0.02)
+    # two feet: one footfall per step, two per stride
+    assert len(found["footfalls"]) / 8.0 == pytest.approx(2 * frequency, rel=0.25)
+
+
+def test_a_quadruped_counts_its_hind_feet():
+    *_, motion, info, feats = footfalls("quadruped", "walk")
+    one, pair = stepping_feet(feats.local_positions, info)
+    assert [motion.skeleton.names[info.feet[f]] for f in pair] == ["LeftFoot", "RightFoot"]
+    assert pair[0] == one
+
+
+def test_a_target_stepping_in_time_is_in_time_and_one_at_1_5_times_the_rate_is_not():
+    source, *_ = footfalls("biped", "walk")
+    same, *_ = footfalls("biped", "walk")
+    assert cadence_hit(source["rate"], same["rate"])
+    assert np.median(footfall_offsets(source["footfalls"], same["footfalls"])) < 0.02
+    fast, *_ = footfalls("biped", "walk", cadence={"walk": 1.5 * 0.9})
+    assert fast["rate"] == pytest.approx(1.5 * source["rate"], rel=0.03)
+    assert cadence_hit(source["rate"], fast["rate"]) is False
+    assert np.median(footfall_offsets(source["footfalls"], fast["footfalls"])) > 0.1
+
+
+def test_a_dog_walking_at_the_humans_stride_rate_is_a_cadence_hit():
+    human, *_ = footfalls("biped", "walk")
+    dog, *_ = footfalls("quadruped", "walk", cadence={"walk": 0.9})  # same seed: same factor
+    assert cadence_hit(human["rate"], dog["rate"])
+
+
+@pytest.mark.parametrize(("shift_steps", "want"), [(0.25, 0.25), (0.5, 0.5)])
+def test_the_offset_is_the_time_shift_in_steps(shift_steps, want):
+    """The same walk played late by a fraction of a step is off by that fraction."""
+    _, f, motion, *_ = footfalls("biped", "walk")
+    shift = round(shift_steps * motion.fps / (2 * f))  # frames
+    late, *_ = footfalls("biped", "walk", frames=slice(None, -shift))
+    early_source, *_ = footfalls("biped", "walk", frames=slice(shift, None))
+    offsets = footfall_offsets(early_source["footfalls"], late["footfalls"])
+    assert np.median(offsets) == pytest.approx(want, abs=0.06)
+
+
+def test_a_target_that_does_not_step_is_a_miss_at_half_a_step():
+    source, *_ = footfalls("biped", "walk")
+    idle, *_ = footfalls("quadruped", "idle")
+    assert idle["rate"] is None and len(idle["footfalls"]) == 0
+    assert cadence_hit(source["rate"], idle["rate"]) is False
+    assert np.all(footfall_offsets(source["footfalls"], idle["footfalls"]) == 0.5)
+    assert cadence_hit(None, source["rate"]) is None  # a source that does not step: not counted
