@@ -563,3 +563,101 @@ def test_every_inverted_list_holds_its_ids_ascending(synth, tmp_path):
                 if n > 1:
                     ids = faiss.rev_swig_ptr(inv.get_ids(lst), n)
                     assert np.all(np.diff(ids) > 0), f"list {lst} of a {mi.scaled} index"
+
+
+@pytest.fixture(scope="module")
+def synth_bounded(synth):
+    """The synthetic database's index with a bounded pose term: 4.0 is below the pose cost
+    of most random start poses (about 2 * 63 * lambda1), so the bound often decides."""
+    s, db, _ = synth
+    return s, db, build_index(db, MatchConfig(max_pose_cost=4.0))
+
+
+@pytest.mark.parametrize("exact", [True, False], ids=["exact", "server"])
+def test_a_bounded_pose_term_keeps_the_index_equal_to_the_oracle(synth, synth_bounded, exact):
+    s, db, index = synth_bounded
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 80, fps=30.0, seed=31)
+    config = MatchConfig(max_pose_cost=4.0)
+    moved = 0
+    for q, pose in zip(queries, poses):
+        want = oracle_search(db, q, pose, config)
+        plain = oracle_search(db, q, pose, config, screen=False)
+        assert plain.frame == want.frame and plain.cost == pytest.approx(want.cost)
+        assert want.pose_cost <= 4.0
+        got = index_search(index, q, pose, exact=exact)
+        assert got.frame == want.frame and got.cost == pytest.approx(want.cost, rel=1e-9)
+        moved += want.frame != oracle_search(db, q, pose).frame
+    assert moved >= 10  # the bound changes answers: the test can tell
+    many = index_search_many(index, queries[:20], poses[:20])
+    assert [m.frame for m in many] == [oracle_search(db, q, p, config).frame
+                                       for q, p in zip(queries[:20], poses[:20])]
+
+
+def test_a_bounded_pose_term_costs_each_window_at_most_the_bound(synth):
+    s, db, _ = synth
+    q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=9)
+    free = cost_terms(q[0], poses[0], db.cycle.vectors[:500], db.pose[:500], db.frequency[:500],
+                      MatchConfig())[1]
+    cap = float(np.median(free))
+    bounded = cost_terms(q[0], poses[0], db.cycle.vectors[:500], db.pose[:500],
+                         db.frequency[:500], MatchConfig(max_pose_cost=cap))[1]
+    np.testing.assert_array_equal(bounded, np.minimum(free, cap))
+    assert (free > cap).any() and (free < cap).any()
+    with pytest.raises(ValueError, match="max_pose_cost"):
+        MatchConfig(max_pose_cost=-1.0)
+
+
+def _idle_and_walk_database(fps: float = 30.0):
+    """A lying clip (near-zero amplitude, one pose far from every walking pose) and walking
+    clips (one code at 1 Hz, poses that follow the phase), as the real dog database has."""
+    rng = np.random.default_rng(4)
+    walk_amp = rng.normal(size=(10, 2)) / np.sqrt(2)
+    n, clips = 400, 4
+    phase = np.concatenate([np.zeros(n)] + [(rng.uniform() + np.arange(n) / fps) % 1.0
+                                           for _ in range(clips)])
+    amplitude = np.concatenate([np.full((n, 10, 2), 0.02)] + [np.broadcast_to(walk_amp, (n, 10, 2))
+                                                             for _ in range(clips)])
+    # the lying clip reads a frequency within the walk's ratio, as the real lying dog's does
+    frequency = np.concatenate([np.full(n, 1.2)] + [np.full(n, 1.0)] * clips)
+    pose_axes = rng.normal(size=(4, 63))
+    a = 2 * np.pi * phase[n:]
+    walking = np.stack([np.cos(a), np.sin(a), np.cos(2 * a), np.sin(2 * a)], 1) @ pose_axes
+    lying = np.full((n, 63), 6.0) + 0.05 * rng.normal(size=(n, 63))
+    pose = np.concatenate([lying, walking]).astype(np.float32)
+    starts = np.arange(clips + 1) * n
+    db = build_database(manifold_point(phase, amplitude), frequency, pose, starts,
+                        np.full(clips + 1, n), fps)
+    return db, walk_amp
+
+
+def _stream(index, db, walk_amp, fps: float = 30.0, idle_s: float = 2.0, walk_s: float = 4.0):
+    """The replay loop on the matching layer: a source idle for idle_s then walking at 1 Hz;
+    each query at the frame where the last segment ended, with the start pose of the
+    database frame after it (the first without one). (source frame, clip) per segment."""
+    n_idle, n = int(idle_s * fps), int((idle_s + walk_s) * fps)
+    walk = np.arange(n) >= n_idle
+    phase = np.where(walk, (np.arange(n) - n_idle) / fps, 0.0) % 1.0
+    amplitude = np.where(walk[:, None, None], walk_amp[None], 0.02)
+    frequency = np.full(n, 1.0)
+    out, frame, pose = [], 0, None
+    while frame < n:
+        q = query_from_sequence(phase, frequency, amplitude, fps, frame)
+        m = index_search(index, q, pose)
+        out.append((frame, int(np.searchsorted(db.clip_starts, m.frame, side="right") - 1)))
+        nxt = min(int(round(m.frame + len(m.frames) * m.rate)), len(db.pose) - 1)
+        pose, frame = db.pose[nxt], frame + len(m.frames)
+    return out, n_idle
+
+
+def test_a_stream_that_starts_idle_reaches_a_walking_clip_within_one_cycle_of_the_walk():
+    """The start-pose trap: with the paper's unbounded pose term the lying clip's pose keeps
+    the stream in it after the source walks; with the bound it leaves within one cycle."""
+    db, walk_amp = _idle_and_walk_database()
+    trapped, n_idle = _stream(build_index(db, MatchConfig()), db, walk_amp)
+    assert trapped[0][1] == 0  # idle source: the lying clip
+    assert all(clip == 0 for _, clip in trapped)  # the paper's cost never leaves it
+    freed, n_idle = _stream(build_index(db, MatchConfig(max_pose_cost=2.0)), db, walk_amp)
+    assert freed[0][1] == 0
+    first_walk = min(f for f, clip in freed if clip > 0)
+    assert n_idle <= first_walk <= n_idle + 30  # one cycle at 1 Hz, 30 fps
+    assert all(clip > 0 for f, clip in freed if f >= first_walk)  # and it stays walking

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 
@@ -43,6 +44,13 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
 
 
 COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")
+# The product's cost where build is not told otherwise (reindex keeps its source bundle's):
+# the gait-aware speed term, its weight chosen on a development split of the human clips,
+# and the bounded start-pose term, which keeps a stream from being trapped in the clip it
+# started in (docs/benchmarks.md has the evidence).  --lambda-speed 0 --max-pose-cost none
+# is the paper's cost exactly.
+DEFAULT_LAMBDA_SPEED = 90.0
+DEFAULT_MAX_POSE_COST = 2.0
 
 
 def _cost_value(field: str, owner: str = "MatchConfig"):
@@ -61,6 +69,13 @@ def _cost_value(field: str, owner: str = "MatchConfig"):
     return parse
 
 
+def _pose_bound(text: str) -> float:
+    """--max-pose-cost: a number >= 0, or none (inf: unbounded, the paper's term)."""
+    if text.strip().lower() in ("none", "inf"):
+        return math.inf
+    return _cost_value("max_pose_cost")(text)
+
+
 def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group("matching cost (docs/configuration.md)",
                              f"Each defaults to {default}. The pose and speed weights are baked "
@@ -74,7 +89,12 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
                         "never candidates (paper: 1.5)")
     g.add_argument("--lambda-speed", type=_cost_value("speed_weight", "WindowConfig"),
                    metavar="W", help="weight of the body-speed term lambda_speed (s_i - s_k)^2, "
-                   "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off")
+                   "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off "
+                   f"(build's default {DEFAULT_LAMBDA_SPEED:g})")
+    g.add_argument("--max-pose-cost", type=_pose_bound, metavar="C|none",
+                   help="bound of the start-pose term, min(lambda1 |J_start - J_k|^2, C): a "
+                   "start pose far from every other clip's cannot trap a stream in its clip; "
+                   f"not in the paper: none, unbounded (build's default {DEFAULT_MAX_POSE_COST:g})")
 
 
 def _config(cls, base: dict | None, changes: dict):
@@ -86,17 +106,28 @@ def _config(cls, base: dict | None, changes: dict):
 
 
 def match_config(args: argparse.Namespace, base: dict | None = None):
-    """MatchConfig from base (a bundle's, or the paper's) and the cost flags given."""
+    """MatchConfig from base (a bundle's, or the paper's with build's pose bound) and the cost
+    flags given."""
+    import dataclasses
+
     from phasematch.matching import MatchConfig
 
-    return _config(MatchConfig, base, {k: getattr(args, k, None) for k in COST_FIELDS})
+    config = _config(MatchConfig, base, {k: getattr(args, k, None) for k in COST_FIELDS})
+    bound = getattr(args, "max_pose_cost", None)
+    if bound is None:
+        bound = config.max_pose_cost if base else DEFAULT_MAX_POSE_COST
+    return dataclasses.replace(config, max_pose_cost=None if math.isinf(bound or 0) else bound)
 
 
 def window_config(args: argparse.Namespace, base: dict | None = None):
-    """WindowConfig from base (a bundle's, or the defaults) and --lambda-speed."""
+    """WindowConfig from base (a bundle's, or the defaults with build's speed weight) and
+    --lambda-speed."""
     from phasematch.matching import WindowConfig
 
-    return _config(WindowConfig, base, {"speed_weight": getattr(args, "lambda_speed", None)})
+    speed = getattr(args, "lambda_speed", None)
+    if speed is None and not base:
+        speed = DEFAULT_LAMBDA_SPEED
+    return _config(WindowConfig, base, {"speed_weight": speed})
 
 
 def training_config(args: argparse.Namespace, out: str):
@@ -211,7 +242,7 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--model", metavar="CKPT", help="reuse a trained checkpoint (no training)")
     p.add_argument("--skip-bad-files", action="store_true",
                    help="leave out BVH files that fail to load (each is reported) instead of stopping")
-    add_cost_args(p, "the paper's value")
+    add_cost_args(p, "the paper's value, but for --lambda-speed and --max-pose-cost")
     p.set_defaults(func=_build)
 
     p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")

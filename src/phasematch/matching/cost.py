@@ -1,6 +1,6 @@
 """The matching cost (DESIGN section 3) and its brute-force numpy oracle.
 
-cost_k = ||P_i - Q_k||^2 + lambda_pose ||J_start - J_k||^2
+cost_k = ||P_i - Q_k||^2 + min(lambda_pose ||J_start - J_k||^2, max_pose_cost)
          + lambda_frequency * max(f_i / f_k, f_k / f_i)
 over valid windows k with max(f_i / f_k, f_k / f_i) <= max_frequency_ratio.
 When no valid window is within that ratio, the answer is never empty: it is the least-cost
@@ -39,12 +39,24 @@ class MatchConfig:
     lambda_pose: float = 0.5  # lambda1
     lambda_frequency: float = 1.0  # lambda2
     max_frequency_ratio: float = 1.5
+    # The start-pose term's bound (None: unbounded, the paper's cost).  Unbounded, a start
+    # pose far from every other clip's (a lying dog) makes every way out of its clip dearer
+    # than staying, whatever the phase term says: the stream is trapped.  Bounded, a window
+    # pays at most max_pose_cost for leaving the pose behind, so the phase decides once it
+    # climbs by more than that.  The optimum is the better of the pose search and the
+    # pose-free search plus the bound (min over k of min(a_k, b_k) = min(min a, min b)),
+    # which keeps the index exact with the indices it has (index.py).
+    max_pose_cost: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lambda_pose", "lambda_frequency"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.max_pose_cost is not None and not (np.isfinite(self.max_pose_cost)
+                                                   and self.max_pose_cost >= 0):
+            raise ValueError(f"max_pose_cost must be a finite number >= 0 or None, got "
+                             f"{self.max_pose_cost!r}")
         # > 1: at exactly 1 only windows of the query's own frequency are eligible, and the
         # index's id range (a relative 1e-9 wide) no longer bounds the oracle's set
         if not (np.isfinite(self.max_frequency_ratio) and self.max_frequency_ratio > 1):
@@ -162,6 +174,8 @@ def cost_rows(
         pose = np.zeros_like(phase)
     else:
         pose = config.lambda_pose * _square_distances(poses, start_pose, counts)
+        if config.max_pose_cost is not None:
+            np.minimum(pose, config.max_pose_cost, out=pose)
     if scaled:
         fq = np.asarray(query_frequency, dtype=np.float64)
         if counts is not None:
@@ -280,19 +294,24 @@ def oracle_search(
         vn = v_norms[rows]
         approx = vn - 2.0 * (windows.vectors[rows] @ q32).astype(np.float64) + qq
         err = 2.0 * gam_q * np.sqrt(vn * qq) + 1e-12 * (vn + qq)
+        lo, hi = approx - err, approx + err
         if start_pose is not None:
             pn = p_norms[rows]
             pose = pn - 2.0 * (database.pose[rows] @ j32).astype(np.float64) + jj
-            approx += config.lambda_pose * pose
-            err += config.lambda_pose * (2.0 * gam_j * np.sqrt(pn * jj) + 1e-12 * (pn + jj))
+            pose *= config.lambda_pose
+            perr = config.lambda_pose * (2.0 * gam_j * np.sqrt(pn * jj) + 1e-12 * (pn + jj))
+            cap = np.inf if config.max_pose_cost is None else config.max_pose_cost
+            lo += np.minimum(pose - perr, cap)  # the bound is monotone: bounds stay bounds
+            hi += np.minimum(pose + perr, cap)
         ok = windows.valid[rows].copy()
         if query.scaled:
             f = database.frequency[rows]
             ratio = np.maximum(query.frequency / f, f / query.frequency)
-            approx += config.lambda_frequency * ratio
+            lo += config.lambda_frequency * ratio
+            hi += config.lambda_frequency * ratio
             ok &= ratio <= config.max_frequency_ratio
-        lower = np.where(ok, approx - err, np.inf)
-        upper = min(upper, float(np.min(np.where(ok, approx + err, np.inf), initial=np.inf)))
+        lower = np.where(ok, lo, np.inf)
+        upper = min(upper, float(np.min(np.where(ok, hi, np.inf), initial=np.inf)))
         pick = np.flatnonzero(lower <= upper)
         keep_rows.append(s + pick)
         keep_lower.append(lower[pick])

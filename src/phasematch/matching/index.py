@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import faiss
@@ -779,7 +779,7 @@ def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Sea
             for query, pose, row, row32 in zip(queries, poses, y, y32)]
 
 
-def index_search_many(
+def _search_many(
     index: MatchIndex,
     queries: list[Query],
     start_poses: list | np.ndarray | None = None,
@@ -873,7 +873,7 @@ def index_search_many(
     return out
 
 
-def index_search(
+def _search_one(
     index: MatchIndex,
     query: Query,
     start_pose: np.ndarray | None = None,
@@ -908,7 +908,7 @@ def index_search(
     certified (proven optimal over the whole database), fallback (oracle).
     """
     if not exact:
-        return index_search_many(index, [query], None if start_pose is None else [start_pose],
+        return _search_many(index, [query], None if start_pose is None else [start_pose],
                                  k=k, nprobe=nprobe, near=near, max_probe=max_probe,
                                  k_max=k_max, max_rounds=max_rounds,
                                  by_bound=by_bound, walk=walk,
@@ -931,6 +931,88 @@ def index_search(
     if not bounded:
         return oracle_search(index.database, query, start_pose, index.config)
     return search.match()
+
+
+def _unbounded(index: MatchIndex) -> MatchIndex:
+    """The index with the paper's unbounded pose term: what its lists and bounds are built
+    for (the same arrays; cached on the index)."""
+    inner = index.__dict__.get("_unbounded")
+    if inner is None:
+        inner = MatchIndex(index.database, replace(index.config, max_pose_cost=None), index.modes)
+        index.__dict__["_unbounded"] = inner
+    return inner
+
+
+def _needs_free(index: MatchIndex, query: Query, posed: Match | None) -> bool:
+    """Whether the pose-free optimum plus the bound could beat posed (the unbounded pose
+    optimum): not when posed costs at most the bound over the least possible rest (the
+    frequency term is at least lambda2, the phase and speed terms at least 0)."""
+    if posed is None:
+        return False
+    floor = index.config.lambda_frequency if query.scaled else 0.0
+    return posed.cost > floor + index.config.max_pose_cost
+
+
+def _bounded(index: MatchIndex, query: Query, start_pose, posed: Match, free: Match | None
+             ) -> Match:
+    """The optimum of the bounded cost: the better of the unbounded pose optimum and the
+    pose-free optimum (min over k of min(a_k, b_k) = min(min a, min b)), both costed again
+    with the bounded term by cost_rows (the oracle's arithmetic and tie-break)."""
+    if free is None or free.frame == posed.frame:
+        frames = np.array([posed.frame])
+    else:
+        frames = np.array([posed.frame, free.frame])
+    db = index.database
+    windows = db.windows(query.scaled)
+    phase, pose, freq, _ = cost_rows(query.window, query.frequency, query.scaled, start_pose,
+                                     windows.vectors[frames], db.pose[frames],
+                                     db.frequency[frames], index.config)
+    i = int(np.lexsort((frames, phase + pose + freq))[0])
+    found = _match_make(db, query, int(frames[i]), phase[i], pose[i], freq[i])
+    found.widened, found.widened_ratio = posed.widened, posed.widened_ratio
+    if found.widened:
+        f = float(db.frequency[found.frame])
+        found.widened_ratio = max(query.frequency / f, f / query.frequency)
+    return found
+
+
+def index_search(index: MatchIndex, query: Query, start_pose: np.ndarray | None = None,
+                 **search) -> Match | None:
+    """Best window through the mode's index (_search_one: exact=True by default, the proven
+    path; exact=False the server's latency path).  With a bounded pose term
+    (MatchConfig.max_pose_cost) and a start pose: the better of the pose search and, where
+    it could win, the pose-free search plus the bound, each on the unbounded index."""
+    if start_pose is None or index.config.max_pose_cost is None:
+        return _search_one(index, query, start_pose, **search)
+    inner = _unbounded(index)
+    trace = search.pop("trace", None)
+    posed = _search_one(inner, query, start_pose, trace=trace, **search)
+    if not _needs_free(index, query, posed):
+        return posed
+    free = _search_one(inner, query, None, **search)
+    if trace is not None:
+        trace["pose_bound"] = True
+    return _bounded(index, query, start_pose, posed, free)
+
+
+def index_search_many(index: MatchIndex, queries: list[Query],
+                      start_poses: list | np.ndarray | None = None, **search
+                      ) -> list[Match | None]:
+    """_search_many (index_search(exact=False) of every query, the first round's numpy work
+    done for all at once: the server's rounds), with the bounded pose term as index_search."""
+    if start_poses is None or index.config.max_pose_cost is None:
+        return _search_many(index, queries, start_poses, **search)
+    inner = _unbounded(index)
+    poses = list(start_poses)
+    found = _search_many(inner, queries, poses, **search)
+    again = [i for i, (q, p, m) in enumerate(zip(queries, poses, found))
+             if p is not None and _needs_free(index, q, m)]
+    if again:
+        kw = {k: v for k, v in search.items() if k != "traces"}
+        free = _search_many(inner, [queries[i] for i in again], None, **kw)
+        for i, m in zip(again, free):
+            found[i] = _bounded(index, queries[i], poses[i], found[i], m)
+    return found
 
 
 # ----------------------------------------------------------------------------- save / load
