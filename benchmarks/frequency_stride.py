@@ -41,7 +41,7 @@ def windows_of(engine: Engine, name: str, seconds: float) -> list[dict]:
         motion = Motion(ch.skeleton, fps, np.asarray(db.rotations[start:start + n], np.float64),
                         np.asarray(db.translations[start:start + n], np.float64))
         feats = compute_features(motion.global_positions(), ch.info, ch.skeleton.parents, fps)
-        one, pair = stepping_feet(feats.local_positions, ch.info)
+        one, _ = stepping_feet(feats.local_positions, ch.info)
         strikes = strike_times(feats.foot_heights[:, one], feats.foot_speeds[:, one], fps,
                                size=size)
         any_strike = np.sort(np.concatenate([
