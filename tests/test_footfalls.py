@@ -78,3 +78,28 @@ def test_a_target_that_does_not_step_is_a_miss_at_half_a_step():
     assert cadence_hit(source["rate"], idle["rate"]) is False
     assert np.all(footfall_offsets(source["footfalls"], idle["footfalls"]) == 0.5)
     assert cadence_hit(None, source["rate"]) is None  # a source that does not step: not counted
+
+
+@pytest.mark.parametrize(("character", "gait"), [("biped", "run"), ("quadruped", "trot")])
+def test_the_training_stride_target_is_the_gait_frequency(character, gait):
+    from phasematch.database_builder.data import stride_targets
+
+    _, frequency, motion, info, feats = footfalls(character, gait)
+    target = stride_targets(feats, info, motion.skeleton)
+    assert np.isfinite(target).mean() > 0.7  # all but before the first and after the last strike
+    assert np.nanmedian(target) == pytest.approx(frequency, rel=0.03)
+    idle = footfalls(character, "idle")
+    assert not np.isfinite(stride_targets(idle[4], idle[3], idle[2].skeleton)).any()
+
+
+def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_skips_windows_without():
+    import torch
+
+    from phasematch.database_builder.train import _stride_loss
+
+    f = torch.tensor([2.0, 1.0, 3.0], requires_grad=True)
+    loss = _stride_loss(f, np.array([1.0, np.nan, 3.0]))
+    assert loss.item() == pytest.approx(np.log(2.0) ** 2 / 2)
+    loss.backward()
+    assert f.grad[0] > 0 and f.grad[1] == 0 and f.grad[2] == 0  # down towards 1 Hz; no target
+    assert _stride_loss(f, np.full(3, np.nan)).item() == 0.0

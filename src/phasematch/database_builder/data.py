@@ -7,6 +7,7 @@ them by index arithmetic, so a batch is one fancy-indexing operation.
 
 from __future__ import annotations
 
+import itertools
 import os
 from dataclasses import dataclass, field
 
@@ -37,6 +38,9 @@ class CharacterArrays:
     pose_norm: Normalizer
     window: int  # T
     root_speed: np.ndarray = field(repr=False, default=None)  # (N,) units/s, for evaluation
+    # (N,) Hz: the stride rate the feet show around each frame (NaN where they do not step),
+    # the target of the training's stride anchor (stride_targets)
+    stride: np.ndarray = field(repr=False, default=None)
 
     @property
     def n_frames(self) -> int:
@@ -131,7 +135,26 @@ def character_arrays(data: CharacterData, *, window_seconds: float = 1.0,
         pose_norm=pose_norm,
         window=T,
         root_speed=np.concatenate([c.features.root_speed for c in data.clips]),
+        stride=np.concatenate([stride_targets(c.features, data.info, data.skeleton)
+                               for c in data.clips]),
     )
+
+
+def stride_targets(features, info, skeleton, max_seconds: float = 2.5) -> np.ndarray:
+    """(F,) Hz: per frame, 1 / the interval between the counting foot's strikes around it
+    (evaluation.footfalls: a quadruped's hind foot, a biped's foot), NaN before the first,
+    after the last and inside intervals longer than max_seconds (pauses, not strides)."""
+    from phasematch.evaluation.footfalls import stepping_feet, strike_times
+    from phasematch.motion.skeleton import leg_length
+
+    one, _ = stepping_feet(features.local_positions, info)
+    times = strike_times(features.foot_heights[:, one], features.foot_speeds[:, one],
+                         features.fps, size=leg_length(skeleton, info))
+    out = np.full(features.n_frames, np.nan)
+    for a, b in itertools.pairwise(times):
+        if b - a <= max_seconds:
+            out[int(np.ceil(a * features.fps)):int(np.floor(b * features.fps)) + 1] = 1.0 / (b - a)
+    return out
 
 
 def load_character(name: str, folder: str | os.PathLike, *, mirror: bool = True,

@@ -107,6 +107,17 @@ def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndar
     return (1 - torch.cos(2 * math.pi * d)).mean() / (2 * math.pi ** 2)
 
 
+def _stride_loss(frequency: torch.Tensor, stride: np.ndarray) -> torch.Tensor:
+    """Mean squared log ratio of f to the feet's stride rate over the windows that have one
+    (0 when none has)."""
+    keep = np.isfinite(stride)
+    if not keep.any():
+        return frequency.sum() * 0.0
+    target = torch.from_numpy(stride[keep]).float().to(frequency.device)
+    idx = torch.from_numpy(np.flatnonzero(keep)).to(frequency.device)
+    return torch.square(torch.log(frequency[idx] / target)).mean()
+
+
 @torch.no_grad()
 def evaluate(model: VQPAE, arr: CharacterArrays, pivots: np.ndarray, device: torch.device,
              batch: int = 512) -> dict[str, float]:
@@ -221,6 +232,7 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
     frame_last = {n: (prep.arrays[n].clip_starts + prep.arrays[n].clip_lengths - 1)[frame_clips[n]]
                   if cfg.model.advance_weight else None for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
+    strides = {n: prep.arrays[n].stride if cfg.model.stride_weight > 0 else None for n in names}
     share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
     steps_per_epoch = cfg.steps_per_epoch or max(
         math.ceil(len(p) / B) for p in prep.train_pivots.values())
@@ -278,6 +290,9 @@ def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> d
                         loss_n = loss_n + cfg.model.advance_weight * _advance_loss(
                             model, n, prep.arrays[n], pivots, frame_clips[n], frame_last[n],
                             out_n, device)
+                    if strides[n] is not None:
+                        loss_n = loss_n + cfg.model.stride_weight * _stride_loss(
+                            out_n.frequency, strides[n][pivots])
                     losses.append(loss_n)
                     if share_weight:
                         usages.append(model.quantizer.soft_usage(
