@@ -50,18 +50,32 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
     lift = hi - lo
     steps = lift > (1e-9 if size is None else MIN_LIFT * size)
     low, rearm = lo + STRIKE_FRACTION * lift, lo + REARM_FRACTION * lift
-    times, armed = [], False
-    for i in range(1, len(h)):
-        if not steps[i]:
-            armed = False
-        elif h[i] > rearm[i]:
-            armed = True
-        elif armed and h[i] <= low[i] and slow[i]:
-            # where the height crossed in this frame, linearly between the two frames
-            # (sub-frame timing matters at 0.1 step); else the frame the foot slowed down
-            frac = (h[i - 1] - low[i]) / (h[i - 1] - h[i]) if h[i - 1] > low[i] else 1.0
-            times.append((i - 1 + frac) / fps)
-            armed = False
+    # The state machine (armed above the rearm line, a strike at the first slow frame in
+    # the lowest fifth after it, disarmed where the foot does not step) walked from event to
+    # event, not frame to frame: the training's stride targets run it over every frame.
+    arms = np.flatnonzero(steps & (h > rearm))
+    cands = np.flatnonzero(steps & (h <= low) & slow)
+    cands = cands[cands >= 1]
+    gaps = np.flatnonzero(~steps)
+    times, pos = [], -1
+    while True:
+        k = arms.searchsorted(pos, "right")
+        if k == len(arms):
+            break
+        a = arms[k]
+        j = cands.searchsorted(a, "right")
+        if j == len(cands):
+            break
+        i = cands[j]
+        g = gaps.searchsorted(a, "right")
+        if g < len(gaps) and gaps[g] < i:  # disarmed on the way down
+            pos = gaps[g]
+            continue
+        # where the height crossed in this frame, linearly between the two frames
+        # (sub-frame timing matters at 0.1 step); else the frame the foot slowed down
+        frac = (h[i - 1] - low[i]) / (h[i - 1] - h[i]) if h[i - 1] > low[i] else 1.0
+        times.append((i - 1 + frac) / fps)
+        pos = i
     return np.asarray(times)
 
 
