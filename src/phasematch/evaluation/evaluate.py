@@ -689,8 +689,9 @@ def markdown(report: dict) -> str:
     if tables:
         lines += ["", "| paper's tables | " + " | ".join(tables["avgpose_error"]) + " |",
                   "|---|" + "---|" * len(tables["avgpose_error"]),
-                  "| Table 1: average-pose error, mean (median) cm per frame | " + " | ".join(
-                      f"{v['mean_cm']:.2f} ({v['median_cm']:.2f})"
+                  "| Table 1: average-pose error, mean (median) cm per frame [the mean pose's] | "
+                  + " | ".join(
+                      f"{v['mean_cm']:.2f} ({v['median_cm']:.2f}) [{v.get('mean_pose_cm', 0):.2f}]"
                       for v in tables["avgpose_error"].values()) + " |",
                   "| Table 2: manifold overlap (codes shared of used) | " + " | ".join(
                       f"{tables['manifold_overlap'][n]['overlap']:.1%} "

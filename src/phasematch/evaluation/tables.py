@@ -15,11 +15,12 @@ import numpy as np
 
 def avgpose_error(engine, name: str, *, batch: int = 4096) -> dict:
     """Table 1 for one database: mean, median and 95th percentile of the per-frame mean
-    joint position error, over every frame of the database's clips."""
+    joint position error, over every frame of the database's clips; and, for scale, the
+    mean error of the database's mean local pose (a network that learned nothing)."""
     from phasematch.motion import Motion, compute_features
 
     db, ch = engine.database(name), engine.character(name)
-    errors = []
+    errors, truths = [], []
     for clip, start in zip(db.clips, db.clip_starts):
         start, n = int(start), clip.frames
         motion = Motion(ch.skeleton, clip.fps,
@@ -33,9 +34,13 @@ def avgpose_error(engine, name: str, *, batch: int = 4096) -> dict:
         pred = np.concatenate([ch.avgpose.predict(manifold[s:s + batch])
                                for s in range(0, n, batch)]).reshape(truth.shape)
         errors.append(np.linalg.norm(pred - truth, axis=-1).mean(axis=1))
+        truths.append(truth.astype(np.float32))
     e = np.concatenate(errors)
+    truth = np.concatenate(truths)
+    mean_pose = np.linalg.norm(truth - truth.mean(axis=0), axis=-1).mean(axis=1)
     return {"mean_cm": round(float(e.mean()), 3), "median_cm": round(float(np.median(e)), 3),
-            "p95_cm": round(float(np.percentile(e, 95)), 3), "frames": int(e.size)}
+            "p95_cm": round(float(np.percentile(e, 95)), 3), "frames": int(e.size),
+            "mean_pose_cm": round(float(mean_pose.mean()), 3)}
 
 
 def manifold_overlap(engine) -> dict:
