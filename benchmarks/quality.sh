@@ -5,7 +5,8 @@
 #
 #     bash benchmarks/quality.sh [OUT_DIR=runs/quality] [MINUTES=25] [QUERY_CLIPS=80] [LAMBDA_SPEED=90]
 #
-# LAMBDA_SPEED 0 is the paper's cost; 90 meets the human -> dog gait goals on this split (docs/configuration.md).
+# LAMBDA_SPEED 0 with --max-pose-cost none is the paper's cost; build's defaults (90, and the pose bound 2)
+# were chosen on a development split (docs/benchmarks.md).
 # About 25 min of training, 1-2 min of build and 7 min of evaluation on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
