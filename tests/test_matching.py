@@ -644,7 +644,7 @@ def _stream(index, db, walk_amp, fps: float = 30.0, idle_s: float = 2.0, walk_s:
         q = query_from_sequence(phase, frequency, amplitude, fps, frame)
         m = index_search(index, q, pose)
         out.append((frame, int(np.searchsorted(db.clip_starts, m.frame, side="right") - 1)))
-        nxt = min(int(round(m.frame + len(m.frames) * m.rate)), len(db.pose) - 1)
+        nxt = min(round(m.frame + len(m.frames) * m.rate), len(db.pose) - 1)
         pose, frame = db.pose[nxt], frame + len(m.frames)
     return out, n_idle
 
