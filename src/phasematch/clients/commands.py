@@ -65,6 +65,11 @@ def _replay(args: argparse.Namespace) -> int:
     print(f"{args.source} ({source}, {motion.n_frames} frames at {fps:g} fps) -> {args.out} "
           f"({args.target}, {out_motion.n_frames} frames): {len(segments)} segments, "
           f"median playback rate {sorted(rates)[len(rates) // 2]:.2f}")
+    widened = [s for s in segments if s.widened]
+    if widened:  # no target window was within the frequency ratio: the least-cost one played
+        print(f"{len(widened)} segment(s) answered with the frequency-ratio filter widened "
+              f"(no {args.target} window within it; up to ratio "
+              f"{max(s.widened_ratio for s in widened):.2f})")
     if args.log:
         write_log(args.log, segments, {"source": str(args.source), "source_character": source,
                                        "target": args.target, "fps": fps,
