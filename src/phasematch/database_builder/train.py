@@ -115,6 +115,17 @@ def _advance_term(model: VQPAE, name: str, x2: torch.Tensor, dt: torch.Tensor, o
     return (1 - torch.cos(2 * math.pi * d)).mean() / (2 * math.pi ** 2)
 
 
+def _stride_loss(frequency: torch.Tensor, stride: np.ndarray) -> torch.Tensor:
+    """Mean squared log ratio of f to the feet's stride rate over the windows that have one
+    (0 when none has)."""
+    keep = np.isfinite(stride)
+    if not keep.any():
+        return frequency.sum() * 0.0
+    target = torch.from_numpy(stride[keep]).float().to(frequency.device)
+    idx = torch.from_numpy(np.flatnonzero(keep)).to(frequency.device)
+    return torch.square(torch.log(frequency[idx] / target)).mean()
+
+
 def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndarray,
                   frame_clip: np.ndarray, frame_last: np.ndarray, out, device) -> torch.Tensor:
     """_advance_term of the given pivots' windows (the pair built here)."""
@@ -134,16 +145,19 @@ class StepLoss(torch.nn.Module):
         self.share_weight = share_weight
 
     def forward(self, batches: dict) -> tuple[torch.Tensor, dict, torch.Tensor | None]:
-        """batches: name -> (x, pose, speed, advance pair or None). Returns the step's loss,
-        each character's model output, and the usage divergence (None when off)."""
+        """batches: name -> (x, pose, speed, advance pair or None, stride targets or None).
+        Returns the step's loss, each character's model output, and the usage divergence
+        (None when off)."""
         model, cfg = self.model, self.model.config
         losses, usages, outs = [], [], {}
-        for n, (x, pose, speed, advance) in batches.items():
+        for n, (x, pose, speed, advance, stride) in batches.items():
             out_n = model(x, n, pose, speed)
             outs[n] = out_n
             loss_n = out_n.loss
             if advance is not None:
                 loss_n = loss_n + cfg.advance_weight * _advance_term(model, n, *advance, out_n)
+            if stride is not None:
+                loss_n = loss_n + cfg.stride_weight * _stride_loss(out_n.frequency, stride)
             losses.append(loss_n)
             if self.share_weight:
                 usages.append(model.quantizer.soft_usage(out_n.raw_amplitude, cfg.share_sharpness))
@@ -279,6 +293,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
     frame_last = {n: (prep.arrays[n].clip_starts + prep.arrays[n].clip_lengths - 1)[frame_clips[n]]
                   if cfg.model.advance_weight else None for n in names}
     speeds = {n: prep.arrays[n].body_speed() if cfg.model.speed_weight > 0 else None for n in names}
+    strides = {n: prep.arrays[n].stride if cfg.model.stride_weight > 0 else None for n in names}
     share_weight = cfg.model.share_weight if len(names) > 1 else 0.0
     step_loss = StepLoss(model, share_weight)
     if ranks.enabled:
@@ -335,7 +350,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
                     advance = _advance_batch(prep.arrays[n], pivots[n], frame_clips[n],
                                              frame_last[n], cfg.model.advance_seconds, device
                                              ) if cfg.model.advance_weight else None
-                    batches[n] = (x, pose, speed, advance)
+                    stride = strides[n][pivots[n]] if strides[n] is not None else None
+                    batches[n] = (x, pose, speed, advance, stride)
                 loss, outs, divergence = step_loss(batches)
                 finite = {n: bool(torch.isfinite(o.loss)) for n, o in outs.items()}
                 stop_now = interrupted["flag"] or bool(budget_s and time.monotonic() - started >= budget_s)

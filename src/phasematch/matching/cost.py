@@ -1,8 +1,11 @@
 """The matching cost (DESIGN section 3) and its brute-force numpy oracle.
 
-cost_k = ||P_i - Q_k||^2 + lambda_pose ||J_start - J_k||^2
+cost_k = ||P_i - Q_k||^2 + min(lambda_pose ||J_start - J_k||^2, max_pose_cost)
          + lambda_frequency * max(f_i / f_k, f_k / f_i)
 over valid windows k with max(f_i / f_k, f_k / f_i) <= max_frequency_ratio.
+When no valid window is within that ratio, the answer is never empty: it is the least-cost
+window without the ratio filter (``widened_search``), flagged ``widened`` with the ratio it
+needed (``widened_ratio``).
 Without a start pose the pose term is 0; without frequency scaling the
 windows are fixed-length and there is neither a frequency term nor an
 exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
@@ -12,7 +15,7 @@ exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,6 +30,7 @@ __all__ = [
     "cost_terms",
     "match_playback",
     "oracle_search",
+    "widened_search",
 ]
 
 
@@ -35,12 +39,24 @@ class MatchConfig:
     lambda_pose: float = 0.5  # lambda1
     lambda_frequency: float = 1.0  # lambda2
     max_frequency_ratio: float = 1.5
+    # The start-pose term's bound (None: unbounded, the paper's cost).  Unbounded, a start
+    # pose far from every other clip's (a lying dog) makes every way out of its clip dearer
+    # than staying, whatever the phase term says: the stream is trapped.  Bounded, a window
+    # pays at most max_pose_cost for leaving the pose behind, so the phase decides once it
+    # climbs by more than that.  The optimum is the better of the pose search and the
+    # pose-free search plus the bound (min over k of min(a_k, b_k) = min(min a, min b)),
+    # which keeps the index exact with the indices it has (index.py).
+    max_pose_cost: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lambda_pose", "lambda_frequency"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.max_pose_cost is not None and not (np.isfinite(self.max_pose_cost)
+                                                   and self.max_pose_cost >= 0):
+            raise ValueError(f"max_pose_cost must be a finite number >= 0 or None, got "
+                             f"{self.max_pose_cost!r}")
         # > 1: at exactly 1 only windows of the query's own frequency are eligible, and the
         # index's id range (a relative 1e-9 wide) no longer bounds the oracle's set
         if not (np.isfinite(self.max_frequency_ratio) and self.max_frequency_ratio > 1):
@@ -88,6 +104,10 @@ class Match:
     query_frames: float  # L_i
     frames: np.ndarray  # (round(L_i),) fractional database frames to play, k .. < k + L_k
     speed_cost: float = 0.0  # lambda_speed (s_i - s_k)^2, not part of phase_cost
+    # True: no window was within max_frequency_ratio, so this is the least-cost window of
+    # all (widened_search); widened_ratio is its max(f_i / f_k, f_k / f_i), the cap it needed
+    widened: bool = False
+    widened_ratio: float | None = None
 
 
 def build_database(
@@ -154,6 +174,8 @@ def cost_rows(
         pose = np.zeros_like(phase)
     else:
         pose = config.lambda_pose * _square_distances(poses, start_pose, counts)
+        if config.max_pose_cost is not None:
+            np.minimum(pose, config.max_pose_cost, out=pose)
     if scaled:
         fq = np.asarray(query_frequency, dtype=np.float64)
         if counts is not None:
@@ -222,8 +244,11 @@ def oracle_search(
     *,
     screen: bool = True,
     chunk: int = 16_384,
+    widen: bool = True,
 ) -> Match | None:
-    """Brute force over all valid windows, chunked; None when no window is eligible.
+    """Brute force over all valid windows, chunked.  When no window is eligible:
+    widened_search's answer (widen=True), or None (widen=False; also when the mode has no
+    valid window at all).
 
     screen=False evaluates ``cost_terms`` on every row.  screen=True (same
     answer, several times faster) first bounds every row's cost with float32
@@ -247,7 +272,7 @@ def oracle_search(
             if cost[i] < best[0]:
                 best = (cost[i], s + i, phase[i], pose[i], freq[i])
         if best[1] < 0:
-            return None
+            return widened_search(database, query, start_pose, config) if widen else None
         return _match_make(database, query, best[1], *best[2:])
 
     u = 2.0**-24
@@ -269,25 +294,30 @@ def oracle_search(
         vn = v_norms[rows]
         approx = vn - 2.0 * (windows.vectors[rows] @ q32).astype(np.float64) + qq
         err = 2.0 * gam_q * np.sqrt(vn * qq) + 1e-12 * (vn + qq)
+        lo, hi = approx - err, approx + err
         if start_pose is not None:
             pn = p_norms[rows]
             pose = pn - 2.0 * (database.pose[rows] @ j32).astype(np.float64) + jj
-            approx += config.lambda_pose * pose
-            err += config.lambda_pose * (2.0 * gam_j * np.sqrt(pn * jj) + 1e-12 * (pn + jj))
+            pose *= config.lambda_pose
+            perr = config.lambda_pose * (2.0 * gam_j * np.sqrt(pn * jj) + 1e-12 * (pn + jj))
+            cap = np.inf if config.max_pose_cost is None else config.max_pose_cost
+            lo += np.minimum(pose - perr, cap)  # the bound is monotone: bounds stay bounds
+            hi += np.minimum(pose + perr, cap)
         ok = windows.valid[rows].copy()
         if query.scaled:
             f = database.frequency[rows]
             ratio = np.maximum(query.frequency / f, f / query.frequency)
-            approx += config.lambda_frequency * ratio
+            lo += config.lambda_frequency * ratio
+            hi += config.lambda_frequency * ratio
             ok &= ratio <= config.max_frequency_ratio
-        lower = np.where(ok, approx - err, np.inf)
-        upper = min(upper, float(np.min(np.where(ok, approx + err, np.inf), initial=np.inf)))
+        lower = np.where(ok, lo, np.inf)
+        upper = min(upper, float(np.min(np.where(ok, hi, np.inf), initial=np.inf)))
         pick = np.flatnonzero(lower <= upper)
         keep_rows.append(s + pick)
         keep_lower.append(lower[pick])
     frames = np.concatenate(keep_rows)[np.concatenate(keep_lower) <= upper]
     if frames.size == 0:
-        return None
+        return widened_search(database, query, start_pose, config) if widen else None
     phase, pose, freq, eligible = cost_terms(query, start_pose, windows.vectors[frames],
                                              database.pose[frames], database.frequency[frames],
                                              config)
@@ -295,5 +325,36 @@ def oracle_search(
     cost[~eligible] = np.inf
     i = int(np.lexsort((frames, cost))[0])
     if not np.isfinite(cost[i]):
-        return None
+        return widened_search(database, query, start_pose, config) if widen else None
     return _match_make(database, query, int(frames[i]), phase[i], pose[i], freq[i])
+
+
+def widened_config(database: MatchDatabase, query: Query, config: MatchConfig
+                   ) -> MatchConfig | None:
+    """config with its frequency-ratio cap widened to admit every valid window of the
+    query's mode (None when the mode has no valid window at all, or does not filter)."""
+    windows = database.windows(query.scaled)
+    if not query.scaled or not windows.valid.any():
+        return None
+    f = database.frequency[windows.valid]
+    widest = float(np.max(np.maximum(query.frequency / f, f / query.frequency)))
+    # (1 + 1e-9): the comparison in cost_rows is <=, in float64 on the same values
+    return replace(config, max_frequency_ratio=max(widest * (1 + 1e-9),
+                                                   config.max_frequency_ratio))
+
+
+def widened_search(database: MatchDatabase, query: Query, start_pose: np.ndarray | None = None,
+                   config: MatchConfig = MatchConfig()) -> Match | None:
+    """The least-cost valid window without the frequency-ratio filter, flagged widened: the
+    answer when none is within the ratio (the index's too, so both stay equal).  The
+    frequency term still counts, so the nearest frequencies win unless the phase or pose
+    terms outweigh it.  A brute-force scan: it runs only when the filter leaves nothing."""
+    wide = widened_config(database, query, config)
+    if wide is None:
+        return None
+    found = oracle_search(database, query, start_pose, wide, widen=False)
+    if found is not None:
+        f = float(database.frequency[found.frame])
+        found.widened = True
+        found.widened_ratio = max(query.frequency / f, f / query.frequency)
+    return found

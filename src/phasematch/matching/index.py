@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import faiss
@@ -48,6 +48,7 @@ from .cost import (
     _query_check,
     cost_rows,
     oracle_search,
+    widened_search,
 )
 from .windows import Query, WindowConfig, Windows
 
@@ -778,7 +779,7 @@ def _searches(index: MatchIndex, queries: list[Query], poses: list) -> list[_Sea
             for query, pose, row, row32 in zip(queries, poses, y, y32)]
 
 
-def index_search_many(
+def _search_many(
     index: MatchIndex,
     queries: list[Query],
     start_poses: list | np.ndarray | None = None,
@@ -824,11 +825,15 @@ def index_search_many(
         width = min(mi.ivf.nlist, max(near, nprobe))
         live, lists, firsts = [], [], []
         for j, s in enumerate(searches):
-            if s.lo >= s.hi:
-                continue  # no eligible window: None
+            if s.lo >= s.hi:  # no eligible window: the oracle's widened answer
+                out[members[j]] = widened_search(index.database, s.query, s.start_pose,
+                                                 index.config)
+                continue
             dist = _centroid_dist(mi, s.y32)
             cand, count = _candidate_lists(s, _nearest_lists(dist[0] + dist[1], width), near)
-            if cand.size == 0:
+            if cand.size == 0:  # (none among the near lists; the caller's near was small)
+                out[members[j]] = oracle_search(index.database, s.query, s.start_pose,
+                                                index.config)
                 continue
             first = _first_round(s, count, nprobe, max_probe)
             if by_bound > 0 and not mi.scaled:
@@ -868,7 +873,7 @@ def index_search_many(
     return out
 
 
-def index_search(
+def _search_one(
     index: MatchIndex,
     query: Query,
     start_pose: np.ndarray | None = None,
@@ -885,7 +890,9 @@ def index_search(
     oracle_fallback: bool = True,
     trace: dict | None = None,
 ) -> Match | None:
-    """Best window through the mode's index; None when no window is eligible.
+    """Best window through the mode's index.  When no window is within the frequency
+    ratio, the oracle's widened answer (cost.widened_search); None only for a mode
+    without valid windows.
 
     exact=True (the default; verify): the answer is the oracle's.  Probes the
     lists nearest the query holding nprobe lists' worth of eligible windows,
@@ -901,7 +908,7 @@ def index_search(
     certified (proven optimal over the whole database), fallback (oracle).
     """
     if not exact:
-        return index_search_many(index, [query], None if start_pose is None else [start_pose],
+        return _search_many(index, [query], None if start_pose is None else [start_pose],
                                  k=k, nprobe=nprobe, near=near, max_probe=max_probe,
                                  k_max=k_max, max_rounds=max_rounds,
                                  by_bound=by_bound, walk=walk,
@@ -912,10 +919,10 @@ def index_search(
                                             dict(nprobe=nprobe, max_probe=max_probe, k=k))
     search = _searches(index, [query], [start_pose])[0]
     if search.lo >= search.hi:
-        return None
+        return widened_search(index.database, query, start_pose, index.config)
     lists, count = _candidate_lists(search, None, None)
     if lists.size == 0:
-        return None
+        return widened_search(index.database, query, start_pose, index.config)
     first = _first_round(search, count, nprobe, max_probe)
     bounded, rounds, k = search.run(lists, first, k, k_max, max_probe, max_rounds)
     if trace is not None:
@@ -924,6 +931,88 @@ def index_search(
     if not bounded:
         return oracle_search(index.database, query, start_pose, index.config)
     return search.match()
+
+
+def _unbounded(index: MatchIndex) -> MatchIndex:
+    """The index with the paper's unbounded pose term: what its lists and bounds are built
+    for (the same arrays; cached on the index)."""
+    inner = index.__dict__.get("_unbounded")
+    if inner is None:
+        inner = MatchIndex(index.database, replace(index.config, max_pose_cost=None), index.modes)
+        index.__dict__["_unbounded"] = inner
+    return inner
+
+
+def _needs_free(index: MatchIndex, query: Query, posed: Match | None) -> bool:
+    """Whether the pose-free optimum plus the bound could beat posed (the unbounded pose
+    optimum): not when posed costs at most the bound over the least possible rest (the
+    frequency term is at least lambda2, the phase and speed terms at least 0)."""
+    if posed is None:
+        return False
+    floor = index.config.lambda_frequency if query.scaled else 0.0
+    return posed.cost > floor + index.config.max_pose_cost
+
+
+def _bounded(index: MatchIndex, query: Query, start_pose, posed: Match, free: Match | None
+             ) -> Match:
+    """The optimum of the bounded cost: the better of the unbounded pose optimum and the
+    pose-free optimum (min over k of min(a_k, b_k) = min(min a, min b)), both costed again
+    with the bounded term by cost_rows (the oracle's arithmetic and tie-break)."""
+    if free is None or free.frame == posed.frame:
+        frames = np.array([posed.frame])
+    else:
+        frames = np.array([posed.frame, free.frame])
+    db = index.database
+    windows = db.windows(query.scaled)
+    phase, pose, freq, _ = cost_rows(query.window, query.frequency, query.scaled, start_pose,
+                                     windows.vectors[frames], db.pose[frames],
+                                     db.frequency[frames], index.config)
+    i = int(np.lexsort((frames, phase + pose + freq))[0])
+    found = _match_make(db, query, int(frames[i]), phase[i], pose[i], freq[i])
+    found.widened, found.widened_ratio = posed.widened, posed.widened_ratio
+    if found.widened:
+        f = float(db.frequency[found.frame])
+        found.widened_ratio = max(query.frequency / f, f / query.frequency)
+    return found
+
+
+def index_search(index: MatchIndex, query: Query, start_pose: np.ndarray | None = None,
+                 **search) -> Match | None:
+    """Best window through the mode's index (_search_one: exact=True by default, the proven
+    path; exact=False the server's latency path).  With a bounded pose term
+    (MatchConfig.max_pose_cost) and a start pose: the better of the pose search and, where
+    it could win, the pose-free search plus the bound, each on the unbounded index."""
+    if start_pose is None or index.config.max_pose_cost is None:
+        return _search_one(index, query, start_pose, **search)
+    inner = _unbounded(index)
+    trace = search.pop("trace", None)
+    posed = _search_one(inner, query, start_pose, trace=trace, **search)
+    if not _needs_free(index, query, posed):
+        return posed
+    free = _search_one(inner, query, None, **search)
+    if trace is not None:
+        trace["pose_bound"] = True
+    return _bounded(index, query, start_pose, posed, free)
+
+
+def index_search_many(index: MatchIndex, queries: list[Query],
+                      start_poses: list | np.ndarray | None = None, **search
+                      ) -> list[Match | None]:
+    """_search_many (index_search(exact=False) of every query, the first round's numpy work
+    done for all at once: the server's rounds), with the bounded pose term as index_search."""
+    if start_poses is None or index.config.max_pose_cost is None:
+        return _search_many(index, queries, start_poses, **search)
+    inner = _unbounded(index)
+    poses = list(start_poses)
+    found = _search_many(inner, queries, poses, **search)
+    again = [i for i, (q, p, m) in enumerate(zip(queries, poses, found))
+             if p is not None and _needs_free(index, q, m)]
+    if again:
+        kw = {k: v for k, v in search.items() if k != "traces"}
+        free = _search_many(inner, [queries[i] for i in again], None, **kw)
+        for i, m in zip(again, free):
+            found[i] = _bounded(index, queries[i], poses[i], found[i], m)
+    return found
 
 
 # ----------------------------------------------------------------------------- save / load
@@ -1020,7 +1109,8 @@ def index_verify(
     **search,
 ) -> dict:
     """Index against oracle on the given queries: agreement (same frame),
-    worst relative cost excess, fallbacks, and queries with no eligible window."""
+    worst relative cost excess, fallbacks, and queries with no eligible window (answered
+    widened, both sides)."""
     same = none = fallbacks = certified = 0
     worst = 0.0
     for i, query in enumerate(queries):
@@ -1034,7 +1124,8 @@ def index_verify(
             same += want is None and got is None
             none += want is None
             continue
-        same += got.frame == want.frame
+        same += got.frame == want.frame and got.widened == want.widened
+        none += want.widened
         worst = max(worst, (got.cost - want.cost) / max(abs(want.cost), 1e-12))
     n = len(queries)
     return {"queries": n, "agreement": same / max(n, 1), "worst_excess": worst,
