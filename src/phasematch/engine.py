@@ -35,6 +35,12 @@ from phasematch.motion.skeleton import leg_length
 EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
 
 
+def frames_needed(window: int, character_fps: float, fps: float) -> int:
+    """The fewest frames at ``fps`` that span a character's window of ``window`` frames at
+    its own rate (one second)."""
+    return int(np.ceil((window - 1) * fps / character_fps)) + 1
+
+
 class MatchRequestError(ValueError):
     """A request the engine cannot answer; `code` is a short machine-readable reason."""
 
@@ -241,7 +247,7 @@ class Engine:
         if not (np.isfinite(fps) and 0.5 * ch.fps <= fps <= 4 * ch.fps):
             raise MatchRequestError("bad_fps", f"fps {fps:g} is unusable for {character!r}; send "
                                     f"{ch.fps:g} fps (accepted {0.5 * ch.fps:g} to {4 * ch.fps:g})")
-        need = int(np.ceil((ch.window - 1) * fps / ch.fps)) + 1
+        need = frames_needed(ch.window, ch.fps, fps)
         if positions.shape[0] < need:
             raise MatchRequestError("too_few_frames", f"need at least {need} frames (one second "
                                     f"at {fps:g} fps), got {positions.shape[0]}")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from phasematch.engine import Embedding, MatchRequestError
+from phasematch.engine import Embedding, MatchRequestError, frames_needed
 from phasematch.matching import query_from_embedding
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchOptions
@@ -34,13 +34,14 @@ def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
 
 
 def pad_to_window(loaded: Loaded, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
-    """A window shorter than one second (and its two edge frames) with its oldest frame
-    repeated in front, as the SDK's Stream sends a stream's first second: the character
-    stood still before. Other shapes pass unchanged (window_tail names what is wrong)."""
+    """A window shorter than one second with its oldest frame repeated in front up to one
+    second, as the SDK's Stream sends a stream's first second: the character stood still
+    before. A window of a second or more, and other shapes, pass unchanged (its answer is
+    the engine's; window_tail names what is wrong)."""
     ch = loaded.engine.characters.get(character)
     if ch is None or positions.ndim != 3 or not len(positions) or not np.isfinite(fps) or fps <= 0:
         return positions
-    keep = int(np.ceil((ch.window + 1) * fps / ch.fps - 1e-9)) + 1
+    keep = frames_needed(ch.window, ch.fps, fps)
     if len(positions) >= keep:
         return positions
     return np.concatenate([np.repeat(positions[:1], keep - len(positions), axis=0), positions])
