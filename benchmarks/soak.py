@@ -22,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -59,6 +60,44 @@ def bodies(clips: Path, character: str, database: str, url: str) -> list[bytes]:
     return out
 
 
+@contextmanager
+def serve(bundle: str | Path, env: dict | None = None):
+    """`phasematch serve BUNDLE` (one worker) on a free loopback port, ready: yields
+    (process, url), and terminates it. `env`: PHASEMATCH_* settings (or PYTHONPATH) over
+    the test secret and one search thread."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    full = {k: v for k, v in os.environ.items() if not k.startswith("PHASEMATCH_")}
+    full.update(PHASEMATCH_SECRET="soak-secret-0123456789abcdef", PHASEMATCH_THREADS="1")
+    full.update(env or {})
+    fd, log_path = tempfile.mkstemp(prefix="soak-server-", suffix=".log")
+    with os.fdopen(fd, "wb") as log:  # the server keeps its own copy of the descriptor
+        server = subprocess.Popen([sys.executable, "-m", "phasematch", "serve", str(bundle),
+                                   "--host", "127.0.0.1", "--port", str(port),
+                                   "--log-level", "warning"],
+                                  stdout=log, stderr=subprocess.STDOUT, env=full)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if server.poll() is not None:
+                raise SystemExit(f"the server exited; see {log_path}")
+            try:
+                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise SystemExit("the server is not ready after 120 s")
+            time.sleep(0.2)
+        yield server, url
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
 class Recorder:
     def __init__(self):
         self.lock = threading.Lock()
@@ -77,17 +116,24 @@ def post(client: httpx.Client, body: bytes) -> int:
         return -1
 
 
-def closed_loop(url: str, load: list[bytes], connections: int, seconds: float) -> float:
-    """Requests per second answered with `connections` clients sending back to back."""
+def closed_loop(url: str, load: list[bytes], connections: int, seconds: float,
+                rec: Recorder | None = None, start: float | None = None) -> float:
+    """Requests per second answered with `connections` clients sending back to back; with
+    `rec`, each request's (finished at, seconds, status), times after `start` (default now)."""
     done = [0] * connections
+    start = time.monotonic() if start is None else start
     stop = time.monotonic() + seconds
 
     def run(i: int) -> None:
         with httpx.Client(base_url=url, timeout=30) as c:
             n = i
             while time.monotonic() < stop:
-                if post(c, load[n % len(load)]) == 200:
-                    done[i] += 1
+                t0 = time.monotonic()
+                status = post(c, load[n % len(load)])
+                if rec is not None:
+                    t1 = time.monotonic()
+                    rec.add(t1 - start, t1 - t0, status)
+                done[i] += status == 200
                 n += connections
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(connections)]
@@ -146,29 +192,7 @@ def main() -> int:
     if args.minutes < 2:
         raise SystemExit("--minutes must be at least 2 (the first and the last minute are compared)")
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PHASEMATCH_")}
-    env.update(PHASEMATCH_SECRET="soak-secret-0123456789abcdef", PHASEMATCH_THREADS="1")
-    fd, log_path = tempfile.mkstemp(prefix="soak-server-", suffix=".log")
-    with os.fdopen(fd, "wb") as log:  # the server keeps its own copy of the descriptor
-        server = subprocess.Popen([sys.executable, "-m", "phasematch", "serve", args.bundle,
-                                   "--host", "127.0.0.1", "--port", str(port),
-                                   "--log-level", "warning"],
-                                  stdout=log, stderr=subprocess.STDOUT, env=env)
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            if server.poll() is not None:
-                raise SystemExit(f"the server exited; see {log_path}")
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server is not ready after 120 s")
-            time.sleep(0.2)
+    with serve(args.bundle) as (server, url):
         load = bodies(Path(args.clips), args.character, args.database, url)
         capacity = closed_loop(url, load, args.connections, args.calibrate)
         rate = args.load * capacity
@@ -208,12 +232,6 @@ def main() -> int:
         ok = not errors and growth < 5 and ratio <= 1.5
         print("bounds (0 errors, growth < 5%, p99 ratio <= 1.5): " + ("held" if ok else "NOT held"))
         return 0 if ok else 1
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            server.kill()
 
 
 if __name__ == "__main__":
