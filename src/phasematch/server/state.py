@@ -9,6 +9,7 @@ import os
 import secrets
 import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -139,6 +140,7 @@ class ServerState:
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
         self._matcher = None  # the match thread, started by the first /v1/match
+        self._replaced: list[weakref.ref] = []  # bundles swapped out by the last reload
 
     @property
     def matcher(self):
@@ -167,13 +169,22 @@ class ServerState:
         self.metrics.bundle(loaded.engine.manifest, loaded.version)
         # What the process holds now (libraries, the bundle) leaves the collector's
         # generations: the full collections that JSON bodies' lists trigger now and then no
-        # longer walk it (one-connection JSON p99 was 21 ms for a 2 ms p50). Unfrozen and
-        # collected first, so that a replaced bundle's cycles are freed.
+        # longer walk it (one-connection JSON p99 was 21 ms for a 2 ms p50). Collected
+        # first: loading leaves some 500 objects of cyclic garbage, which frozen would stay.
+        # Only what is not frozen yet is collected (on a reload, the new bundle: 0.2 ms). A
+        # full collection, unfreezing everything first, took 30-80 ms on 2 cores in one C
+        # call that holds the GIL: no request was answered meanwhile. A replaced bundle needs
+        # none: reference counting frees it once its last request is done, as it holds no
+        # reference cycle (tests/test_faults.py checks). One that a cycle still keeps alive
+        # at the next reload gets the full collection then, rather than leaking.
         t0 = time.perf_counter()
-        gc.unfreeze()
+        if alive := sum(ref() is not None for ref in self._replaced):
+            log.warning("%d replaced bundle(s) still in memory: a full collection", alive)
+            gc.unfreeze()
+        self._replaced = []
         gc.collect()
         gc.freeze()
-        log.debug("collector: %d objects frozen in %.0f ms", gc.get_freeze_count(),
+        log.debug("collector: %d objects frozen in %.1f ms", gc.get_freeze_count(),
                   (time.perf_counter() - t0) * 1e3)
 
     def reload(self, path: str | Path | None = None) -> tuple[Loaded, Loaded | None]:
@@ -191,6 +202,8 @@ class ServerState:
                 self.metrics.reloads.labels(outcome="refused").inc()
                 raise BundleError(f"{target}: {type(exc).__name__}: {exc}") from None
             self.install(new)
+            if old is not None:  # checked by the next install (see there)
+                self._replaced.append(weakref.ref(old))
             self.metrics.reloads.labels(outcome="ok").inc()
             log.info("serving bundle %s from %s", new.version, target)
             return new, old
