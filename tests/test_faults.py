@@ -1,4 +1,5 @@
-"""Faults, each on real servers on loopback: a reload to a corrupt bundle under load, the
+"""Faults, each on real servers on loopback: a reload to a corrupt bundle under load, three
+good reloads under load (and, in-process, a replaced bundle freed without a collection), the
 served bundle directory removed or replaced on disk, a build that runs out of disk space,
 idle connections and a slow-body client, a killed worker of `--workers 2`.
 Every load is bounded in requests and stops by itself; nothing asserts on speed."""
@@ -6,6 +7,7 @@ Every load is bounded in requests and stops by itself; nothing asserts on speed.
 from __future__ import annotations
 
 import errno
+import gc
 import json
 import os
 import shutil
@@ -13,6 +15,7 @@ import signal
 import socket
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Self
 
@@ -21,7 +24,7 @@ import numpy as np
 import pytest
 
 pytest.register_assert_rewrite("server_fixtures")
-from server_fixtures import ADMIN, run_server
+from server_fixtures import ADMIN, SECRET, run_server
 
 from phasematch.motion import read_bvh
 from phasematch.server.binary import MEDIA_TYPE, encode_match
@@ -144,6 +147,53 @@ def test_a_reload_to_a_corrupt_bundle_under_load_is_refused_and_fails_no_request
     answers = load.answers()
     assert answers and all(a == (200, old) for a in answers), [a for a in answers if a != (200, old)][:5]
     assert f'phasematch_reloads_total{{outcome="refused"}} {float(len(bad))}' in metrics
+
+
+# ------------------------------------------------------------------ good reloads
+
+
+def test_three_good_reloads_under_an_8_connection_load_fail_no_request(
+        server_bundles, server_logs, body):
+    """To bundle2, back and to bundle2 again while 8 clients post: every request answered,
+    by one bundle or the other, and no replaced bundle left for a full collection (the
+    server's warning). benchmarks/bench_reload.py measures the pause."""
+    first, second = Path(server_bundles["bundle"]), Path(server_bundles["bundle2"])
+    hashes = {bundle_hash(first), bundle_hash(second)}
+    with run_server(first, server_logs) as s, s.client() as admin, Load(s.url, body, threads=8) as load:
+        for target in (second, first, second):
+            r = admin.post("/v1/admin/reload", headers=AUTH, json={"bundle": str(target)})
+            assert r.status_code == 200 and r.json()["bundle"] == bundle_hash(target), r.text
+            load.wait_for(40)
+        metrics = admin.get("/metrics").text
+    answers = load.answers()
+    assert all(status == 200 and bundle in hashes for status, bundle in answers), \
+        [a for a in answers if a[0] != 200 or a[1] not in hashes][:5]
+    assert all(seen[-1] == (200, bundle_hash(second)) for seen in load.seen)
+    assert 'phasematch_reloads_total{outcome="ok"} 3.0' in metrics
+    assert "still in memory" not in s.log.read_text()
+
+
+def test_a_replaced_bundle_is_freed_without_a_collection(server_bundles, body):
+    """A reload collects only what is not frozen (server.state.install): a replaced bundle,
+    frozen with the rest, must be freed by reference counting, so must hold no cycle."""
+    from phasematch.server.metrics import Metrics
+    from phasematch.server.routes.match import parse
+    from phasematch.server.service import match_batch
+    from phasematch.server.settings import Settings
+    from phasematch.server.state import ServerState
+
+    state = ServerState(Settings(bundle=server_bundles["bundle"], secret=SECRET), Metrics())
+    try:
+        state.start()
+        answers = match_batch(state, [parse(state, MEDIA_TYPE, body)] * 3)  # its caches filled
+        assert all(isinstance(a, dict) for a in answers), answers
+        replaced = weakref.ref(state.current)
+        del answers
+        state.reload(server_bundles["bundle2"])
+        assert replaced() is None, [type(r).__name__ for r in gc.get_referrers(replaced())]
+    finally:
+        state.close()
+        gc.unfreeze()  # the rest of the test session collects as usual
 
 
 # ------------------------------------------------------------------ the bundle on disk
