@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from server_fixtures import stop
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "docs" / "deploy" / "nginx.conf"
@@ -69,9 +70,4 @@ def run_nginx(upstream_ports: list[int], prefix: Path):
                 time.sleep(0.05)
         yield f"http://127.0.0.1:{port}"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=15)
+        stop(proc)
