@@ -785,7 +785,7 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
 
 
 def test_the_docs_page_renders_with_no_request_leaving_the_server(server):
-    """/docs is Swagger UI from the swagger-ui-bundle package: every file it loads comes
+    """/docs is Swagger UI from the fastapi-offline package: every file it loads comes
     from the server itself (a CDN would leave it blank offline)."""
     from browser import chromium
 

@@ -46,7 +46,7 @@ def ready_message(bundle: Path, source: Path, port: int) -> str:
     any shell (absolute paths; this environment's python and phasematch, no activation)."""
     python = Path(sys.executable)
     tool = python.with_name("phasematch")
-    phasematch = shlex.quote(str(tool)) if tool.exists() else f"{shlex.quote(str(python))} -m phasematch.cli"
+    phasematch = shlex.quote(str(tool)) if tool.exists() else f"{shlex.quote(str(python))} -m phasematch"
     window = Path(tempfile.gettempdir()) / "phasematch-window.json"
     script = ('import json, sys; from phasematch.motion import read_bvh; '
               'p = read_bvh(sys.argv[1]).global_positions()[-32:]; '

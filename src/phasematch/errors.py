@@ -1,5 +1,6 @@
-"""The error a command raises for an option or argument it cannot use (the CLI prints it
-as one line and exits 2; see cli.user_errors)."""
+"""What the commands share for a user's mistake: UsageError for an option or argument they
+cannot use, error_message (any error as one line) and positive (an argparse type). The CLI
+prints such errors as one line and exits 2 (cli.user_errors)."""
 
 import argparse
 
