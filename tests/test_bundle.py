@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from phasematch.bundle import MANIFEST, BundleError, read_manifest
-from phasematch.engine import Engine, verify_bundle
+from phasematch.database_builder.verify import verify_bundle
+from phasematch.engine import Engine
 
 
 def _cli(*args, **kw) -> subprocess.CompletedProcess:

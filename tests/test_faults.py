@@ -241,7 +241,7 @@ def test_a_build_that_runs_out_of_disk_space_leaves_the_old_bundle_and_says_so(
     temporary directory left."""
     from phasematch import cli
     from phasematch.database_builder import build
-    from phasematch.engine import verify_bundle
+    from phasematch.database_builder.verify import verify_bundle
 
     current = tmp_path / "current"
     shutil.copytree(server_bundles["bundle"], current)

@@ -2,31 +2,42 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from phasematch.matching import (
+    DEFAULT_POLICY,
     MatchConfig,
     WindowConfig,
+    agreement,
     build_database,
     build_index,
     build_windows,
     cost_terms,
     index_load,
     index_save,
-    index_search,
-    index_search_many,
-    index_verify,
     manifold_point,
     match_playback,
     oracle_search,
     query_from_embedding,
     query_from_sequence,
+    search,
 )
+from phasematch.matching.bounds import index_rows, index_vectors
 from phasematch.matching.cost import cost_rows
+from phasematch.matching.probe import query_searches
 from phasematch.matching.synthetic import synthetic_database, synthetic_queries
+
+EXACT = replace(DEFAULT_POLICY, exact=True)  # verify's path: every answer the oracle's
+
+
+def search_one(index, q, pose=None, policy=None, trace=None):
+    """One query through search (policy None: the index's own, the oracle fallback on)."""
+    return search(index, [q], [pose], policy, traces=None if trace is None else [trace])[0]
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +55,7 @@ def test_index_answers_the_oracles_optimum_in_every_mode(synth, scaled, posed, e
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
                                        scaled=scaled, seed=seed)
-    report = index_verify(index, queries, poses if posed else None, exact=exact)
+    report = agreement(index, queries, poses if posed else None, EXACT if exact else None)
     assert report["agreement"] >= 0.99
     assert report["worst_excess"] <= 0.01
 
@@ -53,14 +64,14 @@ def test_exact_search_always_equals_the_oracle(synth):
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0, seed=5)
     for q, pose in zip(queries, poses):
-        got, want = index_search(index, q, pose, exact=True), oracle_search(db, q, pose)
+        got, want = search_one(index, q, pose, EXACT), oracle_search(db, q, pose)
         assert got.frame == want.frame and got.cost == pytest.approx(want.cost)
 
 
 @pytest.mark.parametrize("fallback", [True, False])
 def test_searching_many_queries_at_once_answers_as_searching_each(synth, fallback):
     """The server searches a round of requests together: mixed modes, with and without a
-    start pose, must give each query exactly its own index_search(exact=False) answer."""
+    start pose, must give each query exactly its own answer searched alone."""
     s, _, index = synth
     queries, poses = [], []
     for scaled, seed in ((True, 21), (False, 22)):
@@ -71,15 +82,15 @@ def test_searching_many_queries_at_once_answers_as_searching_each(synth, fallbac
     order = np.random.default_rng(0).permutation(len(queries))  # the modes interleaved
     queries, poses = [queries[i] for i in order], [poses[i] for i in order]
     traces = [{} for _ in queries]
-    together = index_search_many(index, queries, poses, oracle_fallback=fallback, traces=traces)
+    policy = replace(index.policy, oracle_fallback=fallback)
+    together = search(index, queries, poses, policy, traces=traces)
     for q, pose, got, trace in zip(queries, poses, together, traces):
         alone_trace: dict = {}
-        alone = index_search(index, q, pose, exact=False, oracle_fallback=fallback,
-                             trace=alone_trace)
+        alone = search_one(index, q, pose, policy, alone_trace)
         assert (got.frame, got.cost) == (alone.frame, alone.cost)
         assert trace == alone_trace and trace["nprobe"] > 0
     with pytest.raises(ValueError, match="start poses"):
-        index_search_many(index, queries, poses[:-1])
+        search(index, queries, poses[:-1])
 
 
 def test_searches_in_several_threads_answer_as_one_thread(synth):
@@ -90,13 +101,13 @@ def test_searches_in_several_threads_answer_as_one_thread(synth):
     s, _, index = synth
     groups = [synthetic_queries(s.amplitude, s.frequency, s.pose, 30, fps=30.0, seed=seed)[0]
               for seed in (31, 32, 33, 34)]
-    alone = [[index_search(index, q, None, exact=False).frame for q in qs] for qs in groups]
+    alone = [[search_one(index, q).frame for q in qs] for qs in groups]
 
-    def search(qs):
-        return [m.frame for _ in range(5) for m in index_search_many(index, qs, None)]
+    def search_all(qs):
+        return [m.frame for _ in range(5) for m in search(index, qs)]
 
     with ThreadPoolExecutor(4) as pool:
-        together = list(pool.map(search, groups))
+        together = list(pool.map(search_all, groups))
     assert together == [frames * 5 for frames in alone]
 
 
@@ -112,16 +123,14 @@ def test_lists_count_their_ids_in_any_range_as_a_binary_search_of_the_keys(synth
         cut = [0, 1, n - 1, n, mi._cell, mi._cell - 1, mi._cell + 1, *rng.integers(0, n, 50)]
         for x in cut:
             want = mi.keys.searchsorted(lists * n + x) - mi.keys.searchsorted(lists * n)
-            assert np.array_equal(mi._below(int(x), lists), want), (name, x)
+            assert np.array_equal(mi.count_below(int(x), lists), want), (name, x)
 
 
 def _list_members(index, mi):
     """Each list's members' y rows (float64, from the database's windows)."""
-    from phasematch.matching.index import _mode_rows, _y_make
-
     db = index.database
-    x = _mode_rows(db, db.windows(mi.scaled), mi.frame, mi.posed, index.config)
-    y = _y_make(x - mi.mean, mi.basis, mi.layout)
+    x = index_rows(db, db.windows(mi.scaled), mi.frame, mi.posed, index.config)
+    y = index_vectors(x - mi.mean, mi.basis, mi.layout)
     if mi.fweight > 0:
         y = np.concatenate([y, mi.fweight * np.log(mi.frequency)[:, None]], axis=1)
     n = mi.frame.size
@@ -131,27 +140,20 @@ def _list_members(index, mi):
 
 @pytest.mark.parametrize("name", ["fixed", "fixed_pose", "cycle_pose"])
 def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name):
-    """_two_block_bound ranks lists for the fixed modes' first round: it must be a lower
+    """two_block_bound ranks lists for the fixed modes' first round: it must be a lower
     bound of every member's distance over the ranked coordinates (else it would rank a
-    list holding near windows last), and _bound_lists must pick the least not taken."""
-    from phasematch.matching.index import (
-        _bound_lists,
-        _centroid_dist,
-        _searches,
-        _two_block_bound,
-    )
-
+    list holding near windows last), and bound_lists must pick the least not taken."""
     s, _, index = synth
     mi = index.modes[name]
     members = _list_members(index, mi)
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 8, fps=30.0,
                                        scaled=mi.scaled, seed=41)
-    searches = _searches(index, queries, list(poses) if mi.posed else [None] * len(queries))
+    searches = query_searches(index, queries, list(poses) if mi.posed else [None] * len(queries))
     tight = 0
-    for search in searches:
-        head, tail = _centroid_dist(mi, search.y32)
-        bound = _two_block_bound(mi, head.copy(), tail.copy())
-        y = search.y[: mi._rank]
+    for found in searches:
+        head, tail = mi.centroid_distances(found.y32)
+        bound = mi.two_block_bound(head.copy(), tail.copy())
+        y = found.y[: mi._rank]
         for lst, rows in enumerate(members):
             if rows.size == 0:
                 assert bound[lst] == np.inf
@@ -160,7 +162,7 @@ def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name)
             assert bound[lst] <= least * (1 + 1e-4) + 1e-4, (lst, bound[lst], least)
             tight += bound[lst] > 0.25 * least
         taken = np.arange(0, mi.ivf.nlist, 3)
-        picked = _bound_lists(mi, head, tail, taken, 10)
+        picked = mi.bound_lists(head, tail, taken, 10)
         rest = np.setdiff1d(np.arange(mi.ivf.nlist), np.concatenate([taken, picked]))
         assert picked.size == 10 and not np.isin(picked, taken).any()
         assert np.all(np.diff(bound[picked]) >= 0) and bound[picked].max() <= bound[rest].min()
@@ -176,12 +178,17 @@ def test_the_walk_answers_the_cheapest_of_the_nearest_window_and_its_neighbours(
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0,
                                        scaled=False, seed=43)
-    kw = dict(exact=False, oracle_fallback=False, max_rounds=1, k=1, nprobe=1, by_bound=0)
+    base = replace(index.policy, oracle_fallback=False, max_rounds=1)
+
+    def walking(walk):
+        mode = replace(base.mode(False, posed), k=1, nprobe=1, by_bound=0, walk=walk)
+        return base.with_mode(False, posed, mode)
+
     better = 0
     for q, p in zip(queries, poses):
         pose = p if posed else None
-        first = index_search(index, q, pose, walk=0, **kw)
-        walked = index_search(index, q, pose, walk=6, **kw)
+        first = search_one(index, q, pose, walking(0))
+        walked = search_one(index, q, pose, walking(6))
         f = first.frame
         near = np.arange(max(0, f - 6), min(db.fixed.valid.size, f + 7))
         near = near[db.fixed.valid[near]]
@@ -213,7 +220,7 @@ def test_invalid_windows_and_far_frequencies_are_never_returned(synth):
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 200, fps=30.0, seed=7)
     for q, pose in zip(queries, poses):
-        m = index_search(index, q, pose)
+        m = search_one(index, q, pose, EXACT)
         if m is None:
             continue
         assert db.cycle.valid[m.frame]
@@ -251,7 +258,7 @@ def test_the_speed_term_is_its_weighted_square_and_the_index_finds_its_optimum(
                                                 abs=1e-6)
         assert want.cost == pytest.approx(want.phase_cost + want.pose_cost
                                           + want.frequency_cost + want.speed_cost)
-    report = index_verify(index, queries, poses, exact=False)
+    report = agreement(index, queries, poses)
     assert report["agreement"] >= 0.99 and report["worst_excess"] <= 0.01
     # with the term, the played speed follows the query's more closely than without it
     plain = synth[1]
@@ -317,7 +324,7 @@ def test_save_and_load_give_the_same_answers(synth, tmp_path):
     loaded = index_load(tmp_path / "idx")
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 30, fps=30.0, seed=11)
     for q, pose in zip(queries, poses):
-        a, b = index_search(index, q, pose), index_search(loaded, q, pose)
+        a, b = search_one(index, q, pose, EXACT), search_one(loaded, q, pose, EXACT)
         assert a.frame == b.frame and a.cost == b.cost
     assert WindowConfig().samples * 10 == db.cycle.vectors.shape[1]
 
@@ -329,7 +336,7 @@ def test_index_and_oracle_give_one_frame_the_same_cost_to_the_bit(synth):
     s, db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0, seed=17)
     for q, pose in zip(queries, poses):
-        got, want = index_search(index, q, pose, exact=False), oracle_search(db, q, pose)
+        got, want = search_one(index, q, pose), oracle_search(db, q, pose)
         if got.frame == want.frame:
             assert got.cost == want.cost
             assert (got.phase_cost, got.pose_cost, got.frequency_cost) == (
@@ -386,8 +393,8 @@ def test_ties_go_to_the_lowest_frame():
     for p in (None, pose[50]):
         want = oracle_search(db, q, p)
         assert want.frame < n
-        assert index_search(index, q, p).frame == want.frame
-        assert index_search(index, q, p, exact=False).frame == want.frame
+        assert search_one(index, q, p, EXACT).frame == want.frame
+        assert search_one(index, q, p).frame == want.frame
 
 
 @pytest.mark.parametrize("posed", [False, True])
@@ -405,14 +412,14 @@ def test_nothing_within_the_ratio_answers_the_least_cost_window_of_all_flagged(s
     total = np.where(db.cycle.valid, phase + pose_c + freq, np.inf)
     want = int(np.argmin(total))
     for m in (oracle_search(db, q, pose), oracle_search(db, q, pose, screen=False),
-              index_search(index, q, pose), index_search(index, q, pose, exact=False),
-              index_search_many(index, [q], None if pose is None else [pose])[0]):
+              search_one(index, q, pose, EXACT), search_one(index, q, pose),
+              search(index, [q], None if pose is None else [pose])[0]):
         assert m.frame == want and m.cost == pytest.approx(total[want])
         assert m.widened and m.widened_ratio == pytest.approx(db.frequency[want] / 0.01)
         assert m.widened_ratio > MatchConfig().max_frequency_ratio
     normal = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=2)[0][0]
     assert not oracle_search(db, normal, pose).widened  # answers within the ratio: no flag
-    report = index_verify(index, [q, normal], None if pose is None else [pose, pose])
+    report = agreement(index, [q, normal], None if pose is None else [pose, pose], EXACT)
     assert report["agreement"] == 1.0 and report["no_eligible"] == 1
 
 
@@ -475,7 +482,7 @@ def test_query_shapes_are_checked(synth):
     s, db, index = synth
     q = query_from_embedding(0.0, 1.0, s.codebook[0], 30.0)
     with pytest.raises(ValueError):
-        index_search(index, q, np.zeros(5))
+        search_one(index, q, np.zeros(5))
     with pytest.raises(ValueError):
         oracle_search(db, query_from_embedding(0.0, 1.0, s.codebook[0][:4], 30.0))
 
@@ -491,8 +498,8 @@ def test_saved_files_load_without_pickle(synth, tmp_path):
     q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 5, fps=30.0, scaled=False,
                                  seed=23)
     for query, pose in zip(q, poses):
-        a = index_search(index, query, pose, exact=False)
-        b = index_search(loaded, query, pose, exact=False)
+        a = search_one(index, query, pose)
+        b = search_one(loaded, query, pose)
         assert a.frame == b.frame and a.cost == b.cost
 
 
@@ -584,11 +591,11 @@ def test_a_bounded_pose_term_keeps_the_index_equal_to_the_oracle(synth, synth_bo
         plain = oracle_search(db, q, pose, config, screen=False)
         assert plain.frame == want.frame and plain.cost == pytest.approx(want.cost)
         assert want.pose_cost <= 4.0
-        got = index_search(index, q, pose, exact=exact)
+        got = search_one(index, q, pose, EXACT if exact else None)
         assert got.frame == want.frame and got.cost == pytest.approx(want.cost, rel=1e-9)
         moved += want.frame != oracle_search(db, q, pose).frame
     assert moved >= 10  # the bound changes answers: the test can tell
-    many = index_search_many(index, queries[:20], poses[:20])
+    many = search(index, queries[:20], poses[:20])
     assert [m.frame for m in many] == [oracle_search(db, q, p, config).frame
                                        for q, p in zip(queries[:20], poses[:20])]
 
@@ -642,7 +649,7 @@ def _stream(index, db, walk_amp, fps: float = 30.0, idle_s: float = 2.0, walk_s:
     out, frame, pose = [], 0, None
     while frame < n:
         q = query_from_sequence(phase, frequency, amplitude, fps, frame)
-        m = index_search(index, q, pose)
+        m = search_one(index, q, pose, EXACT)
         out.append((frame, int(np.searchsorted(db.clip_starts, m.frame, side="right") - 1)))
         nxt = min(round(m.frame + len(m.frames) * m.rate), len(db.pose) - 1)
         pose, frame = db.pose[nxt], frame + len(m.frames)

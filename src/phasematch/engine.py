@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,13 +21,11 @@ from phasematch.matching import (
     MatchConfig,
     MatchIndex,
     Query,
-    cost_terms,
     index_load,
-    index_search,
-    index_search_many,
-    oracle_search,
     query_from_embedding,
     query_from_sequence,
+    search,
+    top_k,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
 from phasematch.motion.features import WindowVelocities, body_speed
@@ -146,6 +145,27 @@ class MatchAnswer:
     scaled: bool
     pose_used: bool
     timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class MatchRequest:
+    """One window to answer (Engine.answer_many)."""
+
+    character: str
+    database: str
+    tail: np.ndarray  # Engine.window_tail of its positions
+    start: tuple[int, float] | None  # (clip, frame) the stream continues from; None: new
+    k: int = 1
+    frequency_scaling: bool = True
+
+
+def _grouped(items: list, key) -> dict:
+    """Indices of items (None: skipped) by key(item), in order."""
+    groups: dict = {}
+    for i, item in enumerate(items):
+        if item is not None:
+            groups.setdefault(key(item), []).append(i)
+    return groups
 
 
 class Engine:
@@ -299,30 +319,28 @@ class Engine:
         return np.asarray(db.index.database.pose[int(round(min(g, db.clip_starts[start[0]]
                                                            + db.clips[start[0]].frames - 1)))])
 
-    def match_query(self, db: Database, query: Query, start: tuple[int, float] | None,
-                    k: int = 1, exact: bool = False, oracle_fallback: bool = True) -> list[Result]:
-        """exact=False, oracle_fallback=True: the oracle's answer but for rare near-ties;
-        oracle_fallback=False (the server): never a brute-force scan (see index_search)."""
-        if exact and k == 1:
-            found = index_search(db.index, query, self.start_pose(db, start), exact=True)
-            return [self._result(db, found)] if found is not None else []
-        return self.match_queries(db, [query], [start], [k], oracle_fallback=oracle_fallback)[0]
-
-    def match_queries(self, db: Database, queries: list[Query], starts: list, ks: list[int],
-                      oracle_fallback: bool = True) -> list[list[Result]]:
-        """match_query(exact=False) of several queries: those asking for one result searched
-        together (index_search_many), k > 1 by brute force (top_k)."""
+    def match_many(self, db: Database, queries: list[Query], starts: list, ks: list[int], *,
+                   fallback: bool = True) -> list[list[Result]]:
+        """The one match path (the server's rounds, replay, evaluation): each query with the
+        start it continues from (None: a new stream) and how many results it wants.  k == 1
+        through the index with the bundle's calibrated policy, all together (search);
+        fallback=False, the server's latency bound, never asks the brute-force oracle (its
+        answer may then be a near-optimum: calibration measured how often, in
+        matching.json).  k > 1 by brute force (top_k, for inspection)."""
         poses = [self.start_pose(db, s) for s in starts]
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
         if single:
-            found = index_search_many(db.index, [queries[i] for i in single],
-                                      [poses[i] for i in single], oracle_fallback=oracle_fallback)
+            policy = db.index.policy if fallback else replace(db.index.policy,
+                                                              oracle_fallback=False)
+            found = search(db.index, [queries[i] for i in single], [poses[i] for i in single],
+                           policy)
             for i, m in zip(single, found):
                 out[i] = [self._result(db, m)] if m is not None else []
         for i, k in enumerate(ks):
             if k != 1:
-                out[i] = [self._result(db, m) for m in top_k(db.index, queries[i], poses[i], k)]
+                out[i] = [self._result(db, m) for m in top_k(db.index.database, queries[i],
+                                                              poses[i], k, db.index.config)]
         return out
 
     def _result(self, db: Database, m: Match) -> Result:
@@ -339,18 +357,67 @@ class Engine:
 
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
               start: tuple[int, float] | None = None, frequency_scaling: bool = True,
-              k: int = 1) -> MatchAnswer:
+              k: int = 1, fallback: bool = True) -> MatchAnswer:
         """A window of the source character (last frame = now) -> what the target plays next."""
-        db = self.database(database)
-        emb = self.embed(character, positions, fps)
-        ch = self.character(character)
-        query = query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude, ch.fps,
-                                     db.index.database.window_config, scaled=frequency_scaling,
-                                     speed=emb.speed)
-        results = self.match_query(db, query, start, k)
-        return MatchAnswer(results=results, scaled=frequency_scaling, pose_used=start is not None,
-                           query={"phase": emb.phase_now, "frequency": query.frequency,
-                                  "code": emb.code, "cycle_frames": query.frames})
+        self.database(database)
+        request = MatchRequest(character, database, self.window_tail(character, positions, fps),
+                               start, k, frequency_scaling)
+        answer = self.answer_many([request], fallback=fallback)[0]
+        if isinstance(answer, MatchRequestError):
+            raise answer
+        return answer
+
+    def answer_many(self, requests: list[MatchRequest], *, fallback: bool = True
+                    ) -> list[MatchAnswer | MatchRequestError]:
+        """Requests (windows checked by window_tail) -> their answers, or the error each
+        raised, in order: one encoder call per character, one search per database
+        (match_many; fallback as there).  Each answer's timings hold its share of the
+        embedding and search time and the size of the batch it was embedded in."""
+        out: list = [None] * len(requests)
+        embedded: dict[int, Embedding] = {}
+        timings: list[dict] = [{} for _ in requests]
+        for character, members in _grouped(requests, lambda r: r.character).items():
+            t0 = time.perf_counter()
+            found = self.embed_tails(character, [requests[i].tail for i in members])
+            share = (time.perf_counter() - t0) / len(members)
+            for i, emb in zip(members, found):
+                embedded[i] = emb
+                timings[i].update(embed=share, batch=len(members))
+        queries: dict[int, Query] = {}
+        for i, emb in embedded.items():
+            r = requests[i]
+            if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
+                out[i] = MatchRequestError("unusable_window", "the window has no usable phase "
+                                           "(non-finite embedding)")
+                continue
+            queries[i] = query_from_embedding(
+                emb.phase_now, emb.frequency, emb.amplitude, self.characters[r.character].fps,
+                self.databases[r.database].index.database.window_config,
+                scaled=r.frequency_scaling, speed=emb.speed)
+        for database, members in _grouped([requests[i] if i in queries else None
+                                           for i in range(len(requests))],
+                                          lambda r: r.database).items():
+            db = self.databases[database]
+            t1 = time.perf_counter()
+            found = self.match_many(db, [queries[i] for i in members],
+                                    [requests[i].start for i in members],
+                                    [requests[i].k for i in members], fallback=fallback)
+            share = (time.perf_counter() - t1) / len(members)
+            for i, results in zip(members, found):
+                r, emb, query = requests[i], embedded[i], queries[i]
+                timings[i]["search"] = share
+                if not results:
+                    # (no window within the frequency ratio is answered widened: empty only
+                    # when the database has no window that ends inside its clip)
+                    out[i] = MatchRequestError("no_match", f"the database {database!r} has no "
+                                               "window to play in this mode (every clip is "
+                                               "shorter than one)")
+                    continue
+                out[i] = MatchAnswer(results=results, scaled=r.frequency_scaling,
+                                     pose_used=r.start is not None, timings=timings[i],
+                                     query={"phase": emb.phase_now, "frequency": query.frequency,
+                                            "code": emb.code, "cycle_frames": query.frames})
+        return out
 
     def embed_clip_frames(self, character: str, positions: np.ndarray, batch: int = 1024) -> dict:
         """Centred-window embedding of every frame of a whole clip (offline, Algorithm 1),
@@ -375,28 +442,6 @@ class Engine:
                                    scaled=scaled, speed=float(emb["speed"][frame]))
 
 
-def top_k(index: MatchIndex, query: Query, pose: np.ndarray | None, k: int) -> list[Match]:
-    """The k best windows by the exact cost (brute force; k > 1 is for inspection)."""
-    from phasematch.matching.cost import _match_make, widened_config
-
-    db = index.database
-    windows = db.windows(query.scaled)
-    phase, pose_c, freq, eligible = cost_terms(query, pose, windows.vectors, db.pose, db.frequency,
-                                               index.config)
-    widened = not (eligible & windows.valid).any() and widened_config(db, query, index.config)
-    if widened:  # none within the ratio: the least-cost windows of all (widened_search)
-        eligible = np.ones_like(eligible)
-    cost = phase + pose_c + freq
-    cost[~(eligible & windows.valid)] = np.inf
-    order = np.argsort(cost, kind="stable")[:k]
-    found = [_match_make(db, query, int(i), phase[i], pose_c[i], freq[i])
-             for i in order if np.isfinite(cost[i])]
-    for m in found if widened else ():
-        f = float(db.frequency[m.frame])
-        m.widened, m.widened_ratio = True, max(query.frequency / f, f / query.frequency)
-    return found
-
-
 def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:
     """Linear resampling of positions (F, J, 3) to another rate, ending on the last frame."""
     duration = (len(positions) - 1) / fps
@@ -407,35 +452,3 @@ def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.n
     hi = np.minimum(lo + 1, len(positions) - 1)
     w = (u - lo)[:, None, None]
     return positions[lo] * (1 - w) + positions[hi] * w
-
-
-def verify_bundle(path: str | Path, *, sample: int = 50, seed: int = 0) -> dict:
-    """Full check: checksums, shapes, counts, ONNX files, and searches against the oracle."""
-    engine = Engine(path, verify_hashes=True)
-    rng = np.random.default_rng(seed)
-    report = {"databases": {}}
-    for name, db in engine.databases.items():
-        emb = db.embedding
-        fps = db.fps
-        frames = rng.choice(len(emb["phase"]), min(sample, len(emb["phase"])), replace=False)
-        agree, total = 0, 0
-        for i, f in enumerate(frames):
-            scaled = bool(i % 2 == 0)
-            query = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
-                                         emb["amplitude"][f], fps, db.index.database.window_config,
-                                         scaled=scaled, speed=float(db.body_speed[f]))
-            pose = db.index.database.pose[rng.integers(len(emb["phase"]))] if i % 4 < 2 else None
-            got = index_search(db.index, query, pose)
-            want = oracle_search(db.index.database, query, pose, db.index.config)
-            total += 1
-            if (got is None) == (want is None) and (got is None or got.frame == want.frame
-                                                     or got.cost <= want.cost * (1 + 1e-6)):
-                agree += 1
-        report["databases"][name] = {"searches": total, "agree": agree}
-        if agree < total:
-            raise BundleError(f"{path}: database {name!r}: index disagrees with the oracle on "
-                              f"{total - agree} of {total} sample searches")
-    report["summary"] = ", ".join(f"{n}: {r['agree']}/{r['searches']} searches match the oracle"
-                                  for n, r in report["databases"].items())
-    report["bundle_hash"] = engine.version
-    return report

@@ -93,7 +93,7 @@ class EngineMatcher:
         else:
             query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
                                               scaled=self.scaled)
-            results = self.engine.match_query(self.db, query, self.start)
+            results = self.engine.match_many(self.db, [query], [self.start], [1])[0]
         r = results[0]  # never empty: with none within the ratio, the widened answer
         self.start = (r.clip_index, min(r.next_frame, self.db.clips[r.clip_index].frames - 1))
         return Segment(frame, r.clip, r.clip_index, [float(x) for x in r.frames], r.playback_rate,

@@ -34,7 +34,17 @@ from phasematch.bundle import (
     write_manifest,
 )
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
-from phasematch.matching import MatchConfig, WindowConfig, build_database, build_index, index_save
+from phasematch.database_builder.verify import verify_bundle
+from phasematch.matching import (
+    MatchConfig,
+    QuerySource,
+    WindowConfig,
+    build_database,
+    build_index,
+    calibrate,
+    index_save,
+    sample_queries,
+)
 from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
 from phasematch.progress import progress_bar
 
@@ -83,19 +93,17 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
     return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
 
 
-def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
-                   window_config: WindowConfig, match_config: MatchConfig,
-                   log: Callable[[str], None], progress: bool = False, workers: int = 1) -> dict:
-    """Embed (``workers`` threads), window and index one character's clips into
-    root/databases/<name>."""
-    name = data.name
-    out = root / "databases" / name
+def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
+                   progress: bool = False, workers: int = 1
+                   ) -> tuple[CharacterArrays, dict[str, np.ndarray], float]:
+    """Embed (``workers`` threads) one character's clips into root/databases/<name>, with the
+    playback data; returns the arrays, the embedding and the seconds it took."""
+    out = root / "databases" / data.name
     started = time.perf_counter()
     arr = character_arrays(data, window_seconds=meta["window_seconds"],
                            velocity_norm=Normalizer.from_dict(meta["velocity_norm"]),
                            pose_norm=Normalizer.from_dict(meta["pose_norm"]))
     emb = embed_with_onnx(encoder, arr, workers=workers, progress=progress)
-    t_embed = time.perf_counter() - started
     for key in EMBEDDING_KEYS:
         save_array(out / "embedding" / f"{key}.npy", emb[key])
     # Playback data: what a client needs to pose the target at any database frame.
@@ -104,10 +112,42 @@ def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
     save_array(out / "motion" / "translations.npy",
                np.concatenate([c.motion.translations for c in data.clips]).astype(np.float32))
     save_array(out / "motion" / "root_speed.npy", arr.root_speed.astype(np.float32))
+    return arr, emb, time.perf_counter() - started
+
+
+def query_source(arr: CharacterArrays, emb: dict[str, np.ndarray]) -> QuerySource:
+    """A character's embedded frames as calibration queries come from them."""
+    return QuerySource(phase=emb["phase"], frequency=emb["frequency"], amplitude=emb["amplitude"],
+                       speed=arr.body_speed(), fps=arr.fps)
+
+
+def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray], *,
+                   window_config: WindowConfig, match_config: MatchConfig,
+                   sources: dict[str, QuerySource], calibration_queries: int,
+                   log: Callable[[str], None], embed_seconds: float = 0.0) -> dict:
+    """Window and index one embedded character into root/databases/<name>, its search
+    policy calibrated against the oracle on calibration_queries queries per mode from each
+    source (0: the default policy, uncalibrated)."""
+    name = arr.name
+    out = root / "databases" / name
+    started = time.perf_counter()
     db = build_database(emb["manifold"], emb["frequency"], arr.poses, arr.clip_starts,
                         arr.clip_lengths, arr.fps, window_config,
                         speed=arr.body_speed() if window_config.speed_weight > 0 else None)
     index = build_index(db, match_config)
+    calibrated = ""
+    if calibration_queries > 0:
+        samples = sample_queries(index, sources, calibration_queries)
+        index.policy, index.calibration = calibrate(index, samples)
+        modes = index.calibration["modes"]
+        calibrated = "; search policy: " + ", ".join(
+            f"{m} {r['agreement']:.1%}{'' if r['met'] else ' (below target)'}"
+            for m, r in modes.items())
+        for m, r in modes.items():
+            if not r["met"]:
+                log(f"database {name}: warning: the {m} search agrees with the oracle on "
+                    f"{r['agreement']:.1%} of {r['queries']} queries (worst "
+                    f"+{r['worst_excess']:.2%}) after {r['steps']} calibration steps")
     index_save(index, out / "matching")
     clips = [{"name": n, "start": int(s), "frames": int(l), "fps": arr.fps, "mirrored": bool(m),
               "labels": lab}
@@ -118,9 +158,11 @@ def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
     codes = np.bincount(emb["code"])
     valid = int(db.cycle.valid.sum())
     log(f"database {name}: {arr.n_frames} frames, {len(clips)} clips, {valid} candidate windows, "
-        f"{int((codes > 0).sum())} codes; embed {t_embed:.1f} s, total {elapsed:.1f} s")
+        f"{int((codes > 0).sum())} codes; embed {embed_seconds:.1f} s, index {elapsed:.1f} s"
+        f"{calibrated}")
     return {"frames": arr.n_frames, "clips": len(clips), "candidate_windows": valid,
-            "codes_used": int((codes > 0).sum()), "build_seconds": round(elapsed, 2)}
+            "codes_used": int((codes > 0).sum()),
+            "build_seconds": round(embed_seconds + elapsed, 2)}
 
 
 def character_manifest(ckpt: dict, name: str) -> dict:
@@ -157,15 +199,16 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     window_config: WindowConfig = WindowConfig(),
                     match_config: MatchConfig = MatchConfig(), on_error: str = "raise",
                     log: Callable[[str], None] = print, progress: bool = False,
-                    verify_sample: int = 50, threads: int | None = None) -> dict:
+                    verify_sample: int = 50, threads: int | None = None,
+                    calibration_queries: int = 100) -> dict:
     """Model + databases into a temporary directory, verify, then publish at `out`.
 
     The model comes from a training checkpoint (exported to ONNX here) or, for a
     reindex, from an existing bundle (its ONNX files are reused, no torch needed).
-    threads: embedding threads (default: one per core).
+    threads: embedding threads (default: one per core).  calibration_queries: per mode and
+    character, the queries each database's search policy is calibrated on (matching).
     """
     from phasematch.bundle import read_manifest
-    from phasematch.engine import verify_bundle
     from phasematch.exporter.runtime import LoadedExport
 
     if (checkpoint is None) == (source_bundle is None):
@@ -200,10 +243,15 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
             shutil.copytree(Path(source_bundle) / "model", tmp / "model")
         export = LoadedExport(tmp / "model", threads=1)  # parallel batches instead
         workers = threads or os.cpu_count() or 1
-        databases = {name: write_database(tmp, char_meta[name], export.encoder(name), data,
-                                          window_config=window_config, match_config=match_config,
-                                          log=log, progress=progress, workers=workers)
-                     for name, data in datas.items()}
+        embedded = {name: embed_database(tmp, char_meta[name], export.encoder(name), data,
+                                         progress=progress, workers=workers)
+                    for name, data in datas.items()}
+        sources = {name: query_source(arr, emb) for name, (arr, emb, _) in embedded.items()}
+        databases = {name: index_database(tmp, arr, emb, window_config=window_config,
+                                          match_config=match_config, sources=sources,
+                                          calibration_queries=calibration_queries, log=log,
+                                          embed_seconds=seconds)
+                     for name, (arr, emb, seconds) in embedded.items()}
         manifest = {
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "versions": _versions(),

@@ -196,7 +196,7 @@ def _build(args: argparse.Namespace) -> int:
 
 def _verify(args: argparse.Namespace) -> int:
     from phasematch.bundle import BundleError
-    from phasematch.engine import verify_bundle
+    from phasematch.database_builder.verify import verify_bundle
 
     try:
         report = verify_bundle(args.bundle, sample=args.sample)

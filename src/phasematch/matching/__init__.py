@@ -1,8 +1,18 @@
 """Matching on the phase manifold: control windows, the cost, its oracle, the exact index.
 
-Used by the server, replay and evaluation (numpy + faiss only).
+Used by the server, replay and evaluation (numpy + faiss only).  The modules, in the
+order they build on each other:
+
+- windows: control windows and queries;  cost: the cost's terms (``cost_rows``);
+- oracle: the brute-force optimum, the spec;
+- bounds: the index's vectors and the bounds they give;  mode_index: the index's types;
+- build: building an index;  probe: one query's rounds;  search: ``search``, the entry;
+- policy: how hard a search looks;  calibrate: the policy that agrees with the oracle;
+- storage: an index on disk.
 """
 
+from .build import build_index
+from .calibrate import QuerySource, agreement, calibrate, sample_queries
 from .cost import (
     Match,
     MatchConfig,
@@ -10,18 +20,12 @@ from .cost import (
     build_database,
     cost_terms,
     match_playback,
-    oracle_search,
 )
-from .index import (
-    MatchIndex,
-    ModeIndex,
-    build_index,
-    index_load,
-    index_save,
-    index_search,
-    index_search_many,
-    index_verify,
-)
+from .mode_index import MODES, MatchIndex, ModeIndex
+from .oracle import oracle_search, top_k, widened_search
+from .policy import DEFAULT_POLICY, ModePolicy, SearchPolicy
+from .search import search
+from .storage import index_load, index_save
 from .windows import (
     Query,
     WindowConfig,
@@ -34,27 +38,35 @@ from .windows import (
 )
 
 __all__ = [
+    "DEFAULT_POLICY",
+    "MODES",
     "Match",
     "MatchConfig",
     "MatchDatabase",
     "MatchIndex",
     "ModeIndex",
+    "ModePolicy",
     "Query",
+    "QuerySource",
+    "SearchPolicy",
     "WindowConfig",
     "Windows",
+    "agreement",
     "build_database",
     "build_index",
     "build_windows",
+    "calibrate",
     "cost_terms",
     "frequency_clamp",
     "index_load",
     "index_save",
-    "index_search",
-    "index_search_many",
-    "index_verify",
     "manifold_point",
     "match_playback",
     "oracle_search",
     "query_from_embedding",
     "query_from_sequence",
+    "sample_queries",
+    "search",
+    "top_k",
+    "widened_search",
 ]

@@ -8,8 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from phasematch.engine import Embedding, MatchRequestError, frames_needed
-from phasematch.matching import query_from_embedding
+from phasematch.engine import MatchAnswer, MatchRequest, MatchRequestError, frames_needed
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchOptions
 from phasematch.server.sessions import Session
@@ -85,12 +84,11 @@ def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions
 
 @dataclass
 class Pending:
-    """A checked match request waiting for its embedding."""
+    """A checked match request waiting for its answer."""
 
     loaded: Loaded
     opts: MatchOptions
-    tail: np.ndarray  # Engine.window_tail of its positions
-    start: tuple[int, float] | None
+    request: MatchRequest
     session: Session | None
 
 
@@ -105,80 +103,45 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
     check_positions(loaded, opts.character, positions, opts.joints)
     positions = pad_to_window(loaded, opts.character, positions, opts.fps)
     tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
-    return Pending(loaded, opts, tail, start, session)
+    return Pending(loaded, opts, MatchRequest(opts.character, opts.database, tail, start, opts.k,
+                                              opts.frequency_scaling), session)
 
 
 def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
-    """Answers (or the exception each raised), in order: one encoder call per bundle and
-    character, one index_search_many per bundle and database (Engine.match, for a round
-    of requests). The metrics get each stage's time shared among the round's requests."""
+    """Answers (or the exception each raised), in order: Engine.answer_many per bundle (two
+    during a reload), never a brute-force fallback (the latency path; calibration measured
+    how often that differs from the exact optimum).  The metrics get each stage's time
+    shared among the round's requests."""
     answers: list[dict | Exception | None] = [None] * len(requests)
     m = state.metrics
-    embedded: dict[int, Embedding] = {}
-    for members in _groups(requests, lambda r: r.opts.character).values():
+    by_bundle: dict[int, list[int]] = {}
+    for i, r in enumerate(requests):
+        by_bundle.setdefault(id(r.loaded), []).append(i)
+    for members in by_bundle.values():
         engine = requests[members[0]].loaded.engine
-        t0 = time.perf_counter()
-        for i, emb in zip(members, engine.embed_tails(requests[members[0]].opts.character,
-                                                      [requests[i].tail for i in members])):
-            embedded[i] = emb
-        share = (time.perf_counter() - t0) / len(members)
-        m.batch.observe(len(members))
-        for i in members:
-            m.labelled(m.engine, requests[i].opts.database, "embed").observe(share)
-    queries: dict[int, object] = {}
-    for i, emb in embedded.items():
-        try:
-            queries[i] = _query(requests[i], emb)
-        except MatchRequestError as exc:
-            answers[i] = exc
-    ready = [r if i in queries else None for i, r in enumerate(requests)]
-    for members in _groups(ready, lambda r: r.opts.database).values():
-        pending = requests[members[0]]
-        engine, db = pending.loaded.engine, pending.loaded.engine.databases[pending.opts.database]
-        t1 = time.perf_counter()
-        # the latency path: the index's best, never a brute-force fallback (bench_build
-        # measures how often that differs from the exact optimum)
-        found = engine.match_queries(db, [queries[i] for i in members],
-                                     [requests[i].start for i in members],
-                                     [requests[i].opts.k for i in members], oracle_fallback=False)
-        share = (time.perf_counter() - t1) / len(members)
-        for i, results in zip(members, found):
-            m.labelled(m.engine, pending.opts.database, "search").observe(share)
+        found = engine.answer_many([requests[i].request for i in members], fallback=False)
+        batches = set()
+        for i, answer in zip(members, found):
+            pending, t = requests[i], getattr(answer, "timings", {})
+            if "embed" in t:
+                m.labelled(m.engine, pending.opts.database, "embed").observe(t["embed"])
+                if (pending.opts.character, t["batch"]) not in batches:  # one per encoder call
+                    batches.add((pending.opts.character, t["batch"]))
+                    m.batch.observe(t["batch"])
+            if "search" in t:
+                m.labelled(m.engine, pending.opts.database, "search").observe(t["search"])
+            if isinstance(answer, Exception):
+                answers[i] = answer
+                continue
             try:
-                answers[i] = _answer(state, requests[i], embedded[i], queries[i], results)
+                answers[i] = _answer(state, pending, answer)
             except Exception as exc:  # noqa: BLE001 (one request's failure is its own answer)
                 answers[i] = exc
     return answers
 
 
-def _groups(requests: list, key) -> dict[tuple, list[int]]:
-    """Indices of the requests (None: skipped) by bundle and key(request), in order."""
-    groups: dict[tuple, list[int]] = {}
-    for i, r in enumerate(requests):
-        if r is not None:
-            groups.setdefault((id(r.loaded), key(r)), []).append(i)
-    return groups
-
-
-def _query(pending: Pending, emb: Embedding):
-    if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
-        raise MatchRequestError("unusable_window", "the window has no usable phase (non-finite "
-                                "embedding)")
-    engine, opts = pending.loaded.engine, pending.opts
-    db = engine.databases[opts.database]
-    return query_from_embedding(emb.phase_now, emb.frequency, emb.amplitude,
-                                engine.characters[opts.character].fps,
-                                db.index.database.window_config, scaled=opts.frequency_scaling,
-                                speed=emb.speed)
-
-
-def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results) -> dict:
-    loaded, opts = pending.loaded, pending.opts
-    if not results:
-        # (no window within the frequency ratio is answered widened: empty only when the
-        # database has no window that ends inside its clip)
-        raise MatchRequestError("no_match", f"the database {opts.database!r} has no window "
-                                "to play in this mode (every clip is shorter than one)")
+def _answer(state: ServerState, pending: Pending, answer: MatchAnswer) -> dict:
+    loaded, opts, results = pending.loaded, pending.opts, answer.results
     state.metrics.labelled(state.metrics.cost, opts.database).observe(results[0].cost["total"])
     best = results[0]
     session = pending.session
@@ -187,6 +150,7 @@ def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results
     token = state.signer.issue(Continuation(
         bundle=loaded.version, database=opts.database, character=opts.character,
         clip=best.clip_index, frame=best.next_frame, issued=time.time()))
+    q = answer.query
     return {
         "results": [{"clip": r.clip, "clip_index": r.clip_index, "frame": float(r.frame),
                      "frames": np.asarray(r.frames, dtype=np.float64).round(4).tolist(),
@@ -194,8 +158,8 @@ def _answer(state: ServerState, pending: Pending, emb: Embedding, query, results
                      "cost": {k: float(v) for k, v in r.cost.items()},
                      "widened": bool(r.widened), "widened_ratio": r.widened_ratio}
                     for r in results],
-        "query": {"phase": float(emb.phase_now), "frequency": float(query.frequency),
-                  "code": int(emb.code), "cycle_frames": float(query.frames)},
+        "query": {"phase": float(q["phase"]), "frequency": float(q["frequency"]),
+                  "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"])},
         "continuation": token,
         "bundle": loaded.version,
     }

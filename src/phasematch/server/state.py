@@ -10,7 +10,7 @@ import secrets
 import threading
 import time
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import faiss
@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 
 from phasematch.bundle import BundleError, read_manifest
 from phasematch.engine import Engine
-from phasematch.matching import index_search, query_from_embedding
+from phasematch.matching import query_from_embedding, search
 from phasematch.server.metrics import Metrics
 from phasematch.server.sessions import SessionStore
 from phasematch.server.settings import Settings
@@ -116,8 +116,8 @@ def self_test(loaded: Loaded) -> str | None:
         for name, query in loaded.probes.items():
             # the server's own search path (a proof could fall back to the brute-force
             # oracle, whose first call also computes the database's norms: 0.3 s)
-            if index_search(loaded.engine.databases[name].index, query, None, exact=False,
-                            oracle_fallback=False) is None:
+            index = loaded.engine.databases[name].index
+            if search(index, [query], None, replace(index.policy, oracle_fallback=False))[0] is None:
                 return f"database {name!r} found no window for its probe query"
     except Exception as exc:  # readiness reports, never raises
         return f"{type(exc).__name__}: {exc}"

@@ -1,0 +1,121 @@
+"""The index against the oracle: agreement on sampled queries, and the policy that reaches it.
+
+A policy's numbers (policy.py) were measured on one model's databases; another model
+can need other numbers.  ``calibrate`` measures, per mode, how often the server's path
+(no oracle fallback: the least exact) answers the oracle's optimum on queries of the
+bundle's own characters, and reads more of the index until at least ``target`` of the
+answers are optimal and none costs more than ``max_excess`` above the optimum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .mode_index import MODES, MatchIndex
+from .oracle import oracle_search
+from .policy import SearchPolicy
+from .search import search
+from .windows import Query, query_from_embedding
+
+__all__ = ["QuerySource", "agreement", "calibrate", "sample_queries"]
+
+# Each mode's queries may draw a start pose; calibrate the pose-free modes first: the
+# bounded pose term runs their search inside the posed one.
+_ORDER = ("cycle", "fixed", "cycle_pose", "fixed_pose")
+
+
+@dataclass(frozen=True)
+class QuerySource:
+    """A character's embedded frames, as queries come from it (its windows' embeddings)."""
+
+    phase: np.ndarray  # (F,)
+    frequency: np.ndarray  # (F,) Hz
+    amplitude: np.ndarray  # (F, L, 2)
+    speed: np.ndarray  # (F,) body speed (motion.features.body_speed)
+    fps: float
+
+
+def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_source: int,
+                   seed: int = 0) -> dict[str, tuple[list[Query], list]]:
+    """Per mode name: per_source queries from random frames of each source (same character
+    and others), with start poses from random frames of the index's database in the posed
+    modes."""
+    rng = np.random.default_rng(seed)
+    db = index.database
+    out = {}
+    for name, (scaled, posed) in MODES.items():
+        queries, poses = [], []
+        for source in sources.values():
+            frames = rng.choice(source.phase.size, min(per_source, source.phase.size),
+                                replace=False)
+            for f in frames:
+                queries.append(query_from_embedding(
+                    float(source.phase[f]), float(source.frequency[f]), source.amplitude[f],
+                    source.fps, db.window_config, scaled=scaled, speed=float(source.speed[f])))
+                poses.append(db.pose[rng.integers(db.pose.shape[0])] if posed else None)
+        out[name] = (queries, poses)
+    return out
+
+
+def agreement(index: MatchIndex, queries: list[Query], poses: list | None = None,
+              policy: SearchPolicy | None = None, *, optima: list | None = None) -> dict:
+    """search() against the oracle: the share of answers optimal (the oracle's frame, or a
+    tie of its cost), the worst relative cost above the optimum, the share proven optimal,
+    oracle fallbacks, and queries with no window within the frequency ratio (widened).
+    optima: the oracle's answers when known."""
+    poses = [None] * len(queries) if poses is None else list(poses)
+    traces: list[dict] = [{} for _ in queries]
+    found = search(index, queries, poses, policy, traces=traces)
+    if optima is None:
+        optima = [oracle_search(index.database, q, p, index.config)
+                  for q, p in zip(queries, poses)]
+    same = widened = 0
+    worst = 0.0
+    for got, want in zip(found, optima):
+        if want is None or got is None:
+            same += want is None and got is None
+            continue
+        widened += want.widened
+        excess = (got.cost - want.cost) / max(abs(want.cost), 1e-12)
+        same += (got.frame == want.frame or excess <= 1e-9) and got.widened == want.widened
+        worst = max(worst, excess)
+    n = max(len(queries), 1)
+    return {"queries": len(queries), "agreement": same / n, "worst_excess": worst,
+            "certified": sum(bool(t.get("certified")) for t in traces) / n,
+            "fallbacks": sum(bool(t.get("fallback")) for t in traces), "no_eligible": widened}
+
+
+def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *,
+              target: float = 0.99, max_excess: float = 0.01, max_steps: int = 4,
+              start: SearchPolicy | None = None) -> tuple[SearchPolicy, dict]:
+    """The policy, from ``start`` (the index's), whose every mode meets the target on its
+    sample (sample_queries), measured on the server's path; per mode the report has the
+    final agreement, worst excess, the steps taken and whether it met.  A mode that has
+    not met after max_steps keeps its last (largest) numbers."""
+    base = start or index.policy
+    policy = replace(base, exact=False, oracle_fallback=False)
+    report = {}
+    for name in _ORDER:
+        queries, poses = samples.get(name, ([], []))
+        if not queries:
+            continue
+        scaled, posed = MODES[name]
+        nlist = index.modes[name].ivf.nlist
+        optima = [oracle_search(index.database, q, p, index.config)
+                  for q, p in zip(queries, poses)]
+        steps = 0
+        while True:
+            result = agreement(index, queries, poses, policy, optima=optima)
+            met = result["agreement"] >= target and result["worst_excess"] <= max_excess
+            mode = policy.mode(scaled, posed)
+            if met or steps >= max_steps or mode.grown(nlist) == mode:
+                break
+            policy = policy.with_mode(scaled, posed, mode.grown(nlist))
+            steps += 1
+        report[name] = {"queries": result["queries"], "agreement": round(result["agreement"], 4),
+                        "worst_excess": round(result["worst_excess"], 6), "steps": steps,
+                        "met": bool(met)}
+    calibrated = replace(policy, exact=base.exact, oracle_fallback=base.oracle_fallback)
+    return calibrated, {"target": target, "max_excess": max_excess, "modes": report}

@@ -1,0 +1,239 @@
+"""One query's search through a mode's index: rounds of lists, k smallest bounds, exact costs.
+
+A round takes the k smallest bounds among eligible windows of the probed lists,
+evaluates them with ``cost_rows`` (the oracle's own arithmetic and tie-break) and stops
+once the best exact cost is <= every bound left (the k-th index distance + lambda2 for
+windows not evaluated, the list bounds for lists not probed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import faiss
+import numpy as np
+
+from .bounds import index_vectors, padded
+from .cost import Match, cost_rows, make_match
+from .mode_index import MatchIndex
+from .windows import Query
+
+__all__ = ["QuerySearch", "lists_bound", "query_searches", "score"]
+
+
+def _faiss_search(ivf, y32, k, lists, params):
+    """The k nearest of the given lists' members; params: the query's SearchParametersIVF.
+    The lists are padded with -1 (skipped by faiss) to params.nprobe columns."""
+    assign = np.full((1, params.nprobe), -1, dtype=np.int64)
+    assign[0, : lists.size] = lists
+    coarse = np.zeros(assign.shape, dtype=np.float32)
+    dist = np.empty((1, k), dtype=np.float32)
+    ids = np.empty((1, k), dtype=np.int64)
+    ivf.search_preassigned_c(1, faiss.swig_ptr(y32), k, faiss.swig_ptr(assign),
+                             faiss.swig_ptr(coarse), faiss.swig_ptr(dist), faiss.swig_ptr(ids),
+                             False, params)
+    return dist[0], ids[0]
+
+
+def lists_bound(searches: list[QuerySearch], lists: list[np.ndarray]) -> list[np.ndarray]:
+    """Per search, a lower bound of the full cost of any eligible member of each of its
+    lists, for all the searches (one mode) at once: per block of y the triangle inequality,
+    (|y_b - c_b| - radius_b)^2, summed, or the least frequency term of the list's range."""
+    s0 = searches[0]
+    mi, cfg = s0.mi, s0.index.config
+    if len(searches) == 1:
+        flat, y, tol, fi = lists[0], s0.y, s0.tol, s0.query.frequency
+    else:
+        owner = np.repeat(np.arange(len(searches)), [a.size for a in lists])
+        flat = np.concatenate(lists)
+        y = np.stack([s.y for s in searches])[owner]
+        tol = np.array([s.tol for s in searches])[owner][:, None]
+        fi = np.array([s.query.frequency for s in searches])[owner]
+    sq = np.add.reduceat(np.square(mi.centroids[flat] - y), mi.edges[:-1], axis=1)  # (n, B)
+    terms = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius[flat] - tol))
+    bound = terms.sum(1)
+    if s0.query.scaled:
+        l2 = bound - terms[:, -1] if mi.fweight > 0 else bound  # without the frequency block
+        fmin, fmax = mi.fmin[flat], mi.fmax[flat]
+        ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
+        by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
+        bound = np.maximum(bound + s0.floor, by_range)
+    if len(lists) == 1:
+        return [bound]
+    ends = np.cumsum([a.size for a in lists])
+    return [bound[e - a.size : e] for a, e in zip(lists, ends)]
+
+
+class QuerySearch:
+    """One query's search state: the eligible id range, the best exact cost so far."""
+
+    def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray,
+                 y32: np.ndarray):
+        """y: the query's index vector, y32 the same as the IVF's vectors (see query_searches)."""
+        db, cfg = index.database, index.config
+        self.index, self.query, self.start_pose = index, query, start_pose
+        self.mi = mi = index.mode(query.scaled, start_pose is not None)
+        self.windows = db.windows(query.scaled)
+        self.y = y
+        self.y32 = y32
+        self.tol = 1e-5 * (math.sqrt(y @ y) + mi.norm_max) + 1e-9
+        self.lo, self.hi, self.everything, self.floor = 0, mi.frame.size, True, 0.0
+        self.f_lo, self.f_hi = -np.inf, np.inf
+        if query.scaled:
+            fi, cap = query.frequency, cfg.max_frequency_ratio
+            self.f_lo, self.f_hi = fi / cap * (1 - 1e-9), fi * cap * (1 + 1e-9)
+            self.lo = int(mi.frequency.searchsorted(self.f_lo, "left"))
+            self.hi = int(mi.frequency.searchsorted(self.f_hi, "right"))
+            self.everything = self.lo == 0 and self.hi == mi.frame.size
+            self.floor = cfg.lambda_frequency
+        self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
+        self.candidates = self.probed = 0
+
+    def params(self, width: int) -> faiss.SearchParametersIVF:
+        return self.mi.search_params(width, self.lo, self.hi)
+
+    def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lists holding eligible windows (ids in [lo, hi)), and how many each."""
+        mi = self.mi
+        if self.everything:
+            count = mi.sizes[lists]
+        else:  # (a binary search of the keys per list bound cost 4x as much)
+            count = mi.count_below(self.hi, lists) - mi.count_below(self.lo, lists)
+        keep = count > 0
+        return lists[keep], count[keep]
+
+    def lists_bound(self, lists: np.ndarray) -> np.ndarray:
+        """Lower bound of the full cost of any eligible member of each list."""
+        return lists_bound([self], [lists])[0]
+
+    def retrieve(self, lists: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+        """Frames of the k smallest bounds among the lists' eligible windows, and the bound
+        of the members left (inf when none is)."""
+        mi = self.mi
+        k = max(1, min(k, self.hi - self.lo))
+        dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.params(lists.size))
+        got = ids >= 0
+        frames = mi.frame[ids[got]]
+        self.candidates += frames.size
+        if not got.all():
+            return frames, np.inf
+        gap = np.sqrt(max(0.0, float(dist[-1]))) - self.tol - mi.code_error
+        return frames, max(0.0, gap) ** 2 + self.floor
+
+    def keep_best(self, frames: np.ndarray, phase, pose, freq, eligible) -> None:
+        """Keep the cheapest of frames (cost terms from cost_rows; ties: lowest frame)."""
+        if frames.size:
+            cost = phase + pose + freq
+            cost[~eligible] = np.inf
+            i = np.lexsort((frames, cost))[0]
+            if (cost[i], frames[i]) < self.best[:2]:
+                self.best = (float(cost[i]), int(frames[i]), phase[i], pose[i], freq[i])
+
+    def evaluate(self, lists: np.ndarray, k: int) -> float:
+        """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
+        frames, rest = self.retrieve(lists, k)
+        score([self], [frames])
+        return rest
+
+    def run(self, lists: np.ndarray, nprobe: int, k: int, k_max: int, max_probe: int,
+            max_rounds: int, first_rest: float | None = None) -> tuple[bool, int, int]:
+        """Probe lists (nearest first) and widen until the best is bounded.
+
+        Probes the first nprobe, then those whose bound is below the best so far
+        (in bound order, at most max_probe in all), and quadruples k (up to
+        k_max) while windows not retrieved from probed lists could be better.
+        first_rest: the first nprobe are evaluated already, with this bound of the rest.
+        Returns (bounded, rounds, k): bounded, no window of ``lists`` can beat the best.
+        """
+        lb = None  # the lists' bounds, computed when first needed
+        left = np.ones(lists.size, dtype=bool)  # not probed yet
+        left[:nprobe] = False
+        todo = lists[:nprobe]
+        probed = nprobe
+        bounds: list[float] = []  # bound of the unevaluated members of each searched group
+        rounds = 0
+        for rounds in range(1, max_rounds + 1):
+            if rounds == 1 and first_rest is not None:
+                bounds.append(first_rest)
+            else:
+                bounds.append(self.evaluate(todo, k))
+            best = self.best[0]
+            unretrieved = min(bounds)
+            if lb is None:
+                lb = self.lists_bound(lists)
+            unprobed = float(lb[left].min()) if left.any() else np.inf
+            if best <= min(unretrieved, unprobed):
+                self.probed = probed
+                return True, rounds, k
+            add = (left & (lb < best)).nonzero()[0]
+            add = add[lb[add].argsort(kind="stable")][: max(0, max_probe - probed)]
+            left[add] = False
+            probed += add.size
+            if best > unretrieved and k < k_max:  # more of every probed list
+                k = min(4 * k, k_max)
+                todo, bounds = lists[~left], []
+            elif add.size:  # more lists
+                todo = lists[add]
+            else:
+                break
+        self.probed = probed
+        return False, rounds, k
+
+    def neighbours(self, f: int, radius: int) -> np.ndarray:
+        """The valid windows within radius frames of frame f, but f (a window's neighbours
+        in time lie near it, yet often in other lists)."""
+        lo, hi = max(0, f - radius), min(self.windows.valid.size, f + radius + 1)
+        keep = self.windows.valid[lo:hi].copy()
+        keep[f - lo] = False
+        return np.arange(lo, hi)[keep]
+
+    def match(self) -> Match | None:
+        if self.best[1] < 0:
+            return None
+        return make_match(self.index.database, self.query, self.best[1], *self.best[2:])
+
+
+def score(searches: list[QuerySearch], found: list[np.ndarray]) -> None:
+    """Exact costs of each search's frames (one mode), in one cost_rows call for all."""
+    sizes = [f.size for f in found]
+    if not sum(sizes):
+        return
+    s0 = searches[0]
+    db, cfg = s0.index.database, s0.index.config
+    if len(searches) == 1:
+        f = found[0]
+        s0.keep_best(f, *cost_rows(s0.query.window, s0.query.frequency, s0.query.scaled,
+                                   s0.start_pose, s0.windows.vectors[f], db.pose[f],
+                                   db.frequency[f], cfg))
+        return
+    frames = np.concatenate(found)
+    window = np.stack([s.query.window for s in searches])
+    freq = np.array([s.query.frequency for s in searches])
+    pose = None if s0.start_pose is None else np.stack(
+        [np.asarray(s.start_pose, dtype=np.float64) for s in searches])
+    terms = cost_rows(window, freq, s0.query.scaled, pose, s0.windows.vectors[frames],
+                      db.pose[frames], db.frequency[frames], cfg, counts=np.array(sizes))
+    ends = np.cumsum(sizes)
+    for s, f, lo, hi in zip(searches, found, ends - sizes, ends):
+        if f.size:
+            s.keep_best(f, *(t[lo:hi] for t in terms))
+
+
+def query_searches(index: MatchIndex, queries: list[Query], poses: list) -> list[QuerySearch]:
+    """The searches of queries of one mode, their index vectors y (the module docstring's y
+    of [Q, sqrt(l1) J]) computed together."""
+    mi = index.mode(queries[0].scaled, poses[0] is not None)
+    if len(queries) == 1:
+        q = queries[0].window[None].astype(np.float64)
+    else:
+        q = np.stack([query.window for query in queries]).astype(np.float64)
+    if mi.posed:
+        j = np.asarray(poses, dtype=np.float64) * np.sqrt(index.config.lambda_pose)
+        q = np.concatenate([q, j], axis=1)
+    y = index_vectors(q - mi.mean, mi.basis, mi.layout)
+    if mi.fweight > 0:
+        f = np.array([query.frequency for query in queries])
+        y = np.concatenate([y, mi.fweight * np.log(f)[:, None]], axis=1)
+    y32 = padded(y, mi.ivf.d)  # (one array for all: the IVF's vectors, _mode_build)
+    return [QuerySearch(index, query, pose, row, row32)
+            for query, pose, row, row32 in zip(queries, poses, y, y32)]

@@ -1,0 +1,238 @@
+"""The indexed search: the best window of a database for many queries at once.
+
+``search(index, queries, poses, policy)`` is the one entry point.  With the default
+policy (the index's own, calibrated at build) a query near the data stops after one
+round of its nearest lists, the numpy work of that round done for all queries together
+(the server searches a round of requests so); a query far from it takes more rounds,
+then the oracle (``oracle_fallback``) or the best found.  ``policy.exact`` proves every
+answer optimal over the whole database, else asks the oracle: verify's path.  When no
+window is within the frequency ratio the answer is the oracle's widened one; None only
+for a mode without valid windows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from .cost import Match, check_query, cost_rows, make_match
+from .mode_index import MatchIndex, nearest_lists
+from .oracle import oracle_search, widened_search
+from .policy import SearchPolicy
+from .probe import QuerySearch, lists_bound, query_searches, score
+from .windows import Query
+
+__all__ = ["search"]
+
+
+def search(index: MatchIndex, queries: list[Query], poses: list | np.ndarray | None = None,
+           policy: SearchPolicy | None = None, *, traces: list[dict] | None = None
+           ) -> list[Match | None]:
+    """The best window for each query (poses: each one's start pose J or None; policy: the
+    index's own by default).  ``traces``, one dict per query, receive rounds, k, nprobe
+    (lists probed), candidates, certified (proven optimal over the whole database),
+    fallback (the oracle answered) and pose_bound (the pose-free search ran too).
+
+    With a bounded pose term (MatchConfig.max_pose_cost) and a start pose: the better of
+    the pose search and, where it could win, the pose-free search plus the bound, each on
+    the unbounded index (what its lists and bounds are built for)."""
+    policy = index.policy if policy is None else policy
+    poses = [None] * len(queries) if poses is None else list(poses)
+    if len(poses) != len(queries):
+        raise ValueError(f"{len(queries)} queries but {len(poses)} start poses")
+    if traces is not None and len(traces) != len(queries):
+        raise ValueError(f"{len(queries)} queries but {len(traces)} traces")
+    for query, pose in zip(queries, poses):
+        check_query(index.database, query, pose)
+    if index.config.max_pose_cost is None or all(p is None for p in poses):
+        return _search(index, queries, poses, policy, traces)
+    inner = _unbounded(index)
+    found = _search(inner, queries, poses, policy, traces)
+    again = [i for i, (q, p, m) in enumerate(zip(queries, poses, found))
+             if p is not None and _needs_free(index, q, m)]
+    if again:
+        free = _search(inner, [queries[i] for i in again], [None] * len(again), policy, None)
+        for i, m in zip(again, free):
+            found[i] = _bounded(index, queries[i], poses[i], found[i], m)
+            if traces is not None:
+                traces[i]["pose_bound"] = True
+    return found
+
+
+def _search(index: MatchIndex, queries: list[Query], poses: list, policy: SearchPolicy,
+            traces: list[dict] | None) -> list[Match | None]:
+    if policy.exact:
+        return [_search_exact(index, q, p, policy, None if traces is None else traces[i])
+                for i, (q, p) in enumerate(zip(queries, poses))]
+    return _search_rounds(index, queries, poses, policy, traces)
+
+
+def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, policy: SearchPolicy,
+                   traces: list[dict] | None) -> list[Match | None]:
+    """Per query: the ``near`` lists nearest it; the first round over those holding nprobe
+    lists' worth of eligible windows and the ``by_bound`` lists of the least bound (in the
+    scaled modes of the near lists, by lists_bound; in the fixed modes of all lists, by
+    bound_lists), with the windows within ``walk`` frames of its window of least index
+    distance.  When no other window of those lists can beat the best (queries near the
+    data), done; otherwise more rounds: the near lists whose bound is below the best, a
+    larger k, then (oracle_fallback) the oracle."""
+    groups: dict[tuple[bool, bool], list[int]] = {}
+    for i, (query, pose) in enumerate(zip(queries, poses)):
+        groups.setdefault((query.scaled, pose is not None), []).append(i)
+    out: list[Match | None] = [None] * len(queries)
+    for mode, members in groups.items():
+        searches = query_searches(index, [queries[i] for i in members],
+                                  [poses[i] for i in members])
+        mi = searches[0].mi
+        mp = policy.mode(*mode)
+        near, nprobe, max_probe, k, by_bound, walk = (mp.near, mp.nprobe, mp.max_probe, mp.k,
+                                                      mp.by_bound, mp.walk)
+        width = min(mi.ivf.nlist, max(near, nprobe))
+        live, lists, firsts = [], [], []
+        for j, s in enumerate(searches):
+            if s.lo >= s.hi:  # no eligible window: the oracle's widened answer
+                out[members[j]] = widened_search(index.database, s.query, s.start_pose,
+                                                 index.config)
+                continue
+            dist = mi.centroid_distances(s.y32)
+            cand, count = _candidate_lists(s, nearest_lists(dist[0] + dist[1], width), near)
+            if cand.size == 0:  # (none among the near lists; the caller's near was small)
+                out[members[j]] = oracle_search(index.database, s.query, s.start_pose,
+                                                index.config)
+                continue
+            first = _first_round(s, count, nprobe, max_probe)
+            if by_bound > 0 and not mi.scaled:
+                extra = s.lists_eligible(mi.bound_lists(*dist, cand[:first], by_bound))[0]
+                cand, first = _probe_next(cand, first, extra, mi.ivf.nlist), first + extra.size
+            live.append(j)
+            lists.append(cand)
+            firsts.append(first)
+        if by_bound > 0 and mi.scaled and live:
+            later = [cand[first:] for cand, first in zip(lists, firsts)]
+            bounds = lists_bound([searches[j] for j in live], later)
+            for n, (rest, lb) in enumerate(zip(later, bounds)):
+                extra = rest[np.sort(lb.argsort(kind="stable")[:by_bound])]  # nearest first
+                lists[n] = _probe_next(lists[n], firsts[n], extra, mi.ivf.nlist)
+                firsts[n] += extra.size
+        found, rests = [], []
+        for j, cand, first in zip(live, lists, firsts):
+            frames, rest = searches[j].retrieve(cand[:first], k)
+            searches[j].probed = first
+            if walk > 0 and frames.size:  # (faiss answers the least index distance first)
+                frames = np.concatenate([frames, searches[j].neighbours(frames[0], walk)])
+            found.append(frames)
+            rests.append(rest)
+        score([searches[j] for j in live], found)
+        for n, j in enumerate(live):
+            s, i = searches[j], members[j]
+            bounded, rounds, k_used = True, 1, k
+            if s.best[0] > rests[n]:  # far from the data: more rounds, from here
+                bounded, rounds, k_used = s.run(lists[n], firsts[n], k, policy.k_max,
+                                                max_probe, policy.max_rounds,
+                                                first_rest=rests[n])
+            fallback = not bounded and policy.oracle_fallback
+            if traces is not None:
+                traces[i].update(rounds=rounds, k=k_used, nprobe=s.probed,
+                                 candidates=s.candidates, certified=False, fallback=fallback)
+            out[i] = (oracle_search(index.database, queries[i], poses[i], index.config)
+                      if fallback else s.match())
+    return out
+
+
+def _search_exact(index: MatchIndex, query: Query, start_pose, policy: SearchPolicy,
+                  trace: dict | None) -> Match | None:
+    """The oracle's answer: probes the lists nearest the query holding nprobe lists' worth
+    of eligible windows, then, while the bounds cannot prove the best so far optimal over
+    the whole database, the lists whose bound is below it and a larger k; when max_probe
+    lists and k_max do not settle it, the oracle answers."""
+    mp = policy.mode(query.scaled, start_pose is not None)
+    found = query_searches(index, [query], [start_pose])[0]
+    if found.lo >= found.hi:
+        return widened_search(index.database, query, start_pose, index.config)
+    lists, count = _candidate_lists(found, None, None)
+    if lists.size == 0:
+        return widened_search(index.database, query, start_pose, index.config)
+    first = _first_round(found, count, mp.nprobe, mp.max_probe)
+    bounded, rounds, k = found.run(lists, first, mp.k, policy.k_max, mp.max_probe,
+                                   policy.max_rounds)
+    if trace is not None:
+        trace.update(rounds=rounds, k=k, nprobe=found.probed, candidates=found.candidates,
+                     certified=bounded, fallback=not bounded)
+    if not bounded:
+        return oracle_search(index.database, query, start_pose, index.config)
+    return found.match()
+
+
+def _candidate_lists(search: QuerySearch, nearest: np.ndarray | None, near: int | None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The lists to search, nearest first, that hold eligible windows, and how many each:
+    of ``nearest`` (nearest_lists's answer), else of all lists (the first ``near``)."""
+    mi = search.mi
+    lists = count = None
+    if nearest is not None:
+        lists, count = search.lists_eligible(nearest)
+    if nearest is None or lists.size == 0:  # (or none of the nearest lists holds one)
+        lists, count = search.lists_eligible(np.arange(mi.ivf.nlist))
+        order = np.argsort(np.square(mi.centroids[lists] - search.y).sum(1), kind="stable")
+        lists, count = lists[order][:near], count[order][:near]
+    return lists, count
+
+
+def _probe_next(cand: np.ndarray, first: int, extra: np.ndarray, nlist: int) -> np.ndarray:
+    """cand with the lists extra right after its first ``first`` (moved there if later)."""
+    chosen = np.zeros(nlist, dtype=bool)
+    chosen[extra] = True
+    later = cand[first:]
+    return np.concatenate([cand[:first], extra, later[~chosen[later]]])
+
+
+def _first_round(search: QuerySearch, count: np.ndarray, nprobe: int, max_probe: int) -> int:
+    """The nearest lists holding nprobe lists' worth of eligible windows (the lists nearest
+    a start pose may hold few windows of an eligible frequency)."""
+    mi = search.mi
+    first = int(count.cumsum().searchsorted(nprobe * mi.frame.size / mi.ivf.nlist)) + 1
+    return min(first, count.size, max(max_probe, nprobe))
+
+
+def _unbounded(index: MatchIndex) -> MatchIndex:
+    """The index with the paper's unbounded pose term: what its lists and bounds are built
+    for (the same arrays; cached on the index)."""
+    inner = index.__dict__.get("_unbounded")
+    if inner is None:
+        inner = replace(index, config=replace(index.config, max_pose_cost=None))
+        index.__dict__["_unbounded"] = inner
+    return inner
+
+
+def _needs_free(index: MatchIndex, query: Query, posed: Match | None) -> bool:
+    """Whether the pose-free optimum plus the bound could beat posed (the unbounded pose
+    optimum): not when posed costs at most the bound over the least possible rest (the
+    frequency term is at least lambda2, the phase and speed terms at least 0)."""
+    if posed is None:
+        return False
+    floor = index.config.lambda_frequency if query.scaled else 0.0
+    return posed.cost > floor + index.config.max_pose_cost
+
+
+def _bounded(index: MatchIndex, query: Query, start_pose, posed: Match, free: Match | None
+             ) -> Match:
+    """The optimum of the bounded cost: the better of the unbounded pose optimum and the
+    pose-free optimum (min over k of min(a_k, b_k) = min(min a, min b)), both costed again
+    with the bounded term by cost_rows (the oracle's arithmetic and tie-break)."""
+    if free is None or free.frame == posed.frame:
+        frames = np.array([posed.frame])
+    else:
+        frames = np.array([posed.frame, free.frame])
+    db = index.database
+    windows = db.windows(query.scaled)
+    phase, pose, freq, _ = cost_rows(query.window, query.frequency, query.scaled, start_pose,
+                                     windows.vectors[frames], db.pose[frames],
+                                     db.frequency[frames], index.config)
+    i = int(np.lexsort((frames, phase + pose + freq))[0])
+    found = make_match(db, query, int(frames[i]), phase[i], pose[i], freq[i])
+    found.widened, found.widened_ratio = posed.widened, posed.widened_ratio
+    if found.widened:
+        f = float(db.frequency[found.frame])
+        found.widened_ratio = max(query.frequency / f, f / query.frequency)
+    return found
