@@ -51,6 +51,24 @@ def test_verify_passes_and_reports_oracle_agreement(tiny_bundle):
     assert result.returncode == 0 and "OK" in result.stdout
 
 
+def test_build_calibrates_each_databases_search_policy_and_verify_shows_it(tiny_bundle):
+    """Every mode of every database calibrated on queries of both characters (100 each by
+    default) to the 99% / 1% target, stored in matching.json, and printed by verify."""
+    for name in ("biped", "quad"):
+        meta = json.loads((tiny_bundle / "databases" / name / "matching" / "matching.json")
+                          .read_text())
+        modes = meta["calibration"]["modes"]
+        assert set(modes) == {"cycle_pose", "cycle", "fixed_pose", "fixed"}, name
+        for mode, r in modes.items():
+            assert r["queries"] == 200 and r["met"], (name, mode, r)
+            assert r["agreement"] >= 0.99 and r["worst_excess"] <= 0.01, (name, mode, r)
+        assert set(meta["policy"]) == set(modes) | {"k_max", "max_rounds"}
+    out = _cli("verify", str(tiny_bundle)).stdout
+    lines = [line for line in out.splitlines() if "calibrated against the oracle" in line]
+    assert len(lines) == 2 and all("cycle_pose near" in line and "optimal" in line
+                                   for line in lines), out
+
+
 def _corrupt_copy(tiny_bundle, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(tiny_bundle, copy)

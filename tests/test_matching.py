@@ -11,12 +11,17 @@ from hypothesis import strategies as st
 
 from phasematch.matching import (
     DEFAULT_POLICY,
+    MODES,
     MatchConfig,
+    ModePolicy,
+    QuerySource,
+    SearchPolicy,
     WindowConfig,
     agreement,
     build_database,
     build_index,
     build_windows,
+    calibrate,
     cost_terms,
     index_load,
     index_save,
@@ -25,6 +30,7 @@ from phasematch.matching import (
     oracle_search,
     query_from_embedding,
     query_from_sequence,
+    sample_queries,
     search,
 )
 from phasematch.matching.bounds import index_rows, index_vectors
@@ -668,3 +674,70 @@ def test_a_stream_that_starts_idle_reaches_a_walking_clip_within_one_cycle_of_th
     first_walk = min(f for f, clip in freed if clip > 0)
     assert n_idle <= first_walk <= n_idle + 30  # one cycle at 1 Hz, 30 fps
     assert all(clip > 0 for f, clip in freed if f >= first_walk)  # and it stays walking
+
+
+# ----------------------------------------------------------------------------- the policy
+
+
+def test_calibration_reads_more_of_the_index_until_it_agrees_with_the_oracle(synth):
+    """From a policy that reads an eighth of the lists (it misses often), calibrate grows each
+    mode's numbers until at least 99% of the server path's answers are the oracle's and
+    none costs 1% more, on queries of two sources (the database's own character and
+    another at another frame rate)."""
+    s, db, index = synth
+    other = synthetic_database(3000, fps=30.0, seed=4)
+    sources = {"same": QuerySource(s.phase, s.frequency, s.amplitude, np.zeros(s.phase.size),
+                                   s.fps),
+               "other": QuerySource(other.phase, other.frequency, other.amplitude,
+                                    np.zeros(other.phase.size), other.fps)}
+    samples = sample_queries(index, sources, 60, seed=3)
+    assert {name: len(q) for name, (q, _) in samples.items()} == dict.fromkeys(MODES, 120)
+    weak = DEFAULT_POLICY
+    for scaled, posed in MODES.values():  # an eighth of the lists, k 2 and no walk
+        m = DEFAULT_POLICY.mode(scaled, posed)
+        weak = weak.with_mode(scaled, posed, replace(
+            m, near=m.near // 8, nprobe=max(1, m.nprobe // 8), max_probe=m.max_probe // 8,
+            by_bound=m.by_bound // 8, k=2, walk=0))
+    before = [agreement(index, q, p, replace(weak, oracle_fallback=False))["agreement"]
+              for q, p in samples.values()]
+    assert min(before) < 0.99  # the weak policy misses: calibration has work to do
+    policy, report = calibrate(index, samples, start=weak)
+    for name, (queries, poses) in samples.items():
+        r = report["modes"][name]
+        assert r["met"] and r["steps"] > 0, (name, r)
+        again = agreement(index, queries, poses, replace(policy, oracle_fallback=False))
+        assert again["agreement"] >= 0.99 and again["worst_excess"] <= 0.01, name
+        assert policy.mode(*MODES[name]).nprobe > 1
+    assert policy.oracle_fallback and not policy.exact  # how callers search is theirs
+
+
+def test_the_calibrated_policy_is_saved_and_an_index_without_one_loads_the_defaults(
+        synth, tmp_path):
+    import json
+
+    s, db, index = synth
+    grown = replace(DEFAULT_POLICY, cycle=DEFAULT_POLICY.cycle.grown(index.modes["cycle"].ivf.nlist))
+    calibrated = replace(index, policy=grown, calibration={"modes": {"cycle": {"met": True}}})
+    index_save(calibrated, tmp_path / "new")
+    loaded = index_load(tmp_path / "new")
+    assert loaded.policy == grown and loaded.calibration == calibrated.calibration
+    meta_path = tmp_path / "new" / "matching.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["policy"], meta["calibration"]  # as an index from before calibration
+    meta_path.write_text(json.dumps(meta))
+    old = index_load(tmp_path / "new")
+    assert old.policy == DEFAULT_POLICY and old.calibration is None
+    q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 5, fps=30.0, seed=29)
+    assert [m.frame for m in search(old, q, poses)] == [m.frame for m in search(index, q, poses)]
+    meta["policy"] = {"cycle": {"near": 1}}
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="matching.json: search policy"):
+        index_load(tmp_path / "new")
+
+
+def test_a_policy_refuses_numbers_it_cannot_search_with():
+    with pytest.raises(ValueError, match="nprobe"):
+        ModePolicy(near=4, nprobe=0, max_probe=4, k=4, by_bound=0, walk=0)
+    with pytest.raises(ValueError, match="walk"):
+        ModePolicy(near=4, nprobe=1, max_probe=4, k=4, by_bound=0, walk=-1)
+    assert SearchPolicy.from_dict(DEFAULT_POLICY.to_dict()) == DEFAULT_POLICY

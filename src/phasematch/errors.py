@@ -17,17 +17,19 @@ def error_message(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
-def positive(kind: type[int] | type[float]):
-    """An argparse ``type`` that takes a number of ``kind`` above 0 (a count, a budget)."""
+def positive(kind: type[int] | type[float], *, zero: bool = False):
+    """An argparse ``type`` that takes a number of ``kind`` above 0 (a count, a budget), or
+    0 too where ``zero`` (a count that may turn something off)."""
 
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
+        if not (value >= 0 if zero else value > 0):
+            raise argparse.ArgumentTypeError(f"must be {'0 or more' if zero else 'above 0'}, "
+                                             f"got {text}")
         return value
 
-    parse.__name__ = f"positive {kind.__name__}"
+    parse.__name__ = f"{'non-negative' if zero else 'positive'} {kind.__name__}"
     return parse

@@ -21,7 +21,7 @@ def _characters(pairs: list[tuple[str, str]]) -> dict[str, str]:
     out: dict[str, str] = {}
     for name, folder in pairs:
         if name in out:
-            raise SystemExit(f"character {name!r} given twice")
+            raise UsageError(f"--character {name}: given twice")
         out[name] = folder
     return out
 
@@ -187,7 +187,8 @@ def _build(args: argparse.Namespace) -> int:
         assemble_bundle(out, characters, checkpoint=checkpoint, progress=not args.quiet,
                         threads=args.threads,
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
-                        window_config=window_config(args))
+                        window_config=window_config(args),
+                        calibration_queries=args.calibration_queries)
     except (TrainingError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {error_message(exc)}", file=sys.stderr)
         return 2
@@ -204,7 +205,28 @@ def _verify(args: argparse.Namespace) -> int:
         print(f"phasematch verify: FAILED: {error_message(exc)}", file=sys.stderr)
         return 2
     print(f"{args.bundle}: OK (bundle {report['bundle_hash'][:12]}; {report['summary']})")
+    for name, db in report["databases"].items():
+        print(f"  {name}: {policy_summary(db['policy'], db['calibration'])}")
     return 0
+
+
+def policy_summary(policy: dict, calibration: dict | None) -> str:
+    """One line: the search policy per mode (lists near/first round/cap, k, by bound, walk)
+    and how often its answers equalled the oracle's when it was calibrated."""
+    modes = calibration["modes"] if calibration else {}
+    parts = []
+    for mode in ("cycle_pose", "cycle", "fixed_pose", "fixed"):
+        p = policy[mode]
+        text = (f"{mode} near {p['near']} nprobe {p['nprobe']} max_probe {p['max_probe']} "
+                f"k {p['k']} by_bound {p['by_bound']} walk {p['walk']}")
+        if mode in modes:
+            r = modes[mode]
+            text += (f" ({r['agreement']:.1%} of {r['queries']} optimal, worst "
+                     f"+{r['worst_excess']:.2%}{'' if r['met'] else ', BELOW TARGET'})")
+        parts.append(text)
+    head = ("search policy calibrated against the oracle: " if calibration
+            else "search policy: the defaults, not calibrated (`phasematch reindex` calibrates): ")
+    return head + "; ".join(parts)
 
 
 def _reindex(args: argparse.Namespace) -> int:
@@ -222,11 +244,19 @@ def _reindex(args: argparse.Namespace) -> int:
                               f"database of the bundle ({', '.join(manifest['databases'])})")
         assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet,
                         match_config=match_config(args, manifest.get("match_config")),
-                        window_config=window_config(args, manifest.get("window_config")))
+                        window_config=window_config(args, manifest.get("window_config")),
+                        calibration_queries=args.calibration_queries)
     except (BundleError, ValueError) as exc:
         print(f"phasematch reindex: error: {error_message(exc)}", file=sys.stderr)
         return 2
     return 0
+
+
+def add_calibration_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--calibration-queries", type=positive(int, zero=True), default=100, metavar="N",
+                   help="per database, mode and character: queries on which the search policy "
+                   "is calibrated against the brute-force oracle (at least 99%% of answers "
+                   "optimal, none 1%% dearer); 0 keeps the defaults (default 100)")
 
 
 def register_bundle_commands(sub) -> None:
@@ -241,6 +271,7 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--skip-bad-files", action="store_true",
                    help="leave out BVH files that fail to load (each is reported) instead of stopping")
     add_cost_args(p, "the paper's value, but for --lambda-speed and --max-pose-cost")
+    add_calibration_arg(p)
     p.set_defaults(func=_build)
 
     p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")
@@ -258,4 +289,5 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--out", required=True, metavar="NEW_BUNDLE")
     p.add_argument("--quiet", action="store_true")
     add_cost_args(p, "the source bundle's value")
+    add_calibration_arg(p)
     p.set_defaults(func=_reindex)

@@ -88,7 +88,7 @@ def agreement(index: MatchIndex, queries: list[Query], poses: list | None = None
 
 
 def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *,
-              target: float = 0.99, max_excess: float = 0.01, max_steps: int = 4,
+              target: float = 0.99, max_excess: float = 0.01, max_steps: int = 6,
               start: SearchPolicy | None = None) -> tuple[SearchPolicy, dict]:
     """The policy, from ``start`` (the index's), whose every mode meets the target on its
     sample (sample_queries), measured on the server's path; per mode the report has the
@@ -114,8 +114,9 @@ def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *
                 break
             policy = policy.with_mode(scaled, posed, mode.grown(nlist))
             steps += 1
-        report[name] = {"queries": result["queries"], "agreement": round(result["agreement"], 4),
-                        "worst_excess": round(result["worst_excess"], 6), "steps": steps,
-                        "met": bool(met)}
+        report[name] = {"queries": result["queries"],
+                        "agreement": round(float(result["agreement"]), 4),
+                        "worst_excess": round(float(result["worst_excess"]), 6),
+                        "steps": steps, "met": bool(met)}
     calibrated = replace(policy, exact=base.exact, oracle_fallback=base.oracle_fallback)
     return calibrated, {"target": target, "max_excess": max_excess, "modes": report}

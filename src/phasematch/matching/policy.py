@@ -36,10 +36,11 @@ class ModePolicy:
 
     def grown(self, nlist: int) -> ModePolicy:
         """One calibration step: twice the lists read (at most nlist), the first round's
-        included.  k and walk stay: a larger k changed no answer on the real data."""
+        included, and twice k up to 32 (beyond that a larger k changed no answer on the
+        real data).  walk stays, and a mode without lists by bound keeps none."""
         return replace(self, near=min(nlist, 2 * self.near),
                        nprobe=min(nlist, 2 * self.nprobe),
-                       max_probe=min(nlist, 2 * self.max_probe),
+                       max_probe=min(nlist, 2 * self.max_probe), k=max(self.k, min(32, 2 * self.k)),
                        by_bound=min(nlist, 2 * self.by_bound) if self.by_bound else 0)
 
 
