@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,9 @@ def main() -> None:
     parser.add_argument("--dog-held-out", type=int, default=4,
                         help="dog clips left out of a reindexed dog database for dog -> dog queries")
     parser.add_argument("--skip-build", action="store_true", help="reuse --out")
+    parser.add_argument("--answers", metavar="JSON",
+                        help="write every answer (frame, cost) per mode and policy, to compare "
+                        "two versions of the search on the same queries")
     parser.add_argument("--rounds", type=int, default=3,
                         help="timing rounds per row, oracle and index interleaved; each side's "
                         "time is its best round's median (another process only ever slows one)")
@@ -82,7 +86,7 @@ def main() -> None:
 
     from phasematch.database_builder.build import assemble_bundle
     from phasematch.engine import Engine
-    from phasematch.matching import index_search, oracle_search, query_from_sequence
+    from phasematch.matching import oracle_search, query_from_sequence, search
     from phasematch.motion import read_bvh
 
     tmp_dir = tempfile.TemporaryDirectory()  # symlinked clip folders, removed at exit
@@ -122,15 +126,16 @@ def main() -> None:
     sources = [("human->dog", engine, "human", [read_bvh(f) for f in human_queries[: args.held_out]])]
     if held_dog:
         sources.append(("dog->dog", Engine(apart_bundle), "dog", [read_bvh(f) for f in held_dog]))
-    policies = {"exact": {"exact": True}, "server": {"exact": False, "oracle_fallback": False}}
+    policies = {"exact": dict(exact=True), "server": dict(oracle_fallback=False)}
     print(f"\ndog database: {len(engine.database('dog').index.database.frequency)} frames; "
           f"{engine.database('dog').index.database.cycle.vectors.shape[1]} floats per window; "
           f"{args.queries} queries per row, one thread")
-    print("policies: exact = index_search default (proof, else the oracle); server = "
-          "exact=False, oracle_fallback=False (what /v1/match runs)\n")
+    print("policies: the database's own (calibrated at build), as exact = proof, else the "
+          "oracle (verify); server = no oracle fallback (what /v1/match runs)\n")
     print("| queries | mode | policy | agreement | mismatches | worst excess | index median ms "
           "| p99 ms | oracle median ms | ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|")
+    answers: dict = {}  # (mode, policy) -> every answer's [frame, cost], for --answers
     for label, eng, character, motions in sources:
         dog = eng.database("dog")
         fps = eng.character(character).fps
@@ -163,12 +168,15 @@ def main() -> None:
                         for i, q in enumerate(queries):
                             pose = poses[i] if posed else None
                             t0 = time.perf_counter()
-                            found = index_search(dog.index, q, pose, **kw)
+                            found = search(dog.index, [q], [pose],
+                                           replace(dog.index.policy, **kw))[0]
                             times.append(time.perf_counter() - t0)
                             if r == 0:
                                 got[policy].append(found)
                         t_index[policy].append((np.median(times), np.percentile(times, 99)))
                 mo = min(t_oracle) * 1e3
+                answers[f"{label} {mode}"] = {p: [None if m is None else [m.frame, m.cost]
+                                                  for m in got[p]] for p in policies}
                 for policy in policies:
                     same, worst = 0, 0.0
                     for g, w in zip(got[policy], want):
@@ -181,6 +189,11 @@ def main() -> None:
                     print(f"| {label} | {mode} | {policy} | {same / len(queries):.1%} | "
                           f"{len(queries) - same} | {worst:.2%} | {mi:.3f} | {p99:.2f} | {mo:.1f} | "
                           f"{mo / mi:.0f}x |")
+
+
+    if args.answers:
+        Path(args.answers).write_text(json.dumps(answers))
+        print(f"\nanswers written to {args.answers}")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ pose, clip_starts, clip_lengths, fps (used as is: mirror it beforehand).
 Queries imitate the server's: one embedding (a random frame's quantised
 amplitude, a uniform phase, that frame's frequency times 0.8..1.25) at the
 query's fps, and in the pose modes a start pose J of another random frame.
-Everything runs on one thread (faiss and BLAS).  Timed: index_search as the
+Everything runs on one thread (faiss and BLAS).  Timed: search() as the
 server calls it (exact=False; --exact for the proven path) and oracle_search.
 "fallback" counts searches the index handed to the oracle (far queries).
 """
@@ -25,6 +25,7 @@ import argparse
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import faiss
@@ -36,9 +37,9 @@ from phasematch.matching import (
     WindowConfig,
     build_database,
     build_index,
-    index_search,
     manifold_point,
     oracle_search,
+    search,
 )
 from phasematch.matching.synthetic import synthetic_database, synthetic_queries
 
@@ -80,7 +81,7 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=1000)
     ap.add_argument("--query-fps", type=float, default=30.0)
     ap.add_argument("--exact", action="store_true",
-                    help="time index_search(exact=True) instead of the server's exact=False")
+                    help="time the exact policy (verify's) instead of the server's")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     faiss.omp_set_num_threads(1)
@@ -113,7 +114,8 @@ def main() -> None:
         source, query_fps = (z["amplitude"], z["frequency"]), float(z["fps"])
         print(f"queries: embeddings of {args.query_npz} at {query_fps:g} fps")
     print(f"\n{args.queries} queries per mode, one thread; times in ms "
-          f"(index_search exact={args.exact})")
+          f"(search, exact={args.exact})")
+    policy = replace(index.policy, exact=args.exact)
     print(f"{'mode':12s} {'index med':>9s} {'p99':>7s} {'oracle med':>10s} {'p99':>7s} "
           f"{'ratio':>6s} {'agree':>7s} {'mismatch':>8s} {'worst excess':>12s} {'fallback':>8s}")
     for scaled in (True, False):
@@ -125,7 +127,7 @@ def main() -> None:
             for q, p in zip(queries, starts):
                 trace: dict = {}
                 t = time.perf_counter()
-                got.append(index_search(index, q, p, exact=args.exact, trace=trace))
+                got.append(search(index, [q], [p], policy, traces=[trace])[0])
                 t_index.append((time.perf_counter() - t) * 1e3)
                 fallbacks += trace["fallback"]
             want, t_oracle = [], []

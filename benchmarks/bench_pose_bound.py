@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 
 from phasematch.engine import Engine
-from phasematch.matching import index_search_many
+from phasematch.matching import search
 from phasematch.matching.synthetic import synthetic_queries
 
 
@@ -28,7 +29,7 @@ def main() -> None:
         for _ in range(2):
             start = time.perf_counter()
             for q, pose in zip(queries, poses):
-                index_search_many(db.index, [q], [pose], oracle_fallback=False)
+                search(db.index, [q], [pose], replace(db.index.policy, oracle_fallback=False))
             best = min(best, (time.perf_counter() - start) / len(queries) * 1e3)
         print(f"{bundle} (max_pose_cost {db.index.config.max_pose_cost}): {best:.3f} ms per "
               "posed query, best of 2 passes")

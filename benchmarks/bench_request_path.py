@@ -44,6 +44,7 @@ def main() -> int:
         p.error("--requests must be at least 200")
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from phasematch.engine import MatchAnswer
     from phasematch.server import binary, service
     from phasematch.server.metrics import Metrics
     from phasematch.server.settings import Settings
@@ -74,13 +75,16 @@ def main() -> int:
     steps = [
         ("decode + checks", lambda r: service.match_prepare(state, *binary.decode_match(r["body"])),
          "pending"),
-        ("embedding", lambda r: engine.embed_tails(character, [r["pending"].tail])[0], "emb"),
-        ("query", lambda r: service._query(r["pending"], r["emb"]), "query"),
-        ("search", lambda r: engine.match_queries(db, [r["query"]], [r["pending"].start],
-                                                  [r["pending"].opts.k],
-                                                  oracle_fallback=False)[0], "found"),
-        ("answer", lambda r: service._answer(state, r["pending"], r["emb"], r["query"],
-                                             r["found"]), "out"),
+        ("embedding", lambda r: engine.embed_tails(character, [r["pending"].request.tail])[0],
+         "emb"),
+        ("query", lambda r: engine.query(r["pending"].request, r["emb"]), "query"),
+        ("search", lambda r: engine.match_many(db, [r["query"]], [r["pending"].request.start],
+                                               [r["pending"].opts.k], fallback=False)[0],
+         "found"),
+        ("answer", lambda r: service.answer_body(state, r["pending"], MatchAnswer(
+            r["found"], {"phase": r["emb"].phase_now, "frequency": r["query"].frequency,
+                         "code": r["emb"].code, "cycle_frames": r["query"].frames},
+            True, False)), "out"),
     ]
     stages = [name for name, _, _ in steps]
 
@@ -126,13 +130,14 @@ def main() -> int:
 
     # the encoder alone after other work: nothing, a 4 MB sweep of memory, one search
     prepared = [service.match_prepare(state, *binary.decode_match(b)) for b in bodies]
-    inputs = [ch.window_velocities(len(x.tail)).network_input(x.tail, ch.info.root)[0][None]
-              for x in prepared]
-    queries = [service._query(x, engine.embed_tails(character, [x.tail])[0]) for x in prepared]
+    tails = [x.request.tail for x in prepared]
+    inputs = [ch.window_velocities(len(x)).network_input(x, ch.info.root)[0][None] for x in tails]
+    queries = [engine.query(x.request, engine.embed_tails(character, [x.request.tail])[0])
+               for x in prepared]
     sweep = np.ones((4 << 20) // 8)
     between = {"nothing": lambda i: None, "a 4 MB memory sweep": lambda i: sweep.sum(),
-               "one search": lambda i: engine.match_queries(db, [queries[i]], [None], [1],
-                                                            oracle_fallback=False)}
+               "one search": lambda i: engine.match_many(db, [queries[i]], [None], [1],
+                                                         fallback=False)}
     print("the encoder alone, right after:")
     for name, fn in between.items():
         ts = []

@@ -367,6 +367,16 @@ class Engine:
             raise answer
         return answer
 
+    def query(self, request: MatchRequest, emb: Embedding) -> Query:
+        """The control of a request's embedded window, extrapolated from its last frame."""
+        if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
+            raise MatchRequestError("unusable_window", "the window has no usable phase "
+                                    "(non-finite embedding)")
+        return query_from_embedding(
+            emb.phase_now, emb.frequency, emb.amplitude, self.characters[request.character].fps,
+            self.databases[request.database].index.database.window_config,
+            scaled=request.frequency_scaling, speed=emb.speed)
+
     def answer_many(self, requests: list[MatchRequest], *, fallback: bool = True
                     ) -> list[MatchAnswer | MatchRequestError]:
         """Requests (windows checked by window_tail) -> their answers, or the error each
@@ -385,15 +395,10 @@ class Engine:
                 timings[i].update(embed=share, batch=len(members))
         queries: dict[int, Query] = {}
         for i, emb in embedded.items():
-            r = requests[i]
-            if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
-                out[i] = MatchRequestError("unusable_window", "the window has no usable phase "
-                                           "(non-finite embedding)")
-                continue
-            queries[i] = query_from_embedding(
-                emb.phase_now, emb.frequency, emb.amplitude, self.characters[r.character].fps,
-                self.databases[r.database].index.database.window_config,
-                scaled=r.frequency_scaling, speed=emb.speed)
+            try:
+                queries[i] = self.query(requests[i], emb)
+            except MatchRequestError as exc:
+                out[i] = exc
         for database, members in _grouped([requests[i] if i in queries else None
                                            for i in range(len(requests))],
                                           lambda r: r.database).items():

@@ -2,7 +2,7 @@
 
 Each round takes every request waiting (up to `max_batch`), parses and checks each,
 embeds them together (one encoder call per character: a batch of 16 costs about four
-single calls) and then searches them together (index_search_many). The event loop keeps
+single calls) and then searches them together (Engine.answer_many). The event loop keeps
 reading requests meanwhile; under load the rounds grow and the per-request cost falls.
 
 - A round waits a little for the rest of a burst: the clients of the last round got

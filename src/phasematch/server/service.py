@@ -134,13 +134,14 @@ def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exce
                 answers[i] = answer
                 continue
             try:
-                answers[i] = _answer(state, pending, answer)
+                answers[i] = answer_body(state, pending, answer)
             except Exception as exc:  # noqa: BLE001 (one request's failure is its own answer)
                 answers[i] = exc
     return answers
 
 
-def _answer(state: ServerState, pending: Pending, answer: MatchAnswer) -> dict:
+def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> dict:
+    """The JSON answer of one request (the route serialises it), its token and session."""
     loaded, opts, results = pending.loaded, pending.opts, answer.results
     state.metrics.labelled(state.metrics.cost, opts.database).observe(results[0].cost["total"])
     best = results[0]
