@@ -11,7 +11,9 @@ import pytest
 
 from phasematch.cli import main
 from phasematch.evaluation.cadence import footfall_frequency
-from phasematch.evaluation.evaluate import check_thresholds, circular_difference, evaluate
+from phasematch.evaluation.evaluate import evaluate
+from phasematch.evaluation.metrics import circular_difference
+from phasematch.evaluation.report import check_thresholds
 from phasematch.motion import compute_features, detect
 from phasematch.motion.skeleton import leg_length
 from phasematch.motion.synthetic import generate_clip, write_dataset

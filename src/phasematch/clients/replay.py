@@ -73,16 +73,24 @@ class TargetDatabase:
 
 
 class EngineMatcher:
-    """In-process matching against a bundle (offline Algorithm 1, or the server's online path)."""
+    """In-process matching against a bundle (offline Algorithm 1, or the server's online path).
+
+    embedding (offline only): the clip's `engine.embed_clip_frames(source, positions)`,
+    when the caller already has it (one clip replayed against several databases).
+    """
 
     def __init__(self, engine, source: str, target: str, positions: np.ndarray, fps: float, *,
-                 online: bool = False, frequency_scaling: bool = True):
+                 online: bool = False, frequency_scaling: bool = True, embedding: dict | None = None):
+        if online and embedding is not None:
+            raise ValueError("the online matcher embeds each query: no clip embedding")
         self.engine, self.source, self.target = engine, source, target
         self.positions, self.fps = positions, fps
         self.online, self.scaled = online, frequency_scaling
         self.db = engine.database(target)
         self.start: tuple[int, float] | None = None
-        self.embedding = None if online else engine.embed_clip_frames(source, positions)
+        if not online and embedding is None:
+            embedding = engine.embed_clip_frames(source, positions)
+        self.embedding = embedding
 
     def next_segment(self, frame: int) -> Segment:
         if self.online:

@@ -13,7 +13,8 @@ EXIT_THRESHOLD = 3
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from phasematch.evaluation.evaluate import check_thresholds, evaluate, markdown
+    from phasematch.evaluation.evaluate import evaluate
+    from phasematch.evaluation.report import check_thresholds, markdown
 
     report = evaluate(args.bundle, args.queries, source_character=args.source_character,
                       max_clips=args.max_clips, database_truth=args.database_truth,

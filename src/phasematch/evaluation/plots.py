@@ -16,6 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from phasematch.clients.replay import EngineMatcher, run_replay, target_from_engine
+from phasematch.engine import Engine
+from phasematch.evaluation.queries import DatabaseTruth
+from phasematch.motion import Motion
+
 MARKERS = ["o", "^", "s", "D", "v", "P", "X", "*"]
 
 
@@ -107,8 +112,6 @@ def _pick_clips(engine, n: int) -> list[tuple[str, int]]:
 
 
 def plot_phase_frequency(engine, out: Path, *, clips: int = 4, truth_dirs: list | None = None) -> Path:
-    from phasematch.evaluation.evaluate import DatabaseTruth
-
     plt = _pyplot()
     picked = _pick_clips(engine, clips)
     truths = {name: DatabaseTruth(db, [Path(d) for d in truth_dirs]) for name, db in engine.databases.items()} \
@@ -189,10 +192,6 @@ def replay_costs(engine, clips: int = 2) -> dict[tuple[str, str], dict]:
     """Cost terms of every matched segment when `clips` database clips of each character
     (as query motion, from the bundle's own playback data) are replayed against each database:
     {(source, target): {"costs": [cost dicts], "widened": segments answered widened}}."""
-    from phasematch.clients.replay import run_replay, target_from_engine
-    from phasematch.evaluation.evaluate import _shared_matcher
-    from phasematch.motion import Motion
-
     out = {}
     for source, sdb in engine.databases.items():
         ch = engine.character(source)
@@ -206,7 +205,7 @@ def replay_costs(engine, clips: int = 2) -> dict[tuple[str, str], dict]:
             emb = engine.embed_clip_frames(source, positions)
             for target in engine.databases:
                 tdb, frames = target_from_engine(engine, target)
-                m = _shared_matcher(engine, source, target, positions, sdb.fps, emb, True)
+                m = EngineMatcher(engine, source, target, positions, sdb.fps, embedding=emb)
                 entry = out.setdefault((source, target), {"costs": [], "widened": 0})
                 _, segs = run_replay(m, tdb, frames, len(positions), sdb.fps)
                 entry["costs"].extend(s.cost for s in segs)
@@ -251,8 +250,6 @@ def plot_costs(engine, out: Path, *, clips: int = 2) -> Path:
 
 def plot_bundle(bundle: str | Path, out: str | Path, *, clips: int = 4,
                 truth_dirs: list | None = None) -> list[Path]:
-    from phasematch.engine import Engine
-
     engine = Engine(bundle)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from phasematch.motion import Motion, compute_features
+
 
 def avgpose_error(engine, name: str, *, batch: int = 4096) -> dict:
     """Table 1 for one database: mean, median and 95th percentile of the per-frame mean
     joint position error, over every frame of the database's clips; and, for scale, the
     mean error of the database's mean local pose (a network that learned nothing)."""
-    from phasematch.motion import Motion, compute_features
-
     db, ch = engine.database(name), engine.character(name)
     errors, truths = [], []
     for clip, start in zip(db.clips, db.clip_starts):

@@ -1,0 +1,258 @@
+"""The metrics of `phasematch evaluate`, per database and mode, over replayed query clips.
+
+- label retrieval (the source character's own database): the share of played frames
+  taken from database clips with the query's content label (file names
+  `dataset-N_{content}_{style}_{id}`), or, for synthetic clips with ground truth on
+  both sides, with the query frame's ground-truth gait;
+- cadence: per analysis window (4 s, hop 1 s; a shorter clip is one window) the
+  ratio of the output's footfall frequency to the input's (`cadence.footfall_frequency`,
+  one foot's full cycles on both sides); median and interquartile range over windows;
+- speed ordering: Spearman correlation between the query's root speed and the played
+  target's database root speed (medians over each query unit: a clip, or for a
+  synthetic clip each of its ground-truth gaits);
+- gait semantics: per label, the median played target speed and the Spearman
+  correlation within that label; the share of played frames from the most used
+  database clip (a clip and its mirror are one source clip);
+- phase truth (synthetic): circular error in cycles between the query's and the
+  played database frame's ground-truth phase, raw and after removing the constant
+  offset (the circular mean of the differences) between the two characters' phase zeros;
+- smoothness: mean joint-position jump (global positions of the output) at segment
+  transitions with inertialization (default half-life) and without (half-life 0),
+  against the mean per-frame joint motion elsewhere;
+- footfalls from the motion (`footfalls`), per content label (walks and runs apart):
+  the share of clips whose played target's strike rate (one hind foot, strike to strike)
+  is within 10% of the source's (one foot), a target that does not step a miss; the
+  footfall timing offset in source steps (median per clip, then over clips).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from phasematch.evaluation.footfalls import cadence_hit, footfall_offsets
+from phasematch.evaluation.playback import Played
+from phasematch.evaluation.queries import DatabaseTruth, QueryClip
+
+NO_LABEL = None
+MIN_UNIT_SECONDS = 0.5
+
+
+def circular_difference(a, b) -> np.ndarray:
+    """a - b in cycles, wrapped to [-0.5, 0.5)."""
+    return np.mod(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64) + 0.5, 1.0) - 0.5
+
+
+def circular_mean(x) -> float:
+    x = 2 * np.pi * np.asarray(x, dtype=np.float64)
+    return float(np.mod(np.arctan2(np.sin(x).mean(), np.cos(x).mean()) / (2 * np.pi), 1.0))
+
+
+def spearman(x, y) -> tuple[float | None, float | None]:
+    """Spearman's rho and its p-value, or (None, None) with under 3 points or a constant side."""
+    from scipy.stats import spearmanr
+
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None, None
+    res = spearmanr(x, y)
+    return float(res.statistic), float(res.pvalue)
+
+
+def rounded(x, digits: int = 4):
+    """x rounded to digits as a float (JSON-ready), None stays None."""
+    return None if x is None else round(float(x), digits)
+
+
+def _units(query: QueryClip) -> dict:
+    """Label -> bool mask of the frames of each query unit (a labelled stretch of the clip)."""
+    min_frames = max(3, int(MIN_UNIT_SECONDS * query.fps))
+    labels = query.labels
+    names = sorted({x for x in labels if x is not None})
+    if not names:
+        return {NO_LABEL: np.ones(query.n_frames, dtype=bool)}
+    out = {}
+    for name in names:
+        mask = np.array([x == name for x in labels])
+        if mask.sum() >= min_frames:
+            out[name] = mask
+    return out
+
+
+def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip, Played]],
+                 truth: DatabaseTruth | None, excluded: set[str]) -> dict:
+    """Every metric of one database and one mode (scaled or not) over the query clips."""
+    db = engine.database(target)
+    out: dict = {}
+
+    # label retrieval (same character)
+    if relation == "same":
+        db_content = [c.labels.get("content") if "dataset" in c.labels else None for c in db.clips]
+        hits = total = 0
+        per_label: dict = {}
+        source = None
+        used = 0
+        for q, p in items:
+            if q.name in excluded:
+                continue
+            if q.content is not None:
+                want = [q.content] * q.n_frames
+                got = [db_content[c] for c in p.clip]
+                source = source or "file name content label"
+            elif q.truth_phase is not None and truth is not None and truth.available:
+                want = q.labels
+                got, _ = truth.at(p.clip, p.frame)
+                source = source or "ground-truth gait per frame"
+            else:
+                continue
+            used += 1
+            for w, g in zip(want, got):
+                if w is None:
+                    continue
+                e = per_label.setdefault(w, [0, 0])
+                e[1] += 1
+                total += 1
+                if g == w:
+                    e[0] += 1
+                    hits += 1
+        out["label_retrieval"] = {
+            "accuracy": rounded(hits / total) if total else None, "frames": total, "queries": used,
+            "label_source": source,
+            "per_label": {k: {"accuracy": rounded(h / n), "frames": n} for k, (h, n) in sorted(per_label.items())},
+            "reason": None if total else ("every query clip is in the database" if excluded and not used
+                                          else "no query carries a content label or ground truth")}
+
+    # cadence
+    ratios, in_only, clips_used = [], 0, 0
+    for q, p in items:
+        got = False
+        for fi, fo in zip(q.cadence, p.cadence):
+            if fi is None:
+                continue
+            if fo is None:
+                in_only += 1
+                continue
+            ratios.append(fo / fi)
+            got = True
+        clips_used += got
+    if ratios:
+        p25, med, p75 = np.percentile(ratios, [25, 50, 75])
+        out["cadence"] = {"median_ratio": rounded(med), "p25": rounded(p25), "p75": rounded(p75), "iqr": rounded(p75 - p25),
+                          "error": rounded(abs(med - 1)), "windows": len(ratios), "clips": clips_used,
+                          "output_not_periodic": in_only}
+    else:
+        out["cadence"] = {"median_ratio": None, "p25": None, "p75": None, "iqr": None, "error": None,
+                          "windows": 0, "clips": 0, "output_not_periodic": in_only,
+                          "reason": "no window where both input and output are periodic"}
+
+    # speed ordering and gait semantics
+    units = []
+    for q, p in items:
+        for label, mask in _units(q).items():
+            units.append((label, float(np.median(q.root_speed[mask])),
+                          float(np.median(db.root_speed[p.global_frame[mask]]))))
+    rho, pval = spearman([u[1] for u in units], [u[2] for u in units])
+    out["speed"] = {"spearman": rounded(rho), "p_value": rounded(pval, 6), "units": len(units),
+                    "unit": "labelled stretch of a clip" if any(u[0] is not None for u in units) else "clip"}
+    gaits = {}
+    for label in sorted({u[0] for u in units if u[0] is not None}):
+        sel = [u for u in units if u[0] == label]
+        r, _ = spearman([u[1] for u in sel], [u[2] for u in sel])
+        gaits[label] = {"units": len(sel), "median_query_speed": rounded(np.median([u[1] for u in sel]), 2),
+                        "median_target_speed": rounded(np.median([u[2] for u in sel]), 2), "spearman": rounded(r)}
+    counts = Counter()
+    names = [c.name.removesuffix("_mirror") for c in db.clips]
+    for _, p in items:
+        counts.update(names[c] for c in p.clip)
+    total = sum(counts.values())
+    top, top_n = counts.most_common(1)[0] if counts else (None, 0)
+    out["gait"] = {"per_label": gaits,
+                   "walk_target_speed": gaits.get("walk", {}).get("median_target_speed"),
+                   "run_target_speed": gaits.get("run", {}).get("median_target_speed"),
+                   "walk_spearman": gaits.get("walk", {}).get("spearman"),
+                   "run_spearman": gaits.get("run", {}).get("spearman"),
+                   "top_clip": top, "top_clip_share": rounded(top_n / total) if total else None,
+                   "source_clips_used": len(counts)}
+
+    # phase truth
+    diffs = []
+    if truth is not None and truth.available:
+        for q, p in items:
+            if q.truth_phase is None or (relation == "same" and q.name in excluded):
+                continue
+            _, tphase = truth.at(p.clip, p.frame)
+            ok = np.isfinite(tphase) & np.array([x is not None for x in q.labels])
+            diffs.append(circular_difference(q.truth_phase[ok], tphase[ok]))
+    diffs = np.concatenate(diffs) if diffs else np.zeros(0)
+    if len(diffs):
+        offset = circular_mean(diffs)
+        out["phase"] = {"median_error": rounded(np.median(np.abs(diffs))),
+                        "median_error_aligned": rounded(np.median(np.abs(circular_difference(diffs, offset)))),
+                        "offset": rounded(offset), "frames": len(diffs)}
+    else:
+        out["phase"] = {"median_error": None, "median_error_aligned": None, "offset": None, "frames": 0,
+                        "reason": "no synthetic query with ground truth and database truth "
+                                  "(pass --database-truth DIR)"}
+
+    out["footfalls"] = footfall_metrics(items)
+
+    # cost terms of the matched segments
+    segs = [s for _, p in items for s in p.segments]
+    out["cost"] = {k: rounded(np.median([s.cost.get(k, 0.0) for s in segs])) if segs else None
+                   for k in ("total", "phase", "pose", "frequency", "speed")}
+    out["cost"]["segments"] = len(segs)
+    # segments answered with the frequency-ratio filter widened (no window within it)
+    out["cost"]["widened_segments"] = sum(bool(getattr(s, "widened", False)) for s in segs)
+    rates = [s.playback_rate for s in segs]
+    out["cost"]["median_playback_rate"] = rounded(np.median(rates)) if rates else None
+    return out
+
+
+def footfall_metrics(items: list[tuple[QueryClip, Played]]) -> dict:
+    """Per content label (and "all"): strike-rate agreement and footfall timing offset
+    (module footfalls), over the clips whose source steps."""
+    groups: dict = {}
+    for q, p in items:
+        if q.steps is None or p.steps is None:
+            continue
+        hit = cadence_hit(q.steps["rate"], p.steps["rate"])
+        offsets = footfall_offsets(q.steps["footfalls"], p.steps["footfalls"])
+        for label in {"all", q.content or "all"}:
+            g = groups.setdefault(label, {"hits": [], "ratios": [], "medians": [], "offsets": [],
+                                          "not_stepping": 0})
+            if hit is not None:
+                g["hits"].append(hit)
+                if p.steps["rate"] is None:
+                    g["not_stepping"] += 1
+                else:
+                    g["ratios"].append(p.steps["rate"] / q.steps["rate"])
+            if len(offsets):
+                g["medians"].append(float(np.median(offsets)))
+                g["offsets"].append(offsets)
+    out = {}
+    for label, g in sorted(groups.items()):
+        pooled = np.concatenate(g["offsets"]) if g["offsets"] else np.zeros(0)
+        out[label] = {
+            "cadence_hit": rounded(np.mean(g["hits"])) if g["hits"] else None,
+            "clips": len(g["hits"]), "target_not_stepping": g["not_stepping"],
+            "median_rate_ratio": rounded(np.median(g["ratios"])) if g["ratios"] else None,
+            "offset_median": rounded(np.median(g["medians"])) if g["medians"] else None,
+            "offset_pooled_median": rounded(np.median(pooled)) if len(pooled) else None,
+            "offset_clips": len(g["medians"]), "footfalls": len(pooled)}
+    return out
+
+
+def smoothness_metrics(items: list[tuple[QueryClip, Played]], halflife: float) -> dict:
+    items = [(q, p) for q, p in items if p.smooth is not None]
+    agg = {}
+    for key in ("inertialized", "hard"):
+        s = {k: sum(p.smooth[key][k] for _, p in items) for k in ("jump_sum", "jumps", "other_sum", "others")}
+        agg[key] = s
+    other = agg["inertialized"]["other_sum"] / max(agg["inertialized"]["others"], 1)
+    jump = agg["inertialized"]["jump_sum"] / agg["inertialized"]["jumps"] if agg["inertialized"]["jumps"] else None
+    hard = agg["hard"]["jump_sum"] / agg["hard"]["jumps"] if agg["hard"]["jumps"] else None
+    return {"halflife": halflife, "transitions": agg["inertialized"]["jumps"],
+            "jump": rounded(jump), "jump_no_inertialization": rounded(hard), "motion_elsewhere": rounded(other),
+            "ratio": rounded(jump / other) if jump is not None and other > 0 else None,
+            "ratio_no_inertialization": rounded(hard / other) if hard is not None and other > 0 else None}
