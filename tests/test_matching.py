@@ -741,3 +741,26 @@ def test_a_policy_refuses_numbers_it_cannot_search_with():
     with pytest.raises(ValueError, match="walk"):
         ModePolicy(near=4, nprobe=1, max_probe=4, k=4, by_bound=0, walk=-1)
     assert SearchPolicy.from_dict(DEFAULT_POLICY.to_dict()) == DEFAULT_POLICY
+
+
+def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth, synth_speed):
+    """The table of terms sizes the windows and the index's vectors, and an answer's cost
+    breakdown is its terms with their sum as the total (a wrong total is refused)."""
+    s, speed, db, index = synth_speed
+    for scaled in (True, False):
+        layout = db.layout(scaled, index.config)
+        assert [t.name for t in layout.terms] == ["phase", "speed", "pose", "frequency"]
+        assert layout.window_size == db.windows(scaled).vectors.shape[1]
+        assert layout.term("speed").size == 1 and layout.term("speed").weight == 4.0
+        name = ("cycle" if scaled else "fixed") + "_pose"
+        assert index.modes[name].mean.size == layout.window_size + layout.term("pose").size
+    plain = synth[1].layout(True)
+    assert plain.term("speed").size == 0 and plain.window_part("speed") == slice(160, 160)
+    q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 3, fps=30.0,
+                                 config=db.window_config, seed=8, speed=speed)
+    m = oracle_search(db, q[0], poses[0])
+    costs = db.layout(True).breakdown(m)
+    assert costs["speed"] > 0 and costs["total"] == m.cost
+    m.speed_cost += 1.0
+    with pytest.raises(ValueError, match="do not add up"):
+        db.layout(True).breakdown(m)

@@ -349,8 +349,7 @@ class Engine:
         return Result(
             clip=db.clips[clip].name, clip_index=clip, frame=local,
             frames=np.asarray(m.frames) - start, playback_rate=float(m.rate),
-            cost={"total": float(m.cost), "phase": float(m.phase_cost), "pose": float(m.pose_cost),
-                  "frequency": float(m.frequency_cost), "speed": float(m.speed_cost)},
+            cost=db.index.database.layout(True, db.index.config).breakdown(m),
             next_frame=float(m.frame + len(m.frames) * m.rate - start),
             widened=bool(m.widened),
             widened_ratio=None if m.widened_ratio is None else float(m.widened_ratio))

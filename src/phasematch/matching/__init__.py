@@ -3,7 +3,8 @@
 Used by the server, replay and evaluation (numpy + faiss only).  The modules, in the
 order they build on each other:
 
-- windows: control windows and queries;  cost: the cost's terms (``cost_rows``);
+- windows: control windows and queries;  layout: the cost's terms, declared once;
+- cost: the cost, computed in one place (``cost_rows``);
 - oracle: the brute-force optimum, the spec;
 - bounds: the index's vectors and the bounds they give;  mode_index: the index's types;
 - build: building an index;  probe: one query's rounds;  search: ``search``, the entry;
@@ -21,6 +22,7 @@ from .cost import (
     cost_terms,
     match_playback,
 )
+from .layout import CostLayout, CostTerm
 from .mode_index import MODES, MatchIndex, ModeIndex
 from .oracle import oracle_search, top_k, widened_search
 from .policy import DEFAULT_POLICY, ModePolicy, SearchPolicy
@@ -39,6 +41,8 @@ from .windows import (
 
 __all__ = [
     "DEFAULT_POLICY",
+    "CostLayout",
+    "CostTerm",
     "MODES",
     "Match",
     "MatchConfig",

@@ -32,7 +32,8 @@ def index_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, po
     """x rows (n, X) float64: [Q, sqrt(lambda_pose) J]."""
     x = windows.vectors[frames].astype(np.float64)
     if posed:
-        j = database.pose[frames].astype(np.float64) * np.sqrt(config.lambda_pose)
+        j = database.pose[frames].astype(np.float64) * database.layout(windows.scaled,
+                                                                        config).index_scale()
         x = np.concatenate([x, j], axis=1)
     return x
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .layout import CostLayout
 from .windows import Query, WindowConfig, Windows, build_windows, frequency_clamp
 
 __all__ = [
@@ -77,9 +78,21 @@ class MatchDatabase:
     fps: float
     window_config: WindowConfig
     _norms: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def windows(self, scaled: bool) -> Windows:
         return self.cycle if scaled else self.fixed
+
+    def layout(self, scaled: bool, config: MatchConfig = MatchConfig()) -> CostLayout:
+        """The cost's terms over this database's windows of one mode (layout.py; cached:
+        every answer asks for it)."""
+        found = self._layouts.get((scaled, config))
+        if found is None:
+            found = self._layouts[(scaled, config)] = CostLayout.of(
+                self.windows(scaled).vectors.shape[1], self.pose.shape[1],
+                speed_weight=self.window_config.speed_weight, lambda_pose=config.lambda_pose,
+                lambda_frequency=config.lambda_frequency)
+        return found
 
     def norms(self, name: str, chunk: int = 65_536) -> np.ndarray:
         """Cached squared row norms, float64, of "cycle", "fixed" or "pose"."""
@@ -220,9 +233,9 @@ def make_match(database: MatchDatabase, query: Query, frame: int, phase: float, 
     windows = database.windows(query.scaled)
     cycle_frames = float(windows.frames[frame])
     rate, frames = match_playback(frame, cycle_frames, query.frames)
-    speed = 0.0
-    if database.window_config.speed_weight > 0:  # the windows' last coordinate
-        speed = (float(windows.vectors[frame, -1]) - float(query.window[-1])) ** 2
+    part = database.layout(query.scaled).window_part("speed")
+    speed = float(np.square(windows.vectors[frame, part].astype(np.float64)
+                            - query.window[part].astype(np.float64)).sum())
     return Match(frame=int(frame), cost=phase + pose + freq, phase_cost=phase - speed,
                  pose_cost=pose, frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
                  query_frames=query.frames, frames=frames, speed_cost=speed)

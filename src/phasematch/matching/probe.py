@@ -228,7 +228,8 @@ def query_searches(index: MatchIndex, queries: list[Query], poses: list) -> list
     else:
         q = np.stack([query.window for query in queries]).astype(np.float64)
     if mi.posed:
-        j = np.asarray(poses, dtype=np.float64) * np.sqrt(index.config.lambda_pose)
+        scale = index.database.layout(mi.scaled, index.config).index_scale()
+        j = np.asarray(poses, dtype=np.float64) * scale
         q = np.concatenate([q, j], axis=1)
     y = index_vectors(q - mi.mean, mi.basis, mi.layout)
     if mi.fweight > 0:
