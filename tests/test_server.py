@@ -57,12 +57,16 @@ def match_body(positions: np.ndarray, **kw) -> dict:
             **kw}
 
 
-def assert_error(response: httpx.Response, status: int, code: str) -> None:
+def assert_error(response: httpx.Response, status: int, code: str, detail: str | None = None
+                 ) -> None:
+    """The error body: its code, and (given) the detail a client shows, word for word."""
     assert response.status_code == status, response.text
     body = response.json()
     assert set(body) == {"error", "detail"}, body
     assert body["error"] == code, body
     assert isinstance(body["detail"], str) and body["detail"]
+    if detail is not None:
+        assert body["detail"] == detail, body
 
 
 # ------------------------------------------------------------------ the basics
@@ -411,8 +415,10 @@ def raw_json(api, text: str) -> httpx.Response:
     return api.post("/v1/match", content=text.encode(), headers={"content-type": "application/json"})
 
 
-def test_match_rejects_positions_with_the_wrong_number_of_joints(api, good):
-    assert_error(api.post("/v1/match", json=match_body(good[:, :5])), 422, "bad_shape")
+def test_match_rejects_positions_with_the_wrong_number_of_joints(api, good, info):
+    joints = len(info["characters"]["biped"]["joints"])
+    assert_error(api.post("/v1/match", json=match_body(good[:, :5])), 422, "bad_shape",
+                 f"positions must be frames x {joints} joints x 3 for 'biped', got 31x5x3")
 
 
 def test_match_rejects_ragged_positions(api, good):
@@ -473,9 +479,9 @@ def test_match_rejects_huge_coordinates(api, good):
 
 def test_match_rejects_unknown_character_and_database(api, good):
     assert_error(api.post("/v1/match", json=match_body(good, character="cat")), 422,
-                 "unknown_character")
+                 "unknown_character", "unknown character 'cat'; known: biped, quad")
     assert_error(api.post("/v1/match", json=match_body(good, database="cat")), 422,
-                 "unknown_database")
+                 "unknown_database", "unknown database 'cat'; known: biped, quad")
 
 
 def test_match_rejects_joint_names_that_do_not_match(api, good, info):
@@ -485,7 +491,8 @@ def test_match_rejects_joint_names_that_do_not_match(api, good, info):
 
 
 def test_match_rejects_an_unusable_fps(api, good):
-    assert_error(api.post("/v1/match", json=match_body(good, fps=500.0)), 422, "bad_fps")
+    assert_error(api.post("/v1/match", json=match_body(good, fps=500.0)), 422, "bad_fps",
+                 "fps 500 is unusable for 'biped'; send 30 fps (accepted 15 to 120)")
     assert_error(api.post("/v1/match", json=match_body(good, fps=0)), 422, "invalid_request")
 
 

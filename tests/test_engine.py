@@ -1,0 +1,127 @@
+"""The engine: a loaded bundle that embeds posted windows and answers what to play."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from phasematch.bundle import read_manifest, write_manifest
+from phasematch.engine import Engine, MatchRequest, MatchRequestError, resample_positions
+from phasematch.matching import DEFAULT_POLICY
+from phasematch.motion import read_bvh
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_bundle) -> Engine:
+    return Engine(tiny_bundle)
+
+
+@pytest.fixture(scope="module")
+def biped(synth_dirs) -> np.ndarray:
+    """A biped clip's global positions at its own 30 fps."""
+    files = sorted(f for f in synth_dirs["biped"].glob("*.bvh") if "mirror" not in f.name)
+    return read_bvh(files[0]).global_positions()
+
+
+def test_a_window_posted_at_another_fps_is_resampled_to_the_characters(engine, biped):
+    """The same motion at 60 fps (each 30 fps frame and the midpoints between them) gives
+    the answer of the 30 fps window: resampling ends on the last frame and takes every
+    second frame back."""
+    window = biped[20:53]
+    twice = np.empty((2 * len(window) - 1, *window.shape[1:]))
+    twice[0::2], twice[1::2] = window, (window[:-1] + window[1:]) / 2
+    native = engine.match("biped", "quad", window, 30.0)
+    posted = engine.match("biped", "quad", twice, 60.0)
+    assert native.results[0].clip == posted.results[0].clip
+    assert native.results[0].frame == posted.results[0].frame
+    assert native.results[0].cost["total"] == pytest.approx(posted.results[0].cost["total"],
+                                                            rel=1e-6)
+    # at a rate that is not a multiple: a linear motion stays exactly linear
+    line = np.linspace(0, 1, 50)[:, None, None] * np.ones((1, 3, 3))
+    out = resample_positions(line, 50.0, 30.0)
+    np.testing.assert_allclose(out[-1], line[-1])
+    np.testing.assert_allclose(np.diff(out[:, 0, 0]), 1 / 49 * 50 / 30, rtol=1e-9)
+
+
+def test_answering_many_requests_at_once_answers_each_as_alone(engine, biped):
+    """The server's round: mixed databases, k and starts, one call; every answer is the
+    request's own."""
+    requests = []
+    for i, end in enumerate(range(40, 100, 6)):
+        tail = engine.window_tail("biped", biped[end - 32:end + 1], 30.0)
+        database = "quad" if i % 3 else "biped"
+        start = (1, 5.0) if i % 2 else None
+        requests.append(MatchRequest("biped", database, tail, start, k=3 if i % 4 == 0 else 1))
+    together = engine.answer_many(requests)
+    assert len({r.database for r in requests}) == 2 and not any(
+        isinstance(a, Exception) for a in together)
+    for request, answer in zip(requests, together):
+        alone = engine.answer_many([request])[0]
+        # (the encoder's float arithmetic on a batch may differ from one window's in the
+        # last bits: the same windows, costs equal to 1e-6)
+        assert [(r.clip, r.frame) for r in answer.results] == [
+            (r.clip, r.frame) for r in alone.results]
+        for a, b in zip(answer.results, alone.results):
+            assert a.cost["total"] == pytest.approx(b.cost["total"], rel=1e-6)
+        assert answer.pose_used == (request.start is not None)
+        assert answer.timings["batch"] == sum(r.character == "biped" for r in requests)
+
+
+def test_k_results_are_best_first_and_the_first_is_the_single_answer(engine, biped):
+    one = engine.match("biped", "quad", biped[40:73], 30.0)
+    three = engine.match("biped", "quad", biped[40:73], 30.0, k=3)
+    costs = [r.cost["total"] for r in three.results]
+    assert len(costs) == 3 and costs == sorted(costs)
+    assert (three.results[0].clip, three.results[0].frame) == (one.results[0].clip,
+                                                               one.results[0].frame)
+    for r in three.results:
+        assert r.cost["total"] == pytest.approx(r.cost["phase"] + r.cost["speed"]
+                                                + r.cost["pose"] + r.cost["frequency"])
+
+
+@pytest.mark.parametrize(("change", "code", "detail"), [
+    (lambda w: w[:5], "too_few_frames", "need at least 31 frames (one second at 30 fps), got 5"),
+    (lambda w: w[:, :3], "bad_shape", "positions must be frames x {J} joints x 3 for 'biped', "
+                                      "got 33x3x3"),
+    (lambda w: np.where(np.arange(len(w))[:, None, None] == 4, np.nan, w), "not_finite",
+     "positions contain NaN or infinity"),
+])
+def test_a_window_the_engine_cannot_use_is_refused_with_what_is_wrong(engine, biped, change,
+                                                                       code, detail):
+    joints = engine.character("biped").skeleton.n_joints
+    with pytest.raises(MatchRequestError) as refused:
+        engine.match("biped", "quad", change(biped[40:73]), 30.0)
+    assert refused.value.code == code and refused.value.detail == detail.format(J=joints)
+
+
+def test_a_start_outside_its_clip_is_refused_naming_the_clip(engine, biped):
+    clip = engine.database("quad").clips[0]
+    with pytest.raises(MatchRequestError) as refused:
+        engine.match("biped", "quad", biped[40:73], 30.0, start=(0, clip.frames + 3.0))
+    assert refused.value.code == "bad_frame"
+    assert refused.value.detail == (f"frame {clip.frames + 3.0} is outside clip {clip.name!r} "
+                                    f"(0..{clip.frames - 1})")
+
+
+def test_a_bundle_from_before_calibration_loads_with_the_default_policy(engine, tiny_bundle,
+                                                                         tmp_path, biped):
+    """An index whose matching.json has no policy (built before calibration existed) loads
+    and answers with DEFAULT_POLICY; the calibrated bundle has its own."""
+    old = tmp_path / "old"
+    shutil.copytree(tiny_bundle, old)
+    for name in ("biped", "quad"):
+        path = old / "databases" / name / "matching" / "matching.json"
+        meta = json.loads(path.read_text())
+        del meta["policy"], meta["calibration"]
+        path.write_text(json.dumps(meta))
+    manifest = read_manifest(old)
+    write_manifest(old, {k: v for k, v in manifest.items() if k not in ("files", "bundle_hash")})
+    loaded = Engine(old)
+    assert loaded.database("quad").index.policy == DEFAULT_POLICY
+    assert loaded.database("quad").index.calibration is None
+    assert engine.database("quad").index.calibration is not None
+    answer = loaded.match("biped", "quad", biped[40:73], 30.0)
+    assert answer.results and answer.results[0].cost["total"] > 0
