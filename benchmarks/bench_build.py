@@ -72,6 +72,9 @@ def main() -> None:
     parser.add_argument("--dog-held-out", type=int, default=4,
                         help="dog clips left out of a reindexed dog database for dog -> dog queries")
     parser.add_argument("--skip-build", action="store_true", help="reuse --out")
+    parser.add_argument("--calibration-queries", type=int, default=100,
+                        help="build's: per mode and character (0: the default policy, as "
+                        "before calibration)")
     parser.add_argument("--answers", metavar="JSON",
                         help="write every answer (frame, cost) per mode and policy, to compare "
                         "two versions of the search on the same queries")
@@ -95,7 +98,8 @@ def main() -> None:
     if not args.skip_build:
         start = time.perf_counter()
         manifest = assemble_bundle(args.out, {"dog": str(SHARED / "dog"), "human": str(human_db)},
-                                   checkpoint=args.model, log=print)
+                                   checkpoint=args.model, log=print,
+                                   calibration_queries=args.calibration_queries)
         print(f"\nbuild total {time.perf_counter() - start:.1f} s (export, both databases, verify)")
         for name, d in manifest["databases"].items():
             print(f"  {name}: {d['frames']} frames, embed + windows + index {d['build_seconds']:.1f} s")
@@ -119,7 +123,8 @@ def main() -> None:
                 (keep / f.name).symlink_to(f)
         t0 = time.perf_counter()
         assemble_bundle(apart_bundle, {"dog": str(keep), "human": str(human_db)},
-                        source_bundle=args.out, log=lambda m: None)
+                        source_bundle=args.out, log=lambda m: None,
+                        calibration_queries=args.calibration_queries)
         print(f"\ndog database without {len(held_dog)} held-apart clips (for dog -> dog): "
               f"reindexed in {time.perf_counter() - t0:.1f} s")
     rng = np.random.default_rng(0)
