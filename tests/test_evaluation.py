@@ -11,10 +11,11 @@ import pytest
 
 from phasematch.cli import main
 from phasematch.evaluation.cadence import footfall_frequency
-from phasematch.evaluation.evaluate import check_thresholds, circular_difference, evaluate
+from phasematch.evaluation.evaluate import check_thresholds, evaluate
 from phasematch.motion import compute_features, detect
 from phasematch.motion.skeleton import leg_length
 from phasematch.motion.synthetic import generate_clip, write_dataset
+from phasematch.phase import circular_difference
 
 
 def _feet(character: str, gait: str, seed: int):

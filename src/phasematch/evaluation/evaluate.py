@@ -48,6 +48,7 @@ import numpy as np
 from phasematch.evaluation.cadence import cadence_track
 from phasematch.evaluation.footfalls import cadence_hit, clip_footfalls, footfall_offsets
 from phasematch.motion.skeleton import leg_length
+from phasematch.phase import circular_difference
 from phasematch.progress import progress_bar
 
 NO_LABEL = None
@@ -55,11 +56,6 @@ MIN_UNIT_SECONDS = 0.5
 
 
 # ---------------------------------------------------------------- small metrics
-
-
-def circular_difference(a, b) -> np.ndarray:
-    """a - b in cycles, wrapped to [-0.5, 0.5)."""
-    return np.mod(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64) + 0.5, 1.0) - 0.5
 
 
 def circular_mean(x) -> float:
