@@ -13,12 +13,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from phasematch.evaluation.footfalls import stepping_feet, strike_times
 from phasematch.motion import BVHError, CharacterData, Normalizer, Skeleton, SkeletonInfo
-
-
-def window_frames(fps: float, window_seconds: float = 1.0) -> int:
-    """T = round(fps * seconds) + 1: 61 frames at 60 fps, 31 at 30 fps (centred on a pivot)."""
-    return int(round(fps * window_seconds)) + 1
+from phasematch.motion.features import body_speed
+from phasematch.motion.skeleton import leg_length
+from phasematch.motion.windows import (
+    cut_windows,
+    frame_clips,
+    interior_pivots,
+    start_frames,
+    window_frames,
+)
 
 
 @dataclass
@@ -56,25 +61,18 @@ class CharacterArrays:
 
     def frame_clip(self) -> np.ndarray:
         """(N,) the clip index of every frame."""
-        return np.repeat(np.arange(len(self.clip_starts)), self.clip_lengths)
+        return frame_clips(self.clip_starts, self.clip_lengths)
 
     def body_speed(self) -> np.ndarray:
         """(N,) log(1 + root speed in leg lengths per second) over each frame's window
         (``motion.features.body_speed``): the training's cross-character speed anchor and
         the matching cost's speed coordinate."""
-        from phasematch.motion.features import body_speed
-        from phasematch.motion.skeleton import leg_length
-
         return body_speed(self.root_speed, leg_length(self.skeleton, self.info), self.window,
                           self.clip_starts, self.clip_lengths)
 
     def interior_pivots(self, clips: np.ndarray | None = None) -> np.ndarray:
         """Global indices of pivots whose whole window lies inside their clip."""
-        half = self.window // 2
-        clips = np.arange(len(self.clip_starts)) if clips is None else clips
-        parts = [np.arange(self.clip_starts[c] + half, self.clip_starts[c] + self.clip_lengths[c] - half)
-                 for c in clips]
-        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        return interior_pivots(self.clip_starts, self.clip_lengths, self.window, clips)
 
     def windows(self, pivots: np.ndarray, *, frame_clip: np.ndarray | None = None,
                 source: np.ndarray | None = None) -> np.ndarray:
@@ -82,15 +80,9 @@ class CharacterArrays:
 
         source: per-frame rows to cut from instead of the normalised velocities (N, C).
         """
-        half = self.window // 2
-        frame_clip = self.frame_clip() if frame_clip is None else frame_clip
-        c = frame_clip[pivots]
-        start, length = self.clip_starts[c], self.clip_lengths[c]
-        local = pivots - start
-        offsets = np.arange(-half, half + 1)
-        idx = start[:, None] + np.clip(local[:, None] + offsets[None, :], 0, length[:, None] - 1)
         rows = self.velocities if source is None else source
-        return np.ascontiguousarray(rows[idx].transpose(0, 2, 1))  # (B, C, T)
+        return cut_windows(rows, self.clip_starts, self.clip_lengths, pivots, self.window,
+                           frame_clip)
 
 
 def split_clips(names: list[str], mirrored: np.ndarray, val_fraction: float,
@@ -127,7 +119,7 @@ def character_arrays(data: CharacterData, *, window_seconds: float = 1.0,
         velocities=velocity_norm.apply(np.concatenate(vel)),
         poses=pose_norm.apply(np.concatenate(pos)),
         clip_names=[c.name for c in data.clips],
-        clip_starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+        clip_starts=start_frames(lengths),
         clip_lengths=lengths,
         mirrored=np.array([c.mirrored for c in data.clips]),
         labels=[c.labels for c in data.clips],
@@ -144,9 +136,6 @@ def stride_targets(features, info, skeleton, max_seconds: float = 2.5) -> np.nda
     """(F,) Hz: per frame, 1 / the interval between the counting foot's strikes around it
     (evaluation.footfalls: a quadruped's hind foot, a biped's foot), NaN before the first,
     after the last and inside intervals longer than max_seconds (pauses, not strides)."""
-    from phasematch.evaluation.footfalls import stepping_feet, strike_times
-    from phasematch.motion.skeleton import leg_length
-
     one, _ = stepping_feet(features.local_positions, info)
     times = strike_times(features.foot_heights[:, one], features.foot_speeds[:, one],
                          features.fps, size=leg_length(skeleton, info))
