@@ -44,8 +44,10 @@ def main() -> int:
         p.error("--requests must be at least 200")
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from phasematch.server import binary, service
+    from phasematch import wire
+    from phasematch.server import service
     from phasematch.server.metrics import Metrics
+    from phasematch.server.routes.match import decode_binary
     from phasematch.server.settings import Settings
     from phasematch.server.state import ServerState, search_threads
 
@@ -58,7 +60,7 @@ def main() -> int:
     database = args.database or next((d for d in engine.databases if d != character),
                                      next(iter(engine.databases)))
     header = {"character": character, "database": database, "fps": fps}
-    bodies = [binary.encode_match(header, w.astype(np.float32)) for w in windows]
+    bodies = [wire.encode_match(header, w.astype(np.float32)) for w in windows]
     ch, db = engine.characters[character], engine.databases[database]
 
     # the stages of service.match_batch for one request, each taking the last one's output
@@ -72,7 +74,7 @@ def main() -> int:
 
     ch.encoder.encode = timed_encode
     steps = [
-        ("decode + checks", lambda r: service.match_prepare(state, *binary.decode_match(r["body"])),
+        ("decode + checks", lambda r: service.match_prepare(state, *decode_binary(r["body"])),
          "pending"),
         ("embedding", lambda r: engine.embed_tails(character, [r["pending"].tail])[0], "emb"),
         ("query", lambda r: service._query(r["pending"], r["emb"]), "query"),
@@ -125,7 +127,7 @@ def main() -> int:
     print(f"whole request in turn: p50 {p50(whole):.0f} us")
 
     # the encoder alone after other work: nothing, a 4 MB sweep of memory, one search
-    prepared = [service.match_prepare(state, *binary.decode_match(b)) for b in bodies]
+    prepared = [service.match_prepare(state, *decode_binary(b)) for b in bodies]
     inputs = [ch.window_velocities(len(x.tail)).network_input(x.tail, ch.info.root)[0][None]
               for x in prepared]
     queries = [service._query(x, engine.embed_tails(character, [x.tail])[0]) for x in prepared]

@@ -168,7 +168,7 @@ def main() -> int:
     args = p.parse_args()
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from phasematch.server.binary import MEDIA_TYPE, encode_match
+    from phasematch.wire import MEDIA_TYPE, encode_match
 
     use_wrk = args.loadgen == "wrk" or (args.loadgen == "auto" and shutil.which("wrk"))
     load = run_wrk if use_wrk else run_httpx

@@ -45,7 +45,7 @@ def rss_mb(pid: int) -> float:
 def bodies(clips: Path, character: str, database: str, url: str) -> list[bytes]:
     """Binary match bodies: every window (the character's window + 2 frames) of the clips."""
     from phasematch.motion import read_bvh
-    from phasematch.server.binary import encode_match
+    from phasematch.wire import encode_match
 
     info = httpx.get(url + "/v1/databases", timeout=30).json()["characters"][character]
     frames, fps = info["window"] + 2, info["fps"]

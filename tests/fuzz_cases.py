@@ -180,7 +180,7 @@ def damaged_header(draw, joint_counts=(1, 2, 4, 6)) -> dict:
 
 @st.composite
 def binary_bodies(draw, joint_counts=(1, 2, 4, 6)) -> bytes:
-    """A binary match body (server.binary's layout) with its parts damaged."""
+    """A binary match body (phasematch.wire's layout) with its parts damaged."""
     header = draw(damaged_header(joint_counts))
     text = draw(st.binary(max_size=60)) if rare(draw) else json.dumps(header).encode()
     frames, joints = header.get("frames"), header.get("joint_count")

@@ -51,7 +51,7 @@ PUBLIC = ["ApiError", "AsyncClient", "AsyncStream", "BadRequest", "CharacterInfo
           "MatchResult", "MatchSegment", "NotReady", "PhasematchError", "ProtocolError", "Query",
           "ServerError", "Stream", "Timeout"]
 PRIVATE = ["phasematch.clients._client", "phasematch.clients._exceptions",
-           "phasematch.clients._models", "phasematch.clients._wire"]
+           "phasematch.clients._models", "phasematch.clients._bodies"]
 CLI = [sys.executable, "-m", "phasematch.cli"]
 
 
@@ -106,7 +106,7 @@ def test_public_surface_is_the_private_modules_all():
         module = importlib.import_module(name)
         assert module.__all__ == sorted(module.__all__), name
         assert all(hasattr(module, n) for n in module.__all__), name
-        if name != "phasematch.clients._wire":  # the wire format is not re-exported
+        if name != "phasematch.clients._bodies":  # the request bodies are not re-exported
             exported |= set(module.__all__)
     assert exported == set(clients.__all__)
     for name in clients.__all__:

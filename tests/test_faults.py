@@ -27,7 +27,7 @@ pytest.register_assert_rewrite("server_fixtures")
 from server_fixtures import ADMIN, SECRET, run_server
 
 from phasematch.motion import read_bvh
-from phasematch.server.binary import MEDIA_TYPE, encode_match
+from phasematch.wire import MEDIA_TYPE, encode_match
 
 pytest_plugins = ["server_fixtures"]  # server_bundles, server_logs, server
 

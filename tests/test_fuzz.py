@@ -31,9 +31,10 @@ from hypothesis.control import currently_in_test_context
 
 from phasematch.engine import MatchRequestError
 from phasematch.motion import BVHError, parse_bvh
-from phasematch.server.binary import MEDIA_TYPE, decode_match, encode_match
 from phasematch.server.errors import ApiError, refusal
+from phasematch.server.routes.match import decode_binary
 from phasematch.server.tokens import TokenSigner
+from phasematch.wire import MEDIA_TYPE, WireError, decode_match, encode_match
 
 pytest_plugins = ["server_fixtures"]  # server_bundles
 
@@ -151,7 +152,7 @@ def test_the_seed_binary_body_is_answered(served):
     walk = np.cumsum(np.random.default_rng(0).normal(0, 1, (31, joints, 3)), axis=0)
     body = encode_match({"character": "biped", "database": "quad", "fps": 30.0}, walk)
     match_or_refuse(served, body)
-    _, positions = decode_match(body)
+    _, positions = decode_binary(body)
     assert positions.shape == (31, joints, 3)
 
 
@@ -167,11 +168,30 @@ def test_the_binary_body_raises_only_documented_refusals(served, data):
 def test_the_binary_decoder_alone_raises_only_api_errors(body):
     with no_hang():
         try:
-            header, positions = decode_match(body)
+            header, positions = decode_binary(body)
         except ApiError as exc:
             assert exc.status_code in (400, 422)
             return
     assert positions.shape == (header.frames, header.joint_count, 3)
+
+
+@FUZZ
+@given(binary_inputs)
+def test_the_wire_codec_alone_raises_only_wire_errors(body):
+    """phasematch.wire.decode_match: the codec, without the server's header schema."""
+    with no_hang():
+        try:
+            header, positions = decode_match(body)
+        except WireError:
+            return
+    assert positions.shape == (header["frames"], header["joint_count"], 3)
+
+
+def test_the_wire_codec_round_trips_a_match_body():
+    positions = np.random.default_rng(1).normal(size=(5, 4, 3))
+    header, got = decode_match(encode_match({"character": "biped", "fps": 30.0}, positions))
+    assert header == {"character": "biped", "fps": 30.0, "frames": 5, "joint_count": 4}
+    np.testing.assert_array_equal(got, positions.astype(np.float32))
 
 
 # ------------------------------------------------------------------ continuation tokens

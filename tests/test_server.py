@@ -16,12 +16,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+
 pytest.register_assert_rewrite("server_fixtures")
 from server_fixtures import ADMIN, SECRET, run_server  # noqa: E402
 
 from phasematch.motion import read_bvh
-from phasematch.server.binary import MEDIA_TYPE, encode_match
 from phasematch.server.tokens import Continuation, TokenSigner
+from phasematch.wire import MEDIA_TYPE, encode_match
 
 pytest_plugins = ["server_fixtures"]  # server_bundles, server_logs, server, api
 

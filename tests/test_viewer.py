@@ -22,7 +22,7 @@ from browser import chromium
 from server_fixtures import free_port, run_server
 
 from phasematch.motion import read_bvh
-from phasematch.server.binary import MEDIA_TYPE, decode_motion
+from phasematch.wire import MEDIA_TYPE, decode_motion
 
 pytest_plugins = ["server_fixtures"]  # bundles
 WAIT_MS = 120_000

@@ -32,7 +32,8 @@ from urllib.parse import quote
 import httpx
 import numpy as np
 
-from phasematch.clients import _wire
+from phasematch.clients import _bodies
+from phasematch.clients._bodies import Payload
 from phasematch.clients._exceptions import (
     BadRequest,
     ConnectionFailed,
@@ -41,7 +42,6 @@ from phasematch.clients._exceptions import (
     error_for_status,
 )
 from phasematch.clients._models import Databases, Embedding, Health, MatchResult, MatchSegment
-from phasematch.clients._wire import Payload
 
 __all__ = ["AsyncClient", "AsyncStream", "Client", "Stream"]
 
@@ -80,8 +80,8 @@ class _Base:
     def __init__(self, *, base_url: str, timeout: float, retries: int, backoff: float,
                  max_backoff: float, api_key: str | None, payload: Payload,
                  headers: dict[str, str] | None):
-        if payload not in _wire.PAYLOADS:
-            raise ValueError(f"payload must be one of {', '.join(_wire.PAYLOADS)}, not {payload!r}")
+        if payload not in _bodies.PAYLOADS:
+            raise ValueError(f"payload must be one of {', '.join(_bodies.PAYLOADS)}, not {payload!r}")
         if not 0 <= retries <= MAX_RETRIES:
             raise ValueError(f"retries must be 0 to {MAX_RETRIES}, not {retries}")
         if not (timeout > 0 and backoff >= 0 and max_backoff >= 0):
@@ -111,18 +111,24 @@ class _Base:
     def _match_call(self, positions, *, character: str, database: str, fps: float, joints=None,
                     continuation: str | None = None, start=None, frequency_scaling: bool = True,
                     k: int = 1, payload: Payload | None = None) -> _Call:
-        options = _wire.match_options(character=character, database=database, fps=fps,
+        options = _bodies.match_options(character=character, database=database, fps=fps,
                                       joints=joints, continuation=continuation, start=start,
                                       frequency_scaling=frequency_scaling, k=k)
-        body, kind = _wire.match_body(options, _wire.as_positions(positions), payload or self.payload)
+        body, kind = _bodies.match_body(options, _bodies.as_positions(positions),
+                                        payload or self.payload)
         return _Call("POST", "/v1/match", MatchResult.from_json, body, kind)
+
+    def match_body(self, positions, **options) -> tuple[bytes, str]:
+        """(body, Content-Type) that `match` sends for the same arguments, without the network."""
+        call = self._match_call(positions, **options)
+        return call.content, call.content_type
 
     def _embed_call(self, positions, *, character: str, fps: float, joints=None) -> _Call:
         fields = {"character": character, "fps": float(fps)}
         if joints is not None:
             fields["joints"] = list(joints)
-        body = _wire.encode_json(fields, _wire.as_positions(positions))
-        return _Call("POST", "/v1/embed", Embedding.from_json, body, _wire.JSON_TYPE)
+        body = _bodies.encode_json(fields, _bodies.as_positions(positions))
+        return _Call("POST", "/v1/embed", Embedding.from_json, body, _bodies.JSON_TYPE)
 
     def _databases_call(self) -> _Call:
         return _Call("GET", "/v1/databases", self._remember_databases)
@@ -173,7 +179,7 @@ class _Base:
 
     def _finish(self, call: _Call, response: httpx.Response):
         try:
-            data = _wire.decode_json(response.content)
+            data = _bodies.decode_json(response.content)
         except ValueError as exc:
             data = exc
         if response.status_code in call.ok:
@@ -217,6 +223,10 @@ class Client(_Base):
                 attempt += 1
                 continue
             return self._finish(call, response)
+
+    def post(self, path: str, body: bytes, content_type: str):
+        """POST a body as it is (`match_body`'s): the answer's JSON, unparsed."""
+        return self._send(_Call("POST", path, lambda data: data, body, content_type))
 
     def match(self, positions, *, character: str, database: str, fps: float, joints=None,
               continuation: str | None = None, start: tuple[int | str, float] | None = None,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import ipaddress
 import json
 import sys
@@ -27,7 +26,7 @@ __all__ = ["LoadReport", "client_overhead", "is_loopback", "pick_target", "run_l
 
 
 def is_loopback(url: str) -> bool:
-    import httpx
+    import httpx  # lazy: see client_overhead
 
     try:
         host = httpx.URL(url).host
@@ -99,16 +98,18 @@ def client_overhead(client, windows: list[np.ndarray], answer: bytes, options: d
                     repeat: int = 200) -> tuple[float, int]:
     """Seconds per request of the client's own work (build and encode the body, decode and
     type the answer), and the body size: the same code paths as a request, no network."""
-    from phasematch.clients._models import MatchResult
-    from phasematch.clients._wire import decode_json
+    # lazy, as every import in this module's functions: `phasematch --help` registers this
+    # command without loading httpx, the SDK or the replay
+    from phasematch.clients import MatchResult
+    from phasematch.clients._bodies import decode_json
 
     n = min(repeat, max(len(windows), 1) * 4)
     size = 0
     t0 = time.perf_counter()
     for i in range(n):
-        call = client._match_call(windows[i % len(windows)], **options)
+        body, _ = client.match_body(windows[i % len(windows)], **options)
         MatchResult.from_json(decode_json(answer))
-        size = len(call.content)
+        size = len(body)
     return (time.perf_counter() - t0) / n, size
 
 
@@ -116,6 +117,7 @@ async def run_load(url: str, windows: list[np.ndarray], *, character: str, datab
                    concurrency: int, requests: int, duration: float, payload: str,
                    timeout: float = 30.0) -> tuple[list[float], dict[str, int], float]:
     """-> (latencies of the successful requests in seconds, errors by status, wall seconds)."""
+    # lazy: see client_overhead
     from phasematch.clients import ApiError, AsyncClient, ConnectionFailed, PhasematchError, Timeout
 
     latencies: list[float] = []
@@ -161,6 +163,7 @@ def _percentiles(latencies: list[float]) -> dict[str, float]:
 
 
 def loadtest(args: argparse.Namespace) -> int:
+    # lazy: see client_overhead
     from phasematch.clients import Client, PhasematchError
     from phasematch.clients.replay import load_source
     from phasematch.motion import read_bvh
@@ -184,8 +187,7 @@ def loadtest(args: argparse.Namespace) -> int:
             windows = windows_from_clip(positions, ch.window + 2)
             options = dict(character=character, database=database, fps=ch.fps, payload=args.payload)
             # One warm-up request (not counted): checks the target and gives an answer to decode.
-            call = client._match_call(windows[0], **options)
-            answer = client._send(dataclasses.replace(call, parse=lambda data: data))
+            answer = client.post("/v1/match", *client.match_body(windows[0], **options))
             answer = json.dumps(answer).encode()
             overhead, size = client_overhead(client, windows, answer, options)
             latencies, errors, wall = asyncio.run(run_load(

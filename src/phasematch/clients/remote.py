@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from phasematch.bundle import BundleError, load_array, read_manifest
+from phasematch.clients._bodies import Payload
 from phasematch.clients._client import Client
 from phasematch.clients._exceptions import PhasematchError
-from phasematch.clients._wire import Payload
 from phasematch.clients.replay import (
     Segment,
     TargetDatabase,

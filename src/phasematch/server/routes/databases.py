@@ -11,8 +11,8 @@ import orjson
 from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
 
+from phasematch import wire
 from phasematch.motion import Motion
-from phasematch.server import binary
 from phasematch.server.deps import LoadedDep
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import (
@@ -84,9 +84,9 @@ def get_clips(database: Name, loaded: LoadedDep) -> ClipsPublic:
 
 
 MOTION_RESPONSES = {
-    200: {"content": {binary.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
-                                          "description": "the binary motion answer (PMM1, see "
-                                          "docs/api.md)"}},
+    200: {"content": {wire.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
+                                        "description": "the binary motion answer (PMM1, see "
+                                        "docs/api.md)"}},
           "description": "the clip's motion: JSON (`MotionPublic`) or binary"},
     **NOT_FOUND}
 
@@ -118,9 +118,9 @@ def get_motion(database: Name, clip: Name, loaded: LoadedDep, request: Request,
               "fps": c.fps, "joints": list(skeleton.names),
               "parents": [int(p) for p in skeleton.parents], "bundle": loaded.version}
     if fmt is None:
-        fmt = "binary" if binary.MEDIA_TYPE in request.headers.get("accept", "") else "json"
+        fmt = "binary" if wire.MEDIA_TYPE in request.headers.get("accept", "") else "json"
     if fmt == "binary":
-        return Response(binary.encode_motion(header, arrays), media_type=binary.MEDIA_TYPE)
+        return Response(wire.encode_motion(header, arrays), media_type=wire.MEDIA_TYPE)
     body = header | {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()}
     return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
                     media_type="application/json")

@@ -12,9 +12,16 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
-from phasematch.server import binary, service
-from phasematch.server.errors import ApiError, error_body, refusal
-from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, MatchPublic
+from phasematch import wire
+from phasematch.server import service
+from phasematch.server.errors import ApiError, error_body, refusal, validation_detail
+from phasematch.server.schemas import (
+    MAX_FRAMES,
+    MAX_JOINTS,
+    BinaryHeader,
+    MatchOptions,
+    MatchPublic,
+)
 
 router = APIRouter(prefix="/match", tags=["match"])
 
@@ -28,8 +35,8 @@ REQUEST_BODY = {
     "required": True,
     "content": {
         "application/json": {"schema": {"$ref": "#/components/schemas/MatchRequest"}},
-        binary.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
-                            "description": binary.__doc__},
+        wire.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
+                          "description": wire.__doc__},
     },
 }
 
@@ -87,6 +94,24 @@ def decode_json(body: bytes) -> tuple[MatchOptions, np.ndarray]:
     except ValidationError as exc:
         raise RequestValidationError(exc.errors()) from None
     return opts, as_positions(rows)
+
+
+def decode_binary(body: bytes) -> tuple[BinaryHeader, np.ndarray]:
+    """A binary match body (`phasematch.wire`): its header checked by pydantic, a body that
+    does not follow the layout refused as bad_binary."""
+    try:
+        head, data = wire.split_match(body)
+    except wire.WireError as exc:
+        raise ApiError(400, "bad_binary", str(exc)) from None
+    try:
+        header = BinaryHeader.model_validate_json(head)
+    except ValidationError as exc:
+        detail = "header: " + validation_detail(exc.errors())
+        raise ApiError(422, "invalid_request", detail) from None
+    try:
+        return header, wire.match_positions(data, header.frames, header.joint_count)
+    except wire.WireError as exc:
+        raise ApiError(400, "bad_binary", str(exc)) from None
 
 
 @router.post("", response_model=MatchPublic, responses=ERRORS,
@@ -167,11 +192,11 @@ async def _send(send, status: int, body: bytes, headers: list) -> None:
 
 def parse(state, kind: str, body: bytes) -> service.Pending:
     """The body (binary or JSON) -> a checked request; raises ApiError on bad input."""
-    if kind == binary.MEDIA_TYPE:
-        opts, positions = binary.decode_match(body)
+    if kind == wire.MEDIA_TYPE:
+        opts, positions = decode_binary(body)
     elif kind == "application/json" or kind.endswith("+json"):
         opts, positions = decode_json(body)
     else:
         raise ApiError(415, "unsupported_media_type", f"send application/json or "
-                       f"{binary.MEDIA_TYPE}, not {kind!r}")
+                       f"{wire.MEDIA_TYPE}, not {kind!r}")
     return service.match_prepare(state, opts, positions)

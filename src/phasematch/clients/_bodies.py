@@ -1,43 +1,32 @@
-"""Request bodies on the wire, built without the network (so their cost can be timed alone).
+"""Request bodies, built without the network (so their cost can be timed alone).
 
 JSON: `{"character", "database", "fps", "positions": [[[x, y, z], ...], ...], ...}`.
 
-Binary (`Content-Type: application/octet-stream`), the server's format restated for the
-client, which must not import the server:
-
-    offset 0   4 bytes   magic b"PMB1"
-    offset 4   uint32 LE n, the header length
-    offset 8   n bytes   UTF-8 JSON header: the fields of a JSON match request except
-                         `positions`, plus "frames" and "joint_count"
-    offset 8+n frames * joint_count * 3 float32 little-endian global positions,
-               frame-major (frame, joint, xyz), the last frame is now
+Binary (`Content-Type: application/octet-stream`): `phasematch.wire`'s match body, the
+codec the server reads it with (numpy only: the SDK imports neither the server nor
+onnxruntime).
 """
 
 from __future__ import annotations
 
 import json
-import struct
 from typing import Literal
 
 import numpy as np
 
+from phasematch.wire import MEDIA_TYPE, encode_match
+
 __all__ = [
     "JSON_TYPE",
-    "MAGIC",
-    "MEDIA_TYPE",
     "Payload",
     "as_positions",
     "decode_json",
-    "encode_binary",
     "encode_json",
     "match_body",
     "match_options",
 ]
 
-MAGIC = b"PMB1"
-MEDIA_TYPE = "application/octet-stream"
 JSON_TYPE = "application/json"
-_PREFIX = struct.Struct("<4sI")
 _COMPACT = (",", ":")
 
 Payload = Literal["json", "binary"]
@@ -74,19 +63,12 @@ def encode_json(fields: dict, positions: np.ndarray) -> bytes:
     return json.dumps({**fields, "positions": positions.tolist()}, separators=_COMPACT).encode()
 
 
-def encode_binary(header: dict, positions: np.ndarray) -> bytes:
-    pos = np.ascontiguousarray(positions, dtype="<f4")
-    head = dict(header, frames=int(pos.shape[0]), joint_count=int(pos.shape[1]))
-    text = json.dumps(head, separators=_COMPACT).encode()
-    return _PREFIX.pack(MAGIC, len(text)) + text + pos.tobytes()
-
-
 def match_body(options: dict, positions: np.ndarray, payload: Payload) -> tuple[bytes, str]:
     """(body, content type) of a match request."""
     if payload == "json":
         return encode_json(options, positions), JSON_TYPE
     if payload == "binary":
-        return encode_binary(options, positions), MEDIA_TYPE
+        return encode_match(options, positions), MEDIA_TYPE
     raise ValueError(f"payload must be one of {', '.join(PAYLOADS)}, not {payload!r}")
 
 
