@@ -766,8 +766,9 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
 
     async def main():
         try:
-            await asyncio.gather(state.matcher.submit("k", b""), state.matcher.submit("k", b""))
-            await state.matcher.submit("k", b"")  # alone: answered in the event loop's thread
+            queue = match.matcher(state)
+            await asyncio.gather(queue.submit("k", b""), queue.submit("k", b""))
+            await queue.submit("k", b"")  # alone: answered in the event loop's thread
         finally:
             state.close()
 

@@ -139,25 +139,14 @@ class ServerState:
         self.sessions = SessionStore(settings.session_ttl_s, settings.max_sessions)
         self.current: Loaded | None = None
         self._reload_lock = threading.Lock()
-        self._matcher = None  # the match thread, started by the first /v1/match
+        # the match thread (server.matcher.MatchQueue), started by the first /v1/match
+        # (routes.match.matcher)
+        self.matcher = None
         self._replaced: list[weakref.ref] = []  # bundles swapped out by the last reload
 
-    @property
-    def matcher(self):
-        """The match thread (server.matcher.MatchQueue), started on first use."""
-        if self._matcher is None:
-            from phasematch.server import service
-            from phasematch.server.matcher import MatchQueue
-            from phasematch.server.routes.match import parse
-
-            self._matcher = MatchQueue(lambda kind, body: parse(self, kind, body),
-                                       lambda pending: service.match_batch(self, pending),
-                                       setup=lambda: search_threads(self.settings.threads))
-        return self._matcher
-
     def close(self) -> None:
-        if self._matcher is not None:
-            self._matcher.close()
+        if self.matcher is not None:
+            self.matcher.close()
 
     def start(self) -> None:
         if self.settings.bundle is None:

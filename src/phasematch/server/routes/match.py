@@ -15,6 +15,7 @@ from starlette.requests import ClientDisconnect
 from phasematch import wire
 from phasematch.server import service
 from phasematch.server.errors import ApiError, error_body, refusal, validation_detail
+from phasematch.server.matcher import MatchQueue
 from phasematch.server.schemas import (
     MAX_FRAMES,
     MAX_JOINTS,
@@ -22,6 +23,7 @@ from phasematch.server.schemas import (
     MatchOptions,
     MatchPublic,
 )
+from phasematch.server.state import ServerState, search_threads
 
 router = APIRouter(prefix="/match", tags=["match"])
 
@@ -138,7 +140,16 @@ async def answer(state, content_type: str | None, body: bytes) -> bytes:
     matching raised."""
     kind = (content_type or "application/json").split(";", 1)[0].strip().lower()
     # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
-    return orjson.dumps(await state.matcher.submit(kind, body))
+    return orjson.dumps(await matcher(state).submit(kind, body))
+
+
+def matcher(state: ServerState) -> MatchQueue:
+    """The state's match thread, started by the first match body (in the event loop)."""
+    if state.matcher is None:
+        state.matcher = MatchQueue(lambda kind, body: parse(state, kind, body),
+                                   lambda pending: service.match_batch(state, pending),
+                                   setup=lambda: search_threads(state.settings.threads))
+    return state.matcher
 
 
 class MatchEndpoint:
