@@ -12,7 +12,8 @@ import pytest
 import torch
 from server_fixtures import free_port
 
-from phasematch.database_builder.train import TrainConfig, load_checkpoint, train
+from phasematch.checkpoint import load_checkpoint
+from phasematch.database_builder.train import TrainConfig, train
 from phasematch.model import VQPAEConfig
 
 WORKER = Path(__file__).with_name("ddp_worker.py")

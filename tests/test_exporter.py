@@ -255,7 +255,7 @@ def test_parity_detects_a_wrong_export(real, tmp_path):
     """A checkpoint whose encoder differs slightly exports graphs that fail parity."""
     import copy
 
-    from phasematch.database_builder.train import save_checkpoint
+    from phasematch.checkpoint import save_checkpoint
 
     other = copy.deepcopy(real["ckpt"])
     w = other["model"]["encoders.dog.conv1.weight"]
@@ -342,7 +342,7 @@ def test_load_export_errors(synth, tmp_path):
 
 
 def test_bad_checkpoints_raise_export_error(synth, tmp_path):
-    from phasematch.database_builder.train import save_checkpoint
+    from phasematch.checkpoint import save_checkpoint
 
     old = dict(synth["ckpt"], format="phasematch-checkpoint/0")
     save_checkpoint(tmp_path / "old.pt", old)

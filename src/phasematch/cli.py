@@ -116,11 +116,12 @@ def user_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that mean the user's input or environment is wrong (a file, a field,
     a name): one line and exit code 2, never a traceback."""
     from phasematch.bundle import BundleError
+    from phasematch.checkpoint import CheckpointError
     from phasematch.clients._exceptions import PhasematchError
     from phasematch.motion import BVHError, SkeletonError
 
     errors: list[type[BaseException]] = [UsageError, BVHError, SkeletonError, BundleError,
-                                         PhasematchError, OSError]
+                                         CheckpointError, PhasematchError, OSError]
     for module, name in [("phasematch.engine", "MatchRequestError"),  # the server extra
                          ("phasematch.database_builder.train", "TrainingError"),  # build extra
                          ("phasematch.exporter", "ExportError")]:

@@ -173,7 +173,7 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     out = Path(out)
     remove_stale_temporaries(out)
     if checkpoint is not None:
-        from phasematch.database_builder.train import load_checkpoint
+        from phasematch.checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(checkpoint)
         char_meta = {name: character_manifest(ckpt, name) for name in ckpt["character_data"]}

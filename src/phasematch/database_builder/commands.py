@@ -1,10 +1,15 @@
-"""Subcommands of the database builder: train, build, verify, reindex."""
+"""Subcommands of the database builder: train, build, verify, reindex.
+
+The handlers import what they run: `phasematch --help` loads no numpy, faiss or torch.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
+from pathlib import Path
 
 from phasematch.errors import UsageError, error_message, positive
 
@@ -59,7 +64,7 @@ def _cost_value(field: str, owner: str = "MatchConfig"):
     """An argparse type for one MatchConfig (or WindowConfig) field, checked by that class
     itself (one rule)."""
     def parse(text: str) -> float:
-        from phasematch import matching
+        from phasematch import matching  # lazy: faiss, when the flag is given
 
         try:
             value = float(text)
@@ -101,8 +106,6 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
 
 def _config(cls, base: dict | None, changes: dict):
     """cls from base (a bundle's, or the defaults) with the flags given (not None)."""
-    import dataclasses
-
     config = cls(**base) if base else cls()
     return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
 
@@ -110,9 +113,7 @@ def _config(cls, base: dict | None, changes: dict):
 def match_config(args: argparse.Namespace, base: dict | None = None):
     """MatchConfig from base (a bundle's, or the paper's with build's pose bound) and the cost
     flags given."""
-    import dataclasses
-
-    from phasematch.matching import MatchConfig
+    from phasematch.matching import MatchConfig  # lazy: faiss (see the module's docstring)
 
     config = _config(MatchConfig, base, {k: getattr(args, k, None) for k in COST_FIELDS})
     bound = getattr(args, "max_pose_cost", None)
@@ -124,7 +125,7 @@ def match_config(args: argparse.Namespace, base: dict | None = None):
 def window_config(args: argparse.Namespace, base: dict | None = None):
     """WindowConfig from base (a bundle's, or the defaults with build's speed weight) and
     --lambda-speed."""
-    from phasematch.matching import WindowConfig
+    from phasematch.matching import WindowConfig  # lazy: faiss
 
     speed = getattr(args, "lambda_speed", None)
     if speed is None and not base:
@@ -133,6 +134,7 @@ def window_config(args: argparse.Namespace, base: dict | None = None):
 
 
 def training_config(args: argparse.Namespace, out: str):
+    # lazy: torch (see the module's docstring)
     from phasematch.database_builder.train import TrainConfig
     from phasematch.model import VQPAEConfig
 
@@ -148,7 +150,7 @@ def training_config(args: argparse.Namespace, out: str):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from phasematch.database_builder.train import train
+    from phasematch.database_builder.train import train  # lazy: torch
 
     train(training_config(args, args.out))
     return 0
@@ -168,9 +170,9 @@ def register(sub) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # lazy: numpy, faiss, torch (see the module's docstring)
     from phasematch.bundle import BundleError
+    from phasematch.checkpoint import CheckpointError
     from phasematch.database_builder.build import assemble_bundle
     from phasematch.database_builder.train import TrainingError, train
 
@@ -188,13 +190,14 @@ def _build(args: argparse.Namespace) -> int:
                         threads=args.threads,
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
                         window_config=window_config(args))
-    except (TrainingError, BundleError, ValueError) as exc:
+    except (TrainingError, CheckpointError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {error_message(exc)}", file=sys.stderr)
         return 2
     return 0
 
 
 def _verify(args: argparse.Namespace) -> int:
+    # lazy: numpy, onnxruntime, faiss
     from phasematch.bundle import BundleError
     from phasematch.engine import verify_bundle
 
@@ -208,8 +211,7 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _reindex(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # lazy: numpy, onnxruntime, faiss
     from phasematch.bundle import BundleError, read_manifest
     from phasematch.database_builder.build import assemble_bundle
 

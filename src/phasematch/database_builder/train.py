@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import time
 from dataclasses import asdict, dataclass, field
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from phasematch.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from phasematch.database_builder.data import (
     CharacterArrays,
     character_arrays,
@@ -26,8 +26,6 @@ from phasematch.database_builder.data import (
 from phasematch.database_builder.distributed import Ranks
 from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig, usage_divergence
 from phasematch.progress import progress_bar
-
-CHECKPOINT_FORMAT = "phasematch-checkpoint/1"
 
 
 class TrainingError(RuntimeError):
@@ -204,29 +202,6 @@ def evaluate(model: VQPAE, arr: CharacterArrays, pivots: np.ndarray, device: tor
         "frequency_median": float(np.median(np.concatenate(freqs))),
         "codes": sorted(int(c) for c in np.flatnonzero(counts)),
     }
-
-
-def save_checkpoint(path: Path, payload: dict) -> None:
-    """Atomic: a kill mid-write leaves the previous checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a damaged file
-        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-        raise TrainingError(f"{path}: not a readable checkpoint ({reason})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise TrainingError(f"{path}: checkpoint format {found!r}, expected {CHECKPOINT_FORMAT!r}")
-    return ckpt
 
 
 def _checkpoint_payload(model, optimizer, cfg, prep, step, epoch, history, rng) -> dict:

@@ -83,11 +83,11 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def load_export_checkpoint(path: str | os.PathLike) -> dict:
     """Read a training checkpoint, checking its format and what the export needs."""
-    from phasematch.database_builder.train import TrainingError, load_checkpoint
+    from phasematch.checkpoint import CheckpointError, load_checkpoint
 
     try:
         ckpt = load_checkpoint(path)
-    except (FileNotFoundError, TrainingError) as exc:
+    except (FileNotFoundError, CheckpointError) as exc:
         raise ExportError(str(exc)) from None
     check_checkpoint(ckpt, str(path))
     return ckpt
