@@ -78,7 +78,7 @@ def _model(args):
     from phasematch.model import VQPAE, CharacterSpec, VQPAEConfig
 
     if args.checkpoint:
-        from phasematch.exporter.export import build_model, load_export_checkpoint
+        from phasematch.exporter.source import build_model, load_export_checkpoint
 
         ckpt = load_export_checkpoint(args.checkpoint)
         norm = ckpt["character_data"][args.character]["velocity_norm"]
@@ -105,7 +105,7 @@ def main() -> None:
     import torch
 
     from phasematch.exporter.export import export_encoder
-    from phasematch.exporter.runtime import OnnxEncoder
+    from phasematch.runtime.sessions import OnnxEncoder
 
     torch.set_num_threads(1)
     model, name, mean, std = _model(args)

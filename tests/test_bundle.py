@@ -213,8 +213,8 @@ def test_embedding_threads_keep_every_frame_in_order(tiny_bundle, synth_dirs):
     from phasematch.bundle import read_manifest
     from phasematch.database_builder.build import embed_with_onnx, load_for_model
     from phasematch.database_builder.data import character_arrays
-    from phasematch.exporter.runtime import LoadedExport
     from phasematch.motion import Normalizer
+    from phasematch.runtime.loaded import LoadedExport
 
     meta = read_manifest(tiny_bundle)["characters"]
     data = load_for_model(meta, "biped", synth_dirs["biped"])

@@ -16,6 +16,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from phasematch.bundle import sha256_file
 from phasematch.cli import main
 from phasematch.exporter import (
     AVGPOSE_FILE,
@@ -30,12 +31,13 @@ from phasematch.exporter.export import (
     FORBIDDEN_OPS,
     ParityError,
     export_checkpoint,
-    file_sha256,
     raw_windows,
     synthetic_windows,
 )
-from phasematch.exporter.parity import TOLERANCES, circular_difference, parity_report
-from phasematch.exporter.runtime import OnnxAvgPose, OnnxEncoder, load_export
+from phasematch.exporter.parity import TOLERANCES, parity_report
+from phasematch.phase import circular_difference
+from phasematch.runtime.loaded import load_export
+from phasematch.runtime.sessions import OnnxAvgPose, OnnxEncoder
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -111,7 +113,7 @@ def test_layout_and_manifest(synth):
     out, m, ckpt = synth["out"], synth["manifest"], synth["ckpt"]
     assert json.loads((out / MANIFEST).read_text()) == m
     assert m["format"] == EXPORT_FORMAT and m["opset"] == 17
-    assert m["source_checkpoint"]["sha256"] == file_sha256(synth["path"])
+    assert m["source_checkpoint"]["sha256"] == sha256_file(synth["path"])
     assert m["source_checkpoint"]["format"] == "phasematch-checkpoint/1"
     codebook = np.load(out / CODEBOOK, allow_pickle=False)
     assert codebook.dtype == np.float32 and list(codebook.shape) == m["codebook"]["shape"]
@@ -123,7 +125,7 @@ def test_layout_and_manifest(synth):
         C, T = spec["n_channels"], c["window"]
         assert (out / name / ENCODER_FILE).is_file() and (out / name / AVGPOSE_FILE).is_file()
         assert c["encoder"]["file"] == f"{name}/{ENCODER_FILE}"
-        assert c["encoder"]["sha256"] == file_sha256(out / c["encoder"]["file"])
+        assert c["encoder"]["sha256"] == sha256_file(out / c["encoder"]["file"])
         assert c["encoder"]["inputs"] == [{"name": "velocities", "shape": ["batch", C, T],
                                            "dtype": "float32",
                                            "description": c["encoder"]["inputs"][0]["description"]}]
@@ -288,7 +290,7 @@ def _fresh_python(code: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_runtime_import_does_not_import_torch(tmp_path):
     code = (
         "import sys\n"
-        "import phasematch.exporter, phasematch.exporter.runtime, phasematch.exporter.commands\n"
+        "import phasematch.exporter, phasematch.runtime.loaded, phasematch.exporter.commands\n"
         "import phasematch.cli; phasematch.cli.build_parser()\n"
         "heavy = [m for m in ('torch', 'onnx') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
@@ -305,7 +307,7 @@ def test_runtime_runs_the_export_without_torch(synth, tmp_path):
     code = (
         "import sys, json\n"
         "import numpy as np\n"
-        "from phasematch.exporter.runtime import OnnxEncoder, OnnxAvgPose, load_export\n"
+        "from phasematch.runtime.loaded import load_export\n"
         f"export = load_export({str(synth['out'])!r}, threads=1)\n"
         "x = np.load('x.npy', allow_pickle=False)\n"
         "out = export.encoder('quadruped').encode(x)\n"

@@ -31,8 +31,8 @@ from phasematch.matching import (
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
 from phasematch.motion.features import WindowVelocities, body_speed
 from phasematch.motion.skeleton import leg_length
-
-EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
+from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
+from phasematch.runtime.loaded import LoadedExport
 
 
 def frames_needed(window: int, character_fps: float, fps: float) -> int:
@@ -68,7 +68,7 @@ class Character:
     window: int  # T frames
     skeleton: Skeleton
     info: SkeletonInfo
-    encoder: object  # exporter.runtime.OnnxEncoder
+    encoder: object  # runtime.sessions.OnnxEncoder
     avgpose: object
     pose_norm: Normalizer
     leg: float = 1.0  # leg length (units): the body size speeds are measured in
@@ -150,8 +150,6 @@ class MatchAnswer:
 
 class Engine:
     def __init__(self, path: str | Path, *, threads: int = 1, verify_hashes: bool = True):
-        from phasematch.exporter.runtime import LoadedExport
-
         self.path = Path(path)
         self.manifest = read_manifest(self.path)
         verify_files(self.path, self.manifest, hashes=verify_hashes)

@@ -22,23 +22,29 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+import faiss
 import numpy as np
+import onnxruntime
 
 from phasematch import __version__
 from phasematch.bundle import (
     BundleError,
     publish,
+    read_manifest,
     remove_stale_temporaries,
     save_array,
     temporary_dir,
     write_manifest,
 )
+from phasematch.checkpoint import load_checkpoint
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
+from phasematch.engine import verify_bundle
+from phasematch.exporter.export import export_checkpoint, raw_windows
 from phasematch.matching import MatchConfig, WindowConfig, build_database, build_index, index_save
 from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
 from phasematch.progress import progress_bar
-
-EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
+from phasematch.runtime import ENCODER_OUTPUTS
+from phasematch.runtime.loaded import LoadedExport
 
 
 def load_for_model(characters: dict, name: str, folder: str | os.PathLike, *, mirror: bool = True,
@@ -80,7 +86,7 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
             parts = progress_bar(parts, total=len(steps), desc=f"embed {arr.name}", unit="batch",
                              leave=False)
         parts = list(parts)
-    return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
+    return {k: np.concatenate([p[k] for p in parts]) for k in ENCODER_OUTPUTS}
 
 
 def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
@@ -96,7 +102,7 @@ def write_database(root: Path, meta: dict, encoder, data: CharacterData, *,
                            pose_norm=Normalizer.from_dict(meta["pose_norm"]))
     emb = embed_with_onnx(encoder, arr, workers=workers, progress=progress)
     t_embed = time.perf_counter() - started
-    for key in EMBEDDING_KEYS:
+    for key in ENCODER_OUTPUTS:
         save_array(out / "embedding" / f"{key}.npy", emb[key])
     # Playback data: what a client needs to pose the target at any database frame.
     save_array(out / "motion" / "rotations.npy",
@@ -135,9 +141,7 @@ def character_manifest(ckpt: dict, name: str) -> dict:
 
 
 def _versions() -> dict[str, str]:
-    import faiss
-    import onnx
-    import onnxruntime
+    import onnx  # lazy: a heavy import (the build extra's), for its version string alone
 
     return {"phasematch": __version__, "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__, "faiss": faiss.__version__,
@@ -164,17 +168,11 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     reindex, from an existing bundle (its ONNX files are reused, no torch needed).
     threads: embedding threads (default: one per core).
     """
-    from phasematch.bundle import read_manifest
-    from phasematch.engine import verify_bundle
-    from phasematch.exporter.runtime import LoadedExport
-
     if (checkpoint is None) == (source_bundle is None):
         raise ValueError("give exactly one of checkpoint and source_bundle")
     out = Path(out)
     remove_stale_temporaries(out)
     if checkpoint is not None:
-        from phasematch.checkpoint import load_checkpoint
-
         ckpt = load_checkpoint(checkpoint)
         char_meta = {name: character_manifest(ckpt, name) for name in ckpt["character_data"]}
         history = ckpt.get("metrics") or []
@@ -189,8 +187,6 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     tmp = temporary_dir(out)
     try:
         if checkpoint is not None:
-            from phasematch.exporter.export import export_checkpoint, raw_windows
-
             # ONNX against torch on real windows of every character built: a failed parity
             # check stops the build before anything is published.
             parity = {name: raw_windows(data, 500) for name, data in datas.items()}

@@ -8,6 +8,7 @@ import torch
 from phasematch.database_builder.data import CharacterArrays
 from phasematch.model import VQPAE
 from phasematch.progress import progress_bar
+from phasematch.runtime import ENCODER_OUTPUTS
 
 
 @torch.no_grad()
@@ -18,7 +19,7 @@ def embed_frames(model: VQPAE, arr: CharacterArrays, *, batch: int = 2048,
     frames = np.arange(arr.n_frames) if frames is None else np.asarray(frames)
     frame_clip = arr.frame_clip()
     device = next(model.parameters()).device
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("phase", "frequency", "amplitude", "code", "manifold")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ENCODER_OUTPUTS}
     steps = range(0, len(frames), batch)
     if progress:
         steps = progress_bar(steps, desc=f"embed {arr.name}", unit="batch", leave=False)

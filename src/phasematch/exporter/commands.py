@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from phasematch.errors import error_message, positive
-from phasematch.exporter import MIN_OPSET
+from phasematch.exporter import MIN_OPSET, ExportError
+from phasematch.exporter.source import load_export_checkpoint, select_characters
 
 
 def _data_arg(text: str) -> tuple[str, str]:
@@ -20,9 +22,7 @@ def _parity_windows(ckpt: dict, names: list[str], data: dict[str, str], n: int, 
                     log) -> tuple[dict, dict]:
     """Real windows from each character's BVH folder (--data, else the folder it was
     trained on); Gaussian windows with its statistics where no folder is usable."""
-    from pathlib import Path
-
-    from phasematch.exporter import ExportError
+    # lazy, as in every command module: `phasematch --help` loads no numpy or onnxruntime
     from phasematch.exporter.export import synthetic_windows, windows_from_folder
 
     trained_on = (ckpt.get("train_config") or {}).get("characters") or {}
@@ -46,14 +46,8 @@ def _parity_windows(ckpt: dict, names: list[str], data: dict[str, str], n: int, 
 
 
 def _export(args: argparse.Namespace) -> int:
-    from phasematch.exporter import ExportError
-    from phasematch.exporter.export import (
-        ParityError,
-        check_opset,
-        export_checkpoint,
-        load_export_checkpoint,
-        select_characters,
-    )
+    # lazy: see _parity_windows
+    from phasematch.exporter.export import ParityError, check_opset, export_checkpoint
     from phasematch.exporter.parity import format_line
 
     def log(msg: str) -> None:

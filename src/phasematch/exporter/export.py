@@ -5,24 +5,33 @@
 writes into a temporary folder beside `out` and renames it into place at the end, so a
 failed export (an error, or a parity check that fails) leaves nothing behind; a
 previous export at `out` is replaced only by a complete new one.
+
+torch and onnx are imported where a graph is exported: the builder imports this module
+for a reindex too, which exports nothing and runs without them.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import os
 import shutil
-import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnxruntime
 
-from phasematch.exporter import (
+from phasematch import __version__
+from phasematch.bundle import publish, sha256_file, temporary_dir
+from phasematch.exporter import MIN_OPSET
+from phasematch.exporter.parity import parity_report
+from phasematch.exporter.source import build_model, load_export_checkpoint, select_characters
+from phasematch.motion import BVHError, CharacterData, SkeletonError, SkeletonInfo, read_bvh
+from phasematch.motion.windows import cut_windows, interior_pivots, start_frames, window_frames
+from phasematch.runtime import (
     AVGPOSE_FILE,
     AVGPOSE_INPUT,
     AVGPOSE_OUTPUT,
@@ -32,9 +41,9 @@ from phasematch.exporter import (
     ENCODER_OUTPUTS,
     EXPORT_FORMAT,
     MANIFEST,
-    MIN_OPSET,
     ExportError,
 )
+from phasematch.runtime.sessions import open_session
 
 # ops that must not appear: ONNX has no Atan2, and DFT / control flow would mean that
 # the model's fixed DFT matrix or its branch-free atan2 were not what got exported
@@ -70,67 +79,11 @@ class ParityError(ExportError):
 
 
 # -----------------------------------------------------------------------------
-# checkpoint
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def load_export_checkpoint(path: str | os.PathLike) -> dict:
-    """Read a training checkpoint, checking its format and what the export needs."""
-    from phasematch.checkpoint import CheckpointError, load_checkpoint
-
-    try:
-        ckpt = load_checkpoint(path)
-    except (FileNotFoundError, CheckpointError) as exc:
-        raise ExportError(str(exc)) from None
-    check_checkpoint(ckpt, str(path))
-    return ckpt
-
-
-def check_checkpoint(ckpt: dict, where: str = "checkpoint") -> None:
-    missing = [k for k in ("model_config", "characters", "model", "character_data") if k not in ckpt]
-    if missing:
-        raise ExportError(f"{where}: not a training checkpoint (no {', '.join(missing)})")
-    for spec in ckpt["characters"]:
-        name = spec.get("name")
-        data = ckpt["character_data"].get(name)
-        need = ("fps", "window", "velocity_norm", "pose_norm")
-        if data is None or any(k not in data for k in need):
-            raise ExportError(f"{where}: character {name!r} lacks its data ({', '.join(need)})")
-
-
-def checkpoint_characters(ckpt: dict) -> list[str]:
-    return [c["name"] for c in ckpt["characters"]]
-
-
-def build_model(ckpt: dict, where: str = "checkpoint"):
-    from phasematch.model import VQPAE
-
-    try:
-        return VQPAE.from_checkpoint_dict(ckpt).eval()
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise ExportError(f"{where}: cannot rebuild the model ({exc})") from None
-
-
-def select_characters(ckpt: dict, wanted: list[str] | None, where: str = "checkpoint") -> list[str]:
-    have = checkpoint_characters(ckpt)
-    if not wanted:
-        return have
-    unknown = [n for n in wanted if n not in have]
-    if unknown:
-        raise ExportError(f"{where}: no character {', '.join(map(repr, unknown))}; "
-                          f"the checkpoint has {', '.join(have)}")
-    return list(dict.fromkeys(wanted))
+# opset
 
 
 def max_opset() -> int:
-    try:
+    try:  # lazy, as every torch and onnx import here: reindex imports this module without them
         from torch.onnx._constants import ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET
         return int(ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET)
     except ImportError:  # a torch without the constant: what 2.x supports
@@ -150,7 +103,7 @@ def check_opset(opset: int) -> int:
 
 def _export_module(module, example, path: Path, input_name: str, output_names: list[str],
                    opset: int, metadata: dict[str, str], doc: str) -> None:
-    import onnx
+    import onnx  # lazy: torch and onnx (see max_opset)
     import torch
 
     dynamic = {input_name: {0: "batch"}, **{n: {0: "batch"} for n in output_names}}
@@ -176,7 +129,7 @@ def _export_module(module, example, path: Path, input_name: str, output_names: l
 
 def check_onnx_file(path: str | os.PathLike, min_opset: int = MIN_OPSET) -> set[str]:
     """onnx.checker (full), the default-domain opset, and no forbidden op. Returns the ops."""
-    import onnx
+    import onnx  # lazy: onnx (see max_opset)
 
     model = onnx.load(str(path))
     try:
@@ -196,9 +149,7 @@ def check_onnx_file(path: str | os.PathLike, min_opset: int = MIN_OPSET) -> set[
 def _io_spec(path: Path, example_batches: list[np.ndarray],
              descriptions: dict[str, str]) -> dict[str, Any]:
     """Names, shapes ('batch' for the dynamic dim) and dtypes, from running the file."""
-    from phasematch.exporter.runtime import _session
-
-    sess = _session(path, threads=1)
+    sess = open_session(path, threads=1)
     runs = [sess.run(None, {sess.get_inputs()[0].name: x}) for x in example_batches]
 
     def shape(arrays: list[np.ndarray]) -> list:
@@ -226,7 +177,7 @@ def export_encoder(model, character: str, velocity_mean, velocity_std, path: str
     graph_options: see `graphs.EncoderGraph`. Returns the traced module and two example
     input batches (raw-scale Gaussian windows of 2 and 3).
     """
-    import torch
+    import torch  # lazy: torch, and graphs needs it (see max_opset)
 
     from phasematch.exporter.graphs import EncoderGraph
 
@@ -258,22 +209,6 @@ def _prepare_out(out: Path) -> None:
                           "refusing to replace it")
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished export into place; an old export there goes only at the end."""
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / "export")
-    try:
-        os.replace(tmp, out)
-    except OSError:
-        if old is not None:
-            os.replace(old / "export", out)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def export_checkpoint(
     checkpoint: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -293,13 +228,10 @@ def export_checkpoint(
     graph_options: see `graphs.EncoderGraph` (fold_normalisation, dense_phase_conv,
     conv_phases).
     """
-    import onnx
-    import onnxruntime
+    import onnx  # lazy: torch and onnx, and graphs needs torch (see max_opset)
     import torch
 
-    from phasematch import __version__
     from phasematch.exporter.graphs import AvgPoseGraph
-    from phasematch.exporter.parity import parity_report
 
     log = log or (lambda msg: None)
     checkpoint, out = Path(checkpoint), Path(out_dir)
@@ -308,13 +240,9 @@ def export_checkpoint(
     names = select_characters(ckpt, characters, str(checkpoint))
     model = build_model(ckpt, str(checkpoint))
     options = {**DEFAULT_GRAPH_OPTIONS, **(graph_options or {})}
-    sha = file_sha256(checkpoint)
+    sha = sha256_file(checkpoint)
     _prepare_out(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the export is not
+    tmp = temporary_dir(out)
     try:
         codebook = model.codebook.detach().cpu().numpy().astype(np.float32)  # (K, 2L)
         np.save(tmp / CODEBOOK, codebook, allow_pickle=False)
@@ -346,12 +274,12 @@ def export_checkpoint(
                 "channels": spec.n_channels,
                 "joints": spec.n_channels // 3,
                 "pose_size": spec.pose_size,
-                "encoder": {"file": f"{name}/{ENCODER_FILE}", "sha256": file_sha256(enc_path),
+                "encoder": {"file": f"{name}/{ENCODER_FILE}", "sha256": sha256_file(enc_path),
                             **_io_spec(enc_path, ex, ENCODER_DESCRIPTIONS),
                             "graph": {"fold_normalisation": enc.fold_normalisation,
                                       "dense_phase_conv": enc.dense_phase_conv,
                                       "conv_phases": list(enc.conv_phases)}},
-                "avgpose": {"file": f"{name}/{AVGPOSE_FILE}", "sha256": file_sha256(pose_path),
+                "avgpose": {"file": f"{name}/{AVGPOSE_FILE}", "sha256": sha256_file(pose_path),
                             **_io_spec(pose_path, px, AVGPOSE_DESCRIPTIONS)},
                 "skeleton": data.get("skeleton"),
                 "skeleton_info": data.get("skeleton_info"),
@@ -387,7 +315,7 @@ def export_checkpoint(
                 bad = [n for n, r in report["characters"].items() if not r["passed"]]
                 raise ParityError(f"parity with torch fails for {', '.join(bad)}; "
                                   f"nothing written to {out}", report)
-        _publish(tmp, out)
+        publish(tmp, out)
         manifest = json.loads((out / MANIFEST).read_text())  # exactly what was written
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -399,29 +327,24 @@ def export_checkpoint(
 # windows for the parity check
 
 
-def raw_windows(data, n: int, *, window_seconds: float = 1.0, seed: int = 0) -> np.ndarray:
+def raw_windows(data: CharacterData, n: int, *, window_seconds: float = 1.0,
+                seed: int = 0) -> np.ndarray:
     """Up to n raw (un-normalised) velocity windows (n, C, T) float32 of a CharacterData,
     at random interior pivots (the whole window inside its clip)."""
-    from phasematch.database_builder.data import character_arrays
-    from phasematch.motion import Normalizer
-
-    C = data.clips[0].features.velocities.shape[1] * 3
-    P = data.clips[0].features.local_positions.shape[1] * 3
-    identity = Normalizer(np.zeros(C, np.float32), np.ones(C, np.float32))
-    arrays = character_arrays(data, window_seconds=window_seconds, velocity_norm=identity,
-                              pose_norm=Normalizer(np.zeros(P, np.float32), np.ones(P, np.float32)))
-    pivots = arrays.interior_pivots()
+    rows = np.concatenate([c.features.velocities.reshape(c.features.n_frames, -1)
+                           for c in data.clips]).astype(np.float32)  # (N, C) units/s
+    lengths = np.array([c.features.n_frames for c in data.clips], dtype=np.int64)
+    starts, T = start_frames(lengths), window_frames(data.fps, window_seconds)
+    pivots = interior_pivots(starts, lengths, T)
     rng = np.random.default_rng(seed)
     pick = rng.choice(pivots, size=min(n, len(pivots)), replace=False)
-    return arrays.windows(np.sort(pick))
+    return cut_windows(rows, starts, lengths, np.sort(pick), T)
 
 
 def windows_from_folder(ckpt: dict, character: str, folder: str | os.PathLike, n: int = 1000,
                         *, seed: int = 0, max_clips: int = 32) -> np.ndarray:
     """Raw windows of a character from (a spread of) its BVH folder, read with the
     checkpoint's skeleton detection; ExportError when the folder does not fit."""
-    from phasematch.motion import BVHError, CharacterData, SkeletonError, SkeletonInfo, read_bvh
-
     folder = Path(folder)
     files = sorted(folder.glob("*.bvh"))
     if not files:

@@ -8,7 +8,11 @@ from typing import Any
 
 import numpy as np
 
-from phasematch.exporter import ExportError
+from phasematch.exporter.source import build_model, load_export_checkpoint
+from phasematch.phase import circular_difference
+from phasematch.runtime import ExportError
+from phasematch.runtime.loaded import avgpose_path, encoder_path
+from phasematch.runtime.sessions import OnnxAvgPose, OnnxEncoder
 
 # the issue's acceptance bounds
 TOLERANCES = {
@@ -20,15 +24,10 @@ TOLERANCES = {
 }
 
 
-def circular_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Signed circular difference of phases in cycles, in [-0.5, 0.5)."""
-    return (np.asarray(a, np.float64) - np.asarray(b, np.float64) + 0.5) % 1.0 - 0.5
-
-
 def _torch_reference(model, name: str, raw: np.ndarray, mean: np.ndarray, std: np.ndarray,
                      pose_mean: np.ndarray, pose_std: np.ndarray, batch: int,
                      dtype=None) -> dict[str, np.ndarray]:
-    import torch
+    import torch  # lazy: the exporter's modules import without torch (see export.max_opset)
 
     dtype = dtype or torch.float32
     out: dict[str, list[np.ndarray]] = {}
@@ -49,8 +48,6 @@ def _torch_reference(model, name: str, raw: np.ndarray, mean: np.ndarray, std: n
 
 def _onnx_outputs(export_dir: Path, name: str, raw: np.ndarray, torch_manifold: np.ndarray,
                   threads: int, batch: int) -> dict[str, np.ndarray]:
-    from phasematch.exporter.runtime import OnnxAvgPose, OnnxEncoder, avgpose_path, encoder_path
-
     enc = OnnxEncoder(encoder_path(export_dir, name), threads=threads)
     pose = OnnxAvgPose(avgpose_path(export_dir, name), threads=threads)
     out: dict[str, list[np.ndarray]] = {}
@@ -148,10 +145,7 @@ def parity_report(ckpt: dict | str | os.PathLike, export_dir: str | os.PathLike,
     agreement, P (over windows with the same code) and the average pose (relative to
     the pose std, torch's P fed to both). See `compare` for float64_reference.
     """
-    import torch
-
-    from phasematch.exporter.export import build_model, load_export_checkpoint
-
+    import torch  # lazy: see _torch_reference
     if not isinstance(ckpt, dict):
         ckpt = load_export_checkpoint(ckpt)
     model = build_model(ckpt)

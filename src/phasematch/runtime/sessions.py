@@ -1,41 +1,25 @@
-"""Run an export with onnxruntime and numpy only: no torch (the server imports this).
+"""onnxruntime sessions of an export's graphs, with numpy in and out (no torch).
 
     enc = OnnxEncoder("export/dog/encoder.onnx", threads=1)
     out = enc.encode(raw_velocity_windows)   # (B, C, T) float32, units/s
     out["phase"], out["frequency"], out["amplitude"], out["code"], out["manifold"]
     pose = OnnxAvgPose("export/dog/avgpose.onnx").predict(out["manifold"])  # (B, 3J)
-
-or, from the export folder and its `export.json`:
-
-    export = load_export("export", threads=1)
-    export.encoder("dog").encode(windows); export.avgpose("dog").predict(P); export.codebook
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+import onnxruntime as ort
 
-from phasematch.exporter import (
-    AVGPOSE_FILE,
-    CODEBOOK,
-    ENCODER_FILE,
-    ENCODER_OUTPUTS,
-    EXPORT_FORMAT,
-    MANIFEST,
-    ExportError,
-)
+from phasematch.runtime import ExportError
 
 
-def session_options(threads: int = 1):
+def session_options(threads: int = 1) -> ort.SessionOptions:
     """One session's options: `threads` intra-op threads, one inter-op, sequential, all
     graph optimisations (onnxruntime picks its blocked convolution kernels at load time)."""
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
@@ -45,9 +29,8 @@ def session_options(threads: int = 1):
     return opts
 
 
-def _session(path: str | os.PathLike, threads: int):
-    import onnxruntime as ort
-
+def open_session(path: str | os.PathLike, threads: int = 1) -> ort.InferenceSession:
+    """A CPU session of one ONNX file; ExportError when it is missing or will not load."""
     path = Path(path)
     if not path.is_file():
         raise ExportError(f"{path}: no such ONNX file")
@@ -65,7 +48,7 @@ def _fixed_dims(shape: list) -> tuple[int | None, ...]:
 class _Runner:
     def __init__(self, path: str | os.PathLike, threads: int = 1):
         self.path = Path(path)
-        self.session = _session(path, threads)
+        self.session = open_session(path, threads)
         inputs = self.session.get_inputs()
         if len(inputs) != 1:
             raise ExportError(f"{path}: expected one input, the graph has {len(inputs)}")
@@ -129,74 +112,4 @@ class OnnxAvgPose(_Runner):
         return self._run(x)[0]
 
 
-class LoadedExport:
-    """An export folder: its manifest, the shared codebook, sessions made on demand."""
-
-    def __init__(self, folder: str | os.PathLike, threads: int = 1):
-        self.folder = Path(folder)
-        self.threads = threads
-        self.manifest = read_manifest(self.folder)
-        path = self.folder / self.manifest.get("codebook", {}).get("file", CODEBOOK)
-        try:
-            self.codebook = np.load(path, allow_pickle=False)  # (K, 2L) float32
-        except (OSError, ValueError) as exc:
-            raise ExportError(f"{path}: cannot read the codebook ({exc})") from None
-        self._encoders: dict[str, OnnxEncoder] = {}
-        self._avgposes: dict[str, OnnxAvgPose] = {}
-
-    @property
-    def characters(self) -> list[str]:
-        return list(self.manifest["characters"])
-
-    def character(self, name: str) -> dict[str, Any]:
-        """The manifest entry of a character (fps, window, channels, skeleton, files...)."""
-        try:
-            return self.manifest["characters"][name]
-        except KeyError:
-            raise ExportError(f"{self.folder}: no character {name!r}; "
-                              f"the export has {', '.join(self.characters)}") from None
-
-    def encoder(self, name: str) -> OnnxEncoder:
-        if name not in self._encoders:
-            file = self.character(name)["encoder"]["file"]
-            self._encoders[name] = OnnxEncoder(self.folder / file, self.threads)
-        return self._encoders[name]
-
-    def avgpose(self, name: str) -> OnnxAvgPose:
-        if name not in self._avgposes:
-            file = self.character(name)["avgpose"]["file"]
-            self._avgposes[name] = OnnxAvgPose(self.folder / file, self.threads)
-        return self._avgposes[name]
-
-
-def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
-    """The `export.json` of an export folder, checked for its format."""
-    path = Path(folder) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ExportError(f"{folder}: not an export (no {MANIFEST})") from None
-    except (OSError, ValueError) as exc:
-        raise ExportError(f"{path}: unreadable ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != EXPORT_FORMAT:
-        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-        raise ExportError(f"{path}: export format {found!r}, expected {EXPORT_FORMAT!r}")
-    return manifest
-
-
-def load_export(folder: str | os.PathLike, threads: int = 1) -> LoadedExport:
-    return LoadedExport(folder, threads)
-
-
-def encoder_path(folder: str | os.PathLike, character: str) -> Path:
-    return Path(folder) / character / ENCODER_FILE
-
-
-def avgpose_path(folder: str | os.PathLike, character: str) -> Path:
-    return Path(folder) / character / AVGPOSE_FILE
-
-
-__all__ = [
-    "ENCODER_OUTPUTS", "LoadedExport", "OnnxAvgPose", "OnnxEncoder", "avgpose_path",
-    "encoder_path", "load_export", "read_manifest", "session_options",
-]
+__all__ = ["OnnxAvgPose", "OnnxEncoder", "open_session", "session_options"]
