@@ -27,7 +27,7 @@ COMMAND_MODULES = [
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from phasematch.motion import CharacterData, read_bvh
+    from phasematch.motion import CharacterData, read_bvh  # lazy: --help loads no numpy
 
     path = Path(args.path)
     if path.is_dir():
@@ -71,7 +71,7 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from phasematch.motion.synthetic import write_dataset
+    from phasematch.motion.synthetic import write_dataset  # lazy: --help loads no numpy
 
     files = write_dataset(args.out_dir, args.character, clips=args.clips, seed=args.seed)
     print(f"wrote {len(files)} {args.character} clip(s) with ground truth to {args.out_dir}")
@@ -115,9 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
 def user_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that mean the user's input or environment is wrong (a file, a field,
     a name): one line and exit code 2, never a traceback."""
+    # lazy: --help loads no numpy (bundle, motion)
     from phasematch.bundle import BundleError
     from phasematch.checkpoint import CheckpointError
-    from phasematch.clients._exceptions import PhasematchError
+    from phasematch.clients import PhasematchError  # light: its module only, no httpx
     from phasematch.motion import BVHError, SkeletonError
 
     errors: list[type[BaseException]] = [UsageError, BVHError, SkeletonError, BundleError,

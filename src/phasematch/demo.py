@@ -11,11 +11,13 @@ import sys
 import tempfile
 from pathlib import Path
 
+from phasematch.cli import main as cli_main
 from phasematch.errors import positive
 
 
 def run_demo(out: Path, *, minutes: float, max_steps: int, clips: int, serve: bool,
              port: int, quiet: bool) -> int:
+    # lazy: torch (train), and `phasematch --help` registers this command without numpy
     from phasematch.database_builder.build import assemble_bundle
     from phasematch.database_builder.train import TrainConfig, train
     from phasematch.motion.synthetic import write_dataset
@@ -36,8 +38,6 @@ def run_demo(out: Path, *, minutes: float, max_steps: int, clips: int, serve: bo
     print(ready_message(bundle, sorted(data["biped"].glob("*.bvh"))[0], port))
     if not serve:
         return 0
-    from phasematch.cli import main as cli_main
-
     return cli_main(["serve", str(bundle), "--host", "127.0.0.1", "--port", str(port)])
 
 
@@ -68,7 +68,7 @@ Viewer (the quadruped playing beside the biped, live through /v1/match):
 
 
 def _demo_model_config():
-    from phasematch.model import VQPAEConfig
+    from phasematch.model import VQPAEConfig  # lazy: torch (see run_demo)
 
     # A faster learning rate than the paper's 1e-4: the demo trains for minutes, not an hour.
     return VQPAEConfig(learning_rate=1e-3)

@@ -21,7 +21,7 @@ def progress_bar(iterable: Iterable | None = None, *, total: int | None = None, 
     stream = sys.stderr
     if enabled and stream.isatty():
         try:
-            from tqdm import tqdm
+            from tqdm import tqdm  # lazy: an optional dependency, needed on a terminal only
         except ImportError:  # the build extra brings tqdm; the lines below do without it
             pass
         else:

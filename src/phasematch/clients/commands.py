@@ -1,4 +1,7 @@
-"""Client subcommands: replay (in-process or through a server) and loadtest."""
+"""Client subcommands: replay (in-process or through a server) and loadtest.
+
+The handlers import what they run: `phasematch --help` loads no httpx or onnxruntime.
+"""
 
 from __future__ import annotations
 

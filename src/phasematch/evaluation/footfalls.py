@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from phasematch.motion.features import _horizontal_axes
+from phasematch.motion.features import horizontal_axes
 
 STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
 SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
@@ -128,7 +128,7 @@ def stepping_feet(local_positions: np.ndarray, info) -> tuple[int, list[int]]:
     if len(feet) <= 2:
         return 0, feet
     half = len(feet) // 2  # info.feet lists the left feet first, then their right partners
-    forward = np.asarray(local_positions)[:, info.feet, _horizontal_axes(info.up_axis)[1]]
+    forward = np.asarray(local_positions)[:, info.feet, horizontal_axes(info.up_axis)[1]]
     hind = int(np.argmin(forward.mean(axis=0)[:half]))
     return hind, [hind, hind + half]
 

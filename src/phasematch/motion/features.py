@@ -32,7 +32,7 @@ class ClipFeatures:
         return int(self.velocities.shape[0])
 
 
-def _horizontal_axes(up_axis: int) -> tuple[int, int]:
+def horizontal_axes(up_axis: int) -> tuple[int, int]:
     return tuple(a for a in range(3) if a != up_axis)  # type: ignore[return-value]
 
 
@@ -102,7 +102,7 @@ def facing_directions(positions: np.ndarray, info: SkeletonInfo, parents: np.nda
     forward = _cross(across, up)
     norm = np.linalg.norm(forward, axis=-1, keepdims=True)
     fallback = np.zeros(3)
-    fallback[_horizontal_axes(info.up_axis)[1]] = 1.0
+    fallback[horizontal_axes(info.up_axis)[1]] = 1.0
     return np.where(norm > 1e-9, forward / np.maximum(norm, 1e-12), fallback)
 
 
@@ -117,7 +117,7 @@ def to_character_frame(vectors: np.ndarray, facing: np.ndarray, up_axis: int) ->
     up = np.zeros(3)
     up[up_axis] = 1.0
     side = _cross(up, facing)  # (F, ..., 3), the character's left for a right-handed frame
-    h0, h1 = _horizontal_axes(up_axis)
+    h0, h1 = horizontal_axes(up_axis)
     out = np.empty_like(vectors)
     out[..., h0] = np.einsum("...jc,...c->...j", vectors, side)
     out[..., up_axis] = vectors[..., up_axis]
@@ -159,7 +159,7 @@ class WindowVelocities:
         self.forward_of = np.cross(np.eye(3), up)  # a @ forward_of == cross(a, up)
         self.side_of = np.cross(up, np.eye(3))  # f @ side_of == cross(up, f)
         self.fallback = np.zeros(3)
-        self.fallback[_horizontal_axes(info.up_axis)[1]] = 1.0
+        self.fallback[horizontal_axes(info.up_axis)[1]] = 1.0
 
     def __call__(self, positions: np.ndarray) -> np.ndarray:
         """positions (n_frames, ..., J, 3) -> velocities (window, ..., J, 3) in the character
@@ -171,7 +171,7 @@ class WindowVelocities:
         and the window's mean ground speed of joint ``root`` (...,): root_speed's, read off
         the same differences."""
         local, velocity = self._local(np.asarray(positions, dtype=np.float64))
-        h0, h1 = _horizontal_axes(self.up_axis)
+        h0, h1 = horizontal_axes(self.up_axis)
         speed = np.sqrt(np.square(velocity[..., root, h0]) + np.square(velocity[..., root, h1]))
         local = local.reshape(local.shape[:-2] + (-1,))  # (window, ..., 3J)
         return np.ascontiguousarray(np.moveaxis(local, 0, -1), dtype=np.float32), speed.mean(0)
@@ -188,7 +188,7 @@ class WindowVelocities:
         forward = across @ self.forward_of
         norm = np.sqrt(np.square(forward).sum(-1, keepdims=True))
         facing = np.where(norm > 1e-9, forward / np.maximum(norm, 1e-12), self.fallback)
-        h0, h1 = _horizontal_axes(self.up_axis)
+        h0, h1 = horizontal_axes(self.up_axis)
         rows = np.empty(shape[:-2] + (3, 3))  # per frame: the character frame's axes
         rows[..., h0, :] = facing @ self.side_of
         rows[..., self.up_axis, :] = self.up
@@ -209,7 +209,7 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     local_vel = to_character_frame(velocity, facing, up)
     local_pos = to_character_frame(positions - root[:, None, :], facing, up)
     root_vel = time_derivative(root, fps)
-    h0, h1 = _horizontal_axes(up)
+    h0, h1 = horizontal_axes(up)
     angle = np.unwrap(np.arctan2(facing[:, h0], facing[:, h1]))
     feet = np.asarray(info.feet, dtype=int)
     return ClipFeatures(

@@ -9,6 +9,7 @@ import logging
 import signal
 from pathlib import Path
 
+from anyio import to_thread
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
@@ -16,6 +17,7 @@ from fastapi_offline import FastAPIOffline
 from phasematch.server.errors import install_handlers
 from phasematch.server.metrics import Metrics
 from phasematch.server.middleware import Guard
+from phasematch.server.openapi import declare_bundle, declare_errors
 from phasematch.server.routes import api_router, health, match
 from phasematch.server.schemas import MatchRequest
 from phasematch.server.settings import Settings
@@ -61,8 +63,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 async def _sighup(state: ServerState) -> None:
-    from anyio import to_thread
-
     try:
         new, _ = await to_thread.run_sync(state.reload, None)
         log.info("SIGHUP: reloaded bundle %s", new.version)
@@ -73,8 +73,6 @@ async def _sighup(state: ServerState) -> None:
 def _openapi_with_match_request(app: FastAPI):
     """POST /v1/match reads its body itself (JSON or binary): add its JSON schema; every
     error as `{error, detail}`; with a bundle loaded, what it accepts (server.openapi)."""
-    from phasematch.server.openapi import declare_bundle, declare_errors
-
     original = app.openapi
     live: dict = {}  # bundle hash -> its document (a reload changes characters, clips)
 

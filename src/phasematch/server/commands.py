@@ -53,6 +53,8 @@ def viewer_url(host: str, port: int, source: str | None = None, target: str | No
 
 
 def _view(args: argparse.Namespace) -> int:
+    # lazy, as every import in this module's functions: `phasematch --help` stays fast, and
+    # runs without the server extra
     import time
     import urllib.request
     import webbrowser
@@ -78,7 +80,7 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace, on_start=None) -> int:
-    import uvicorn
+    import uvicorn  # lazy: see _view
     from pydantic import ValidationError
 
     from phasematch.bundle import BundleError, read_manifest
@@ -110,7 +112,7 @@ def _serve(args: argparse.Namespace, on_start=None) -> int:
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   access_log=False, lifespan="on")
     if settings.workers == 1:
-        from phasematch.server.app import create_app
+        from phasematch.server.app import create_app  # lazy: see _view
 
         uvicorn.run(create_app(settings), **common)
         return 0
