@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from phasematch.clients import loadtest
+
 
 def _replay(args: argparse.Namespace) -> int:
     from phasematch.clients._exceptions import PhasematchError  # light: no httpx
@@ -114,7 +116,4 @@ def register(sub) -> None:
                    help="with --bundle: query like the server (last second, extrapolated) "
                    "instead of the whole clip's centred embeddings")
     p.set_defaults(func=_replay)
-
-    from phasematch.clients import loadtest
-
     loadtest.register(sub)
