@@ -66,7 +66,7 @@ def main() -> int:
     args = p.parse_args()
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from phasematch.server.binary import MEDIA_TYPE, encode_match
+    from phasematch.wire import MEDIA_TYPE, encode_match
 
     load = run_wrk if shutil.which("wrk") else run_httpx
     tmp = Path(tempfile.mkdtemp(prefix="bench-compare-"))

@@ -16,12 +16,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+
 pytest.register_assert_rewrite("server_fixtures")
 from server_fixtures import ADMIN, SECRET, run_server  # noqa: E402
 
 from phasematch.motion import read_bvh
-from phasematch.server.binary import MEDIA_TYPE, encode_match
 from phasematch.server.tokens import Continuation, TokenSigner
+from phasematch.wire import MEDIA_TYPE, encode_match
 
 pytest_plugins = ["server_fixtures"]  # server_bundles, server_logs, server, api
 
@@ -772,8 +773,9 @@ def test_the_match_thread_searches_with_the_configured_faiss_and_blas_threads(tm
 
     async def main():
         try:
-            await asyncio.gather(state.matcher.submit("k", b""), state.matcher.submit("k", b""))
-            await state.matcher.submit("k", b"")  # alone: answered in the event loop's thread
+            queue = match.matcher(state)
+            await asyncio.gather(queue.submit("k", b""), queue.submit("k", b""))
+            await queue.submit("k", b"")  # alone: answered in the event loop's thread
         finally:
             state.close()
 

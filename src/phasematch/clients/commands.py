@@ -1,9 +1,14 @@
-"""Client subcommands: replay (in-process or through a server) and loadtest."""
+"""Client subcommands: replay (in-process or through a server) and loadtest.
+
+The handlers import what they run: `phasematch --help` loads no httpx or onnxruntime.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+
+from phasematch.clients import loadtest
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -111,7 +116,4 @@ def register(sub) -> None:
                    help="with --bundle: query like the server (last second, extrapolated) "
                    "instead of the whole clip's centred embeddings")
     p.set_defaults(func=_replay)
-
-    from phasematch.clients import loadtest
-
     loadtest.register(sub)

@@ -22,19 +22,24 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+import faiss
 import numpy as np
+import onnxruntime
 
 from phasematch import __version__
 from phasematch.bundle import (
     BundleError,
     publish,
+    read_manifest,
     remove_stale_temporaries,
     save_array,
     temporary_dir,
     write_manifest,
 )
+from phasematch.checkpoint import load_checkpoint
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
 from phasematch.database_builder.verify import verify_bundle
+from phasematch.exporter.export import export_checkpoint, raw_windows
 from phasematch.matching import (
     MatchConfig,
     QuerySource,
@@ -47,8 +52,8 @@ from phasematch.matching import (
 )
 from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
 from phasematch.progress import progress_bar
-
-EMBEDDING_KEYS = ("phase", "frequency", "amplitude", "code", "manifold")
+from phasematch.runtime import ENCODER_OUTPUTS
+from phasematch.runtime.loaded import LoadedExport
 
 
 def load_for_model(characters: dict, name: str, folder: str | os.PathLike, *, mirror: bool = True,
@@ -90,7 +95,7 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
             parts = progress_bar(parts, total=len(steps), desc=f"embed {arr.name}", unit="batch",
                              leave=False)
         parts = list(parts)
-    return {k: np.concatenate([p[k] for p in parts]) for k in EMBEDDING_KEYS}
+    return {k: np.concatenate([p[k] for p in parts]) for k in ENCODER_OUTPUTS}
 
 
 def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
@@ -104,7 +109,7 @@ def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
                            velocity_norm=Normalizer.from_dict(meta["velocity_norm"]),
                            pose_norm=Normalizer.from_dict(meta["pose_norm"]))
     emb = embed_with_onnx(encoder, arr, workers=workers, progress=progress)
-    for key in EMBEDDING_KEYS:
+    for key in ENCODER_OUTPUTS:
         save_array(out / "embedding" / f"{key}.npy", emb[key])
     # Playback data: what a client needs to pose the target at any database frame.
     save_array(out / "motion" / "rotations.npy",
@@ -177,9 +182,7 @@ def character_manifest(ckpt: dict, name: str) -> dict:
 
 
 def _versions() -> dict[str, str]:
-    import faiss
-    import onnx
-    import onnxruntime
+    import onnx  # lazy: a heavy import (the build extra's), for its version string alone
 
     return {"phasematch": __version__, "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__, "faiss": faiss.__version__,
@@ -208,16 +211,11 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     threads: embedding threads (default: one per core).  calibration_queries: per mode and
     character, the queries each database's search policy is calibrated on (matching).
     """
-    from phasematch.bundle import read_manifest
-    from phasematch.exporter.runtime import LoadedExport
-
     if (checkpoint is None) == (source_bundle is None):
         raise ValueError("give exactly one of checkpoint and source_bundle")
     out = Path(out)
     remove_stale_temporaries(out)
     if checkpoint is not None:
-        from phasematch.database_builder.train import load_checkpoint
-
         ckpt = load_checkpoint(checkpoint)
         char_meta = {name: character_manifest(ckpt, name) for name in ckpt["character_data"]}
         history = ckpt.get("metrics") or []
@@ -232,8 +230,6 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     tmp = temporary_dir(out)
     try:
         if checkpoint is not None:
-            from phasematch.exporter.export import export_checkpoint, raw_windows
-
             # ONNX against torch on real windows of every character built: a failed parity
             # check stops the build before anything is published.
             parity = {name: raw_windows(data, 500) for name, data in datas.items()}

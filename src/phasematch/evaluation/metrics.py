@@ -34,14 +34,10 @@ import numpy as np
 from phasematch.evaluation.footfalls import cadence_hit, footfall_offsets
 from phasematch.evaluation.playback import Played
 from phasematch.evaluation.queries import DatabaseTruth, QueryClip
+from phasematch.phase import circular_difference
 
 NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5
-
-
-def circular_difference(a, b) -> np.ndarray:
-    """a - b in cycles, wrapped to [-0.5, 0.5)."""
-    return np.mod(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64) + 0.5, 1.0) - 0.5
 
 
 def circular_mean(x) -> float:

@@ -12,9 +12,18 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
-from phasematch.server import binary, service
-from phasematch.server.errors import ApiError, error_body, refusal
-from phasematch.server.schemas import MAX_FRAMES, MAX_JOINTS, MatchOptions, MatchPublic
+from phasematch import wire
+from phasematch.server import service
+from phasematch.server.errors import ApiError, error_body, refusal, validation_detail
+from phasematch.server.matcher import MatchQueue
+from phasematch.server.schemas import (
+    MAX_FRAMES,
+    MAX_JOINTS,
+    BinaryHeader,
+    MatchOptions,
+    MatchPublic,
+)
+from phasematch.server.state import ServerState, search_threads
 
 router = APIRouter(prefix="/match", tags=["match"])
 
@@ -28,8 +37,8 @@ REQUEST_BODY = {
     "required": True,
     "content": {
         "application/json": {"schema": {"$ref": "#/components/schemas/MatchRequest"}},
-        binary.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
-                            "description": binary.__doc__},
+        wire.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"},
+                          "description": wire.__doc__},
     },
 }
 
@@ -89,6 +98,24 @@ def decode_json(body: bytes) -> tuple[MatchOptions, np.ndarray]:
     return opts, as_positions(rows)
 
 
+def decode_binary(body: bytes) -> tuple[BinaryHeader, np.ndarray]:
+    """A binary match body (`phasematch.wire`): its header checked by pydantic, a body that
+    does not follow the layout refused as bad_binary."""
+    try:
+        head, data = wire.split_match(body)
+    except wire.WireError as exc:
+        raise ApiError(400, "bad_binary", str(exc)) from None
+    try:
+        header = BinaryHeader.model_validate_json(head)
+    except ValidationError as exc:
+        detail = "header: " + validation_detail(exc.errors())
+        raise ApiError(422, "invalid_request", detail) from None
+    try:
+        return header, wire.match_positions(data, header.frames, header.joint_count)
+    except wire.WireError as exc:
+        raise ApiError(400, "bad_binary", str(exc)) from None
+
+
 @router.post("", response_model=MatchPublic, responses=ERRORS,
              openapi_extra={"requestBody": REQUEST_BODY},
              summary="Match a window of the source character against a target database")
@@ -113,7 +140,16 @@ async def answer(state, content_type: str | None, body: bytes) -> bytes:
     matching raised."""
     kind = (content_type or "application/json").split(";", 1)[0].strip().lower()
     # orjson: a twelfth of JSONResponse's time (json.dumps) on the event loop
-    return orjson.dumps(await state.matcher.submit(kind, body))
+    return orjson.dumps(await matcher(state).submit(kind, body))
+
+
+def matcher(state: ServerState) -> MatchQueue:
+    """The state's match thread, started by the first match body (in the event loop)."""
+    if state.matcher is None:
+        state.matcher = MatchQueue(lambda kind, body: parse(state, kind, body),
+                                   lambda pending: service.match_batch(state, pending),
+                                   setup=lambda: search_threads(state.settings.threads))
+    return state.matcher
 
 
 class MatchEndpoint:
@@ -167,11 +203,11 @@ async def _send(send, status: int, body: bytes, headers: list) -> None:
 
 def parse(state, kind: str, body: bytes) -> service.Pending:
     """The body (binary or JSON) -> a checked request; raises ApiError on bad input."""
-    if kind == binary.MEDIA_TYPE:
-        opts, positions = binary.decode_match(body)
+    if kind == wire.MEDIA_TYPE:
+        opts, positions = decode_binary(body)
     elif kind == "application/json" or kind.endswith("+json"):
         opts, positions = decode_json(body)
     else:
         raise ApiError(415, "unsupported_media_type", f"send application/json or "
-                       f"{binary.MEDIA_TYPE}, not {kind!r}")
+                       f"{wire.MEDIA_TYPE}, not {kind!r}")
     return service.match_prepare(state, opts, positions)
