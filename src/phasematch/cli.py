@@ -26,10 +26,35 @@ COMMAND_MODULES = [
 ]
 
 
+def _inspect_bundle(path: Path, as_json: bool) -> int:
+    """A bundle's databases and their annotations: tags with frame counts, blocked and
+    excluded frames, cost biases (docs/annotations.md)."""
+    from phasematch.database_builder.annotations import bundle_annotations
+
+    report = bundle_annotations(path)
+    if as_json:
+        print(json.dumps({"path": str(path), "databases": report}, indent=2))
+        return 0
+    print(f"{path}: bundle of {len(report)} database(s)")
+    for name, db in report.items():
+        source = db["file"] or "no annotation file (tags from labelled file names only)"
+        print(f"database {name}: {db['frames']} frames, {db['clips']} clips; annotations: "
+              f"{source}")
+        tags = ", ".join(f"{t} {n}" for t, n in db["tags"].items()) or "none"
+        print(f"  tags ({len(db['tags'])}, frames each): {tags}")
+        print(f"  blocked frames {db['blocked_frames']}, excluded frames {db['excluded_frames']}")
+        bias = (f"{db['biased_frames']} frames ({db['bias_min']:g} to {db['bias_max']:g})"
+                if db["biased_frames"] else "none")
+        print(f"  cost bias: {bias}; continuing pose bias {db['continuing_pose_bias']:g}")
+    return 0
+
+
 def _inspect(args: argparse.Namespace) -> int:
     from phasematch.motion import CharacterData, read_bvh
 
     path = Path(args.path)
+    if (path / "manifest.json").is_file():
+        return _inspect_bundle(path, args.json)
     if path.is_dir():
         data = CharacterData.load(path.name, path, on_error="skip")
     else:
@@ -84,10 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cross-morphology motion matching on a learned phase manifold (WalkTheDog).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    p = sub.add_parser("inspect", help="describe a BVH file or a folder of them",
-                       description="Clips, frames, fps, joints, channels, units, and the detected "
-                       "root, left/right pairs and feet.")
-    p.add_argument("path", help="a .bvh file or a folder of .bvh files")
+    p = sub.add_parser("inspect", help="describe a BVH file, a folder of them or a bundle",
+                       description="A BVH file or folder: clips, frames, fps, joints, channels, "
+                       "units, and the detected root, left/right pairs and feet. A bundle: each "
+                       "database's annotations (tags with frame counts, blocked and excluded "
+                       "frames, cost biases; docs/annotations.md).")
+    p.add_argument("path", help="a .bvh file, a folder of .bvh files or a bundle")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=_inspect)
 

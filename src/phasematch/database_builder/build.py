@@ -33,6 +33,7 @@ from phasematch.bundle import (
     temporary_dir,
     write_manifest,
 )
+from phasematch.database_builder import annotations as notes  # issue 27: the annotation hook
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
 from phasematch.database_builder.verify import verify_bundle
 from phasematch.matching import (
@@ -124,16 +125,30 @@ def query_source(arr: CharacterArrays, emb: dict[str, np.ndarray]) -> QuerySourc
 def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray], *,
                    window_config: WindowConfig, match_config: MatchConfig,
                    sources: dict[str, QuerySource], calibration_queries: int,
-                   log: Callable[[str], None], embed_seconds: float = 0.0) -> dict:
+                   log: Callable[[str], None], embed_seconds: float = 0.0,
+                   annotations: notes.Annotations | None = None) -> dict:
     """Window and index one embedded character into root/databases/<name>, its search
     policy calibrated against the oracle on calibration_queries queries per mode from each
-    source (0: the default policy, uncalibrated)."""
+    source (0: the default policy, uncalibrated); annotations: its tags, blocked and excluded
+    ranges and biases (None: file-name tags only)."""
     name = arr.name
     out = root / "databases" / name
     started = time.perf_counter()
+    # -- annotations (issue 27, database_builder/annotations.py): per-frame controls, the file
+    # stored as databases/<name>/annotations.toml, each clip's tags in clips.json
+    controls = notes.controls_for(arr, annotations)
+    table = notes.ClipTable.of(arr)
+    if annotations is not None and annotations.text is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / notes.BUNDLE_FILE).write_text(annotations.text, encoding="utf-8")
+        log(f"database {name}: annotations from {annotations.source}")
+    # -- end of the annotation hook
     db = build_database(emb["manifold"], emb["frequency"], arr.poses, arr.clip_starts,
                         arr.clip_lengths, arr.fps, window_config,
                         speed=arr.body_speed() if window_config.speed_weight > 0 else None)
+    # LEAD: once the `filters` branch's build_database(..., controls=) is merged, pass
+    # `controls=controls` in the call above (issue 27); until then the controls reach
+    # clips.json's tags only.
     index = build_index(db, match_config)
     calibrated = ""
     if calibration_queries > 0:
@@ -150,9 +165,10 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
                     f"+{r['worst_excess']:.2%}) after {r['steps']} calibration steps")
     index_save(index, out / "matching")
     clips = [{"name": n, "start": int(s), "frames": int(l), "fps": arr.fps, "mirrored": bool(m),
-              "labels": lab}
-             for n, s, l, m, lab in zip(arr.clip_names, arr.clip_starts, arr.clip_lengths,
-                                        arr.mirrored, arr.labels)]
+              "labels": lab, "tags": tags}
+             for n, s, l, m, lab, tags in zip(arr.clip_names, arr.clip_starts, arr.clip_lengths,
+                                              arr.mirrored, arr.labels,
+                                              notes.clip_tags(controls, table))]
     (out / "clips.json").write_text(json.dumps(clips, indent=1))
     elapsed = time.perf_counter() - started
     codes = np.bincount(emb["code"])
@@ -200,13 +216,16 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     match_config: MatchConfig = MatchConfig(), on_error: str = "raise",
                     log: Callable[[str], None] = print, progress: bool = False,
                     verify_sample: int = 50, threads: int | None = None,
-                    calibration_queries: int = 100) -> dict:
+                    calibration_queries: int = 100,
+                    annotations: dict[str, notes.Annotations | str] | None = None) -> dict:
     """Model + databases into a temporary directory, verify, then publish at `out`.
 
     The model comes from a training checkpoint (exported to ONNX here) or, for a
     reindex, from an existing bundle (its ONNX files are reused, no torch needed).
     threads: embedding threads (default: one per core).  calibration_queries: per mode and
     character, the queries each database's search policy is calibrated on (matching).
+    annotations: per character, its annotation file or its path (docs/annotations.md); where
+    one is not given, the clip folder's phasematch.toml, else (reindex) the source bundle's.
     """
     from phasematch.bundle import read_manifest
     from phasematch.exporter.runtime import LoadedExport
@@ -227,8 +246,11 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     else:
         old = read_manifest(Path(source_bundle))
         char_meta, training = old["characters"], old["training"]
+    annotations = notes.database_annotations(characters, annotations, source_bundle)
     datas = {name: load_for_model(char_meta, name, folder, on_error=on_error)
              for name, folder in characters.items()}
+    for name, data in datas.items():  # a range outside its clip stops the build before embedding
+        notes.controls_for(data, annotations[name])
     tmp = temporary_dir(out)
     try:
         if checkpoint is not None:
@@ -250,7 +272,8 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
         databases = {name: index_database(tmp, arr, emb, window_config=window_config,
                                           match_config=match_config, sources=sources,
                                           calibration_queries=calibration_queries, log=log,
-                                          embed_seconds=seconds)
+                                          embed_seconds=seconds,
+                                          annotations=annotations[name])
                      for name, (arr, emb, seconds) in embedded.items()}
         manifest = {
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -17,6 +17,43 @@ def character_arg(text: str) -> tuple[str, str]:
     return name, folder
 
 
+def annotations_arg(text: str) -> tuple[str, str]:
+    """NAME=FILE, as in --annotations dog=dog.toml (FILE none: no file)."""
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"expected NAME=FILE (or NAME=none), got {text!r}")
+    return name, path
+
+
+def add_annotations_arg(p: argparse.ArgumentParser, fallback: str) -> None:
+    p.add_argument("--annotations", action="append", type=annotations_arg, default=[],
+                   metavar="NAME=FILE",
+                   help="a database's annotation file: tags, blocked and excluded ranges, cost "
+                   "biases (docs/annotations.md); none: no file. Without it: the character "
+                   f"folder's phasematch.toml{fallback} (repeat per character)")
+
+
+def _annotations(args: argparse.Namespace, characters: dict[str, str],
+                 source_bundle: str | None = None) -> dict:
+    """--annotations read and checked now (a typo found before hours of training), each
+    pattern against the clip folder's file names."""
+    from pathlib import Path
+
+    from phasematch.database_builder import annotations as notes
+
+    given: dict[str, str] = {}
+    for name, path in args.annotations:
+        if name in given:
+            raise UsageError(f"--annotations {name}: given twice")
+        given[name] = path
+    out = notes.database_annotations(characters, given, source_bundle)
+    for name, folder in characters.items():
+        stems = [p.stem for p in Path(folder).glob("*") if p.suffix.lower() == ".bvh"]
+        if stems:  # the folder's own errors come from the loader
+            notes.check_clip_names(out[name], stems, name)
+    return out
+
+
 def _characters(pairs: list[tuple[str, str]]) -> dict[str, str]:
     out: dict[str, str] = {}
     for name, folder in pairs:
@@ -177,6 +214,7 @@ def _build(args: argparse.Namespace) -> int:
     characters = _characters(args.character)
     out = Path(args.out)
     costs = match_config(args)
+    annotations = _annotations(args, characters)
     try:
         if args.model:
             checkpoint = args.model
@@ -188,7 +226,7 @@ def _build(args: argparse.Namespace) -> int:
                         threads=args.threads,
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
                         window_config=window_config(args),
-                        calibration_queries=args.calibration_queries)
+                        calibration_queries=args.calibration_queries, annotations=annotations)
     except (TrainingError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {error_message(exc)}", file=sys.stderr)
         return 2
@@ -242,13 +280,60 @@ def _reindex(args: argparse.Namespace) -> int:
         if missing:
             raise BundleError(f"--character {missing[0]}=DIR is needed: reindex rebuilds every "
                               f"database of the bundle ({', '.join(manifest['databases'])})")
+        annotations = _annotations(args, characters, args.bundle)
         assemble_bundle(args.out, characters, source_bundle=args.bundle, progress=not args.quiet,
                         match_config=match_config(args, manifest.get("match_config")),
                         window_config=window_config(args, manifest.get("window_config")),
-                        calibration_queries=args.calibration_queries)
+                        calibration_queries=args.calibration_queries, annotations=annotations)
     except (BundleError, ValueError) as exc:
         print(f"phasematch reindex: error: {error_message(exc)}", file=sys.stderr)
         return 2
+    return 0
+
+
+def threshold_arg(text: str) -> tuple[str, float]:
+    """GAIT=SPEED, as in --threshold walk=1.8."""
+    name, sep, value = text.partition("=")
+    try:
+        speed = float(value)
+    except ValueError:
+        speed = math.nan
+    if not sep or not name or not (math.isfinite(speed) and speed > 0):
+        raise argparse.ArgumentTypeError(f"expected GAIT=SPEED (leg lengths per second, above "
+                                         f"0), got {text!r}")
+    return name, speed
+
+
+def _tag(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from phasematch.database_builder.annotations import parse_annotations
+    from phasematch.database_builder.gait_tags import tag_bundle
+
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not args.force:
+        raise UsageError(f"--out {out}: exists (an annotation file a person may have edited); "
+                         "--force replaces it")
+    try:
+        text, summary = tag_bundle(args.bundle, args.database, thresholds=dict(args.threshold),
+                                   min_seconds=args.min_seconds)
+    except ValueError as exc:
+        if str(exc).startswith("--"):
+            raise UsageError(str(exc)) from None
+        raise
+    parse_annotations(text, str(out or "<stdout>"))  # what it proposes, the parser takes
+    frames = summary["frames"]
+    total = sum(frames.values()) or 1
+    line = (f"database {summary['database']} ({summary['kind']}): {summary['ranges']} ranges "
+            f"over {summary['clips']} clips; " + ", ".join(f"{g} {n / total:.0%}"
+                                                          for g, n in frames.items()))
+    if out is None:
+        sys.stdout.write(text)
+        print(line, file=sys.stderr)
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+        print(f"wrote {out}: {line}")
     return 0
 
 
@@ -272,6 +357,7 @@ def register_bundle_commands(sub) -> None:
                    help="leave out BVH files that fail to load (each is reported) instead of stopping")
     add_cost_args(p, "the paper's value, but for --lambda-speed and --max-pose-cost")
     add_calibration_arg(p)
+    add_annotations_arg(p, ", else none (tags from labelled file names only)")
     p.set_defaults(func=_build)
 
     p = sub.add_parser("verify", help="check a bundle: checksums, shapes, ONNX, searches vs oracle")
@@ -281,8 +367,9 @@ def register_bundle_commands(sub) -> None:
 
     p = sub.add_parser(
         "reindex", help="rebuild a bundle's databases from new clip folders, same model",
-        description="Adds or removes clips, or changes the matching cost: embeds the given "
-        "folders with the bundle's model and rebuilds windows and indices, without training.")
+        description="Adds or removes clips, changes the matching cost or applies a changed "
+        "annotation file: embeds the given folders with the bundle's model and rebuilds "
+        "windows and indices, without training.")
     p.add_argument("bundle")
     p.add_argument("--character", action="append", type=character_arg, required=True,
                    metavar="NAME=DIR")
@@ -290,4 +377,35 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--quiet", action="store_true")
     add_cost_args(p, "the source bundle's value")
     add_calibration_arg(p)
+    add_annotations_arg(p, ", else the source bundle's stored one, else none")
     p.set_defaults(func=_reindex)
+
+    p = sub.add_parser(
+        "tag", help="propose gait tags per range of each clip, as an annotation file to edit",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Reads a bundle's database (its clip table, root speeds and the model's "
+        "predicted frequencies; no torch)\nand writes an annotation file (docs/annotations.md) "
+        "that tags every range of every clip with a gait.\n\n"
+        "A frame's gait comes from its root speed in leg lengths per second over its 1 s "
+        "window:\ndividing by the leg length makes one table serve bodies of any size.\n"
+        "  biped:     idle < 0.3 <= walk < 1.7 <= run\n"
+        "  quadruped: idle < 0.3 <= walk < 2.0 <= trot < 4.2 <= gallop\n"
+        "(read off the speed histograms of the real human and dog capture). Ranges shorter "
+        "than\n--min-seconds join the neighbour nearest in predicted frequency. Each range "
+        "carries a comment\nwith its mean speed and frequency. Edit the file, then build or "
+        "reindex with it:\n\n"
+        "  phasematch tag runs/bundle --database dog --out dog.toml\n"
+        "  phasematch reindex runs/bundle --character dog=DIR ... --annotations dog=dog.toml "
+        "--out runs/tagged")
+    p.add_argument("bundle", help="a published bundle")
+    p.add_argument("--database", metavar="NAME",
+                   help="the database to tag (required where the bundle holds several)")
+    p.add_argument("--out", metavar="FILE", help="the annotation file to write (default: print "
+                   "it); an existing file is kept unless --force")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file")
+    p.add_argument("--threshold", action="append", type=threshold_arg, default=[],
+                   metavar="GAIT=SPEED", help="change a gait's upper speed bound, in leg lengths "
+                   "per second, e.g. --threshold walk=1.8 (repeat)")
+    p.add_argument("--min-seconds", type=positive(float), default=0.5, metavar="S",
+                   help="shortest range, in seconds (default 0.5)")
+    p.set_defaults(func=_tag)
