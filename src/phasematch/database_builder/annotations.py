@@ -41,11 +41,24 @@ from phasematch.bundle import BundleError, read_manifest
 from phasematch.errors import UsageError
 from phasematch.matching.controls import MAX_TAGS, FrameControls
 
-__all__ = ["ANNOTATION_FILE", "BUNDLE_FILE", "AnnotationError", "Annotations", "ClipTable",
-           "annotation_summary", "check_clip_names", "clip_tags", "controls_for",
-           "database_annotations",
-           "find_annotations", "frame_controls", "parse_annotations", "read_annotations",
-           "bundle_annotations", "resolve_annotations"]
+__all__ = [
+    "ANNOTATION_FILE",
+    "BUNDLE_FILE",
+    "AnnotationError",
+    "Annotations",
+    "ClipTable",
+    "annotation_summary",
+    "bundle_annotations",
+    "check_clip_names",
+    "clip_tags",
+    "controls_for",
+    "database_annotations",
+    "find_annotations",
+    "frame_controls",
+    "parse_annotations",
+    "read_annotations",
+    "resolve_annotations",
+]
 
 ANNOTATION_FILE = "phasematch.toml"  # in a character's clip folder: used when none is given
 BUNDLE_FILE = "annotations.toml"  # databases/<name>/annotations.toml: the file a build used

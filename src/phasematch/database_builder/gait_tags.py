@@ -20,6 +20,7 @@ comment above it.  Torch-free.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -69,7 +70,7 @@ def with_thresholds(gaits: tuple[tuple[str, float], ...], changes: dict[str, flo
                              f"{', '.join(names[:-1])}; the fastest, {names[-1]}, has none)")
     out = tuple((g, changes.get(g, bound)) for g, bound in gaits)
     bounds = [b for _, b in out]
-    if any(not b > a for a, b in zip(bounds, bounds[1:])) or bounds[0] <= 0:
+    if any(not b > a for a, b in itertools.pairwise(bounds)) or bounds[0] <= 0:
         raise ValueError("--threshold: the speed bounds must increase from the slowest gait: "
                          + ", ".join(f"{g} < {b:g}" for g, b in out[:-1]))
     return out
@@ -171,16 +172,16 @@ def tag_bundle(bundle: str | Path, database: str | None = None, *,
         for r in ranges:
             per_gait[r.gait] += r.end - r.start
     header = [
-        f"# Gait tags proposed by `phasematch tag` (phasematch {__version__}, "
-        f"{time.strftime('%Y-%m-%d')}) for database {database!r} of {bundle}",
-        f"# ({kind}, leg length {leg:.4g} units, {fps:g} fps). A frame's gait comes from its "
-        "root speed in leg lengths per",
+        (f"# Gait tags proposed by `phasematch tag` (phasematch {__version__}, "
+        f"{time.strftime('%Y-%m-%d')}) for database {database!r} of {bundle}"),
+        (f"# ({kind}, leg length {leg:.4g} units, {fps:g} fps). A frame's gait comes from its "
+        "root speed in leg lengths per"),
         "# second over its 1 s window: "
         + " <= ".join(f"{g} < {b:g}" for g, b in gaits[:-1]) + f" <= {gaits[-1][0]};",
-        f"# ranges shorter than {min_seconds:g} s joined the neighbour nearest in predicted "
-        "frequency.",
-        "# Edit freely (docs/annotations.md): blocked, excluded, cost_bias, more tags. A rule "
-        "also covers the",
+        (f"# ranges shorter than {min_seconds:g} s joined the neighbour nearest in predicted "
+        "frequency."),
+        ("# Edit freely (docs/annotations.md): blocked, excluded, cost_bias, more tags. A rule "
+        "also covers the"),
         "# clip's mirrored copy (NAME_mirror); mirrored = true or false keeps it to one side.",
         "",
         "# continuing_pose_bias = 0.0",
@@ -192,8 +193,8 @@ def tag_bundle(bundle: str | Path, database: str | None = None, *,
             body.append("mirrored = true")
         for r in ranges:
             body += ["", "[[clips.ranges]]",
-                     f"# {r.start / clip_fps:.2f}-{r.end / clip_fps:.2f} s: speed {r.speed:.2f} "
-                     f"leg lengths/s, frequency {r.frequency:.2f} Hz",
+                     (f"# {r.start / clip_fps:.2f}-{r.end / clip_fps:.2f} s: speed {r.speed:.2f} "
+                     f"leg lengths/s, frequency {r.frequency:.2f} Hz"),
                      f"frames = [{r.start}, {r.end}]", f"tags = [{_toml_string(r.gait)}]"]
     summary = {"database": database, "kind": kind, "clips": len(proposed),
                "ranges": sum(len(r) for *_, r in proposed), "frames": per_gait,
