@@ -64,6 +64,8 @@ BAD_FILES = [
     ("continuing_pose_bias = true", ["continuing_pose_bias"]),
     ("name_tags = ['take']", ["name_tags", "content"]),
     ("clips = 3", ["clips", "array of tables"]),
+    ("clips = [1, 2]", ["clips", "array of tables"]),
+    ("clips = [{match = 'a', ranges = 3}]", ["clips[0].ranges", "array of tables"]),
     ("[[clips]]\ntags = ['a']", ["line 1", "clips[0].match: required"]),
     ("[[clips]]\nmatch = 'a'\nmatch_all = true", ["line 3", "clips[0].match_all: unknown key"]),
     ("[[clips]]\nmatch = 'a'\ncost_bias = inf", ["line 3", "clips[0].cost_bias", "finite"]),
@@ -238,6 +240,9 @@ def test_the_annotations_come_from_the_flag_else_the_folder_else_the_bundle(tmp_
     assert resolve_annotations(folder, stored=stored).continuing_pose_bias == 2
     assert resolve_annotations(folder, given, stored).continuing_pose_bias == 1
     assert resolve_annotations(folder, "none", stored).text is None
+    (tmp_path / "binary.toml").write_bytes(b"\xff\xfe")
+    with pytest.raises(AnnotationError, match="binary.toml: not UTF-8 text"):
+        resolve_annotations(folder, tmp_path / "binary.toml")
     chosen = database_annotations({"dog": str(folder)}, {}, bundle)
     assert chosen["dog"].source == str(folder / "phasematch.toml")
     with pytest.raises(ValueError, match="--annotations cat=FILE: no --character cat"):

@@ -171,8 +171,8 @@ class _Lines:
                 self.keys.setdefault((clip, rng, k.group(1)), number)
         clips = doc.get("clips")
         self.trusted = isinstance(clips, list) and len(clips) == clip + 1 and all(
-            isinstance(c, dict) and counts.get(i, -1) + 1 == len(c.get("ranges", []) or [])
-            for i, c in enumerate(clips) if isinstance(c.get("ranges", []), list))
+            isinstance(c, dict) and isinstance(c.get("ranges", []), list)
+            and counts.get(i, -1) + 1 == len(c.get("ranges", [])) for i, c in enumerate(clips))
 
     def of(self, clip: int | None = None, rng: int | None = None, key: str | None = None
            ) -> int | None:
@@ -188,7 +188,12 @@ class _Lines:
 def read_annotations(path: str | Path) -> Annotations:
     """Read and check an annotation file (OSError where it cannot be read)."""
     path = Path(path)
-    return parse_annotations(path.read_text(encoding="utf-8"), str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise AnnotationError(str(path), None, f"not UTF-8 text (byte {exc.start}): an "
+                              "annotation file is TOML") from None
+    return parse_annotations(text, str(path))
 
 
 def find_annotations(folder: str | Path) -> Path | None:
