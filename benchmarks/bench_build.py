@@ -9,12 +9,13 @@
    database alone in a fresh process (a dog-only reindex with the bundle's model: BVH
    reading, embedding, windows, index, verify; no torch) with that process's peak memory.
 2. On random query frames of held-apart human clips (against the dog database) and of
-   held-apart dog clips (against the dog database reindexed without them), compares the indexed search with the brute-force oracle
-   in the four modes (start pose yes/no x frequency scaling yes/no): agreement, worst cost
-   excess, and single-query time (one thread) with the ratio to the oracle. Timing runs in
-   --rounds rounds (each: the oracle over every query, then each policy); each side shows its
-   best round's median (and that round's p99): the machine is shared, and a burst of other
-   work in one pass moved a median by 15-25%.
+   held-apart dog clips (against the dog database reindexed without them), compares the
+   indexed search with the brute-force oracle in the four modes (start pose yes/no x
+   frequency scaling yes/no): agreement, worst cost excess, and single-query time (one
+   thread) with the ratio to the oracle. Timing runs in --rounds rounds (each: the oracle
+   over every query, then each policy); each side shows its best round's median (and that
+   round's p99): the machine is shared, and a burst of other work in one pass moved a median
+   by 15-25%.
 """
 
 from __future__ import annotations

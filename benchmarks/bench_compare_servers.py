@@ -26,7 +26,7 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_server import free_port, run_httpx, run_wrk, source_windows  # noqa: E402
+from bench_server import free_port, run_httpx, run_wrk, source_windows
 
 
 def start(checkout: Path, bundle: str, log: Path) -> tuple[subprocess.Popen, str]:

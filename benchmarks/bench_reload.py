@@ -39,7 +39,8 @@ def stats(seconds: list[float]) -> str:
     if not seconds:
         return "no requests"
     p50, p99 = np.percentile(seconds, [50, 99]) * 1e3
-    return f"{len(seconds):>5} requests, p50 {p50:6.1f} ms, p99 {p99:6.1f} ms, max {max(seconds) * 1e3:6.1f} ms"
+    return (f"{len(seconds):>5} requests, p50 {p50:6.1f} ms, p99 {p99:6.1f} ms, "
+            f"max {max(seconds) * 1e3:6.1f} ms")
 
 
 def reloads(url: str, targets: list[str | None], delay: float, gap: float, start: float,

@@ -8,8 +8,9 @@ a JSON and a binary body beside /healthz at each connection count, latency with 
 connection, errors, server RSS and start-to-ready time. Source windows come from a
 synthetic biped clip (or --bvh FILE --character NAME): --windows distinct windows along the
 clip (default 32), posted in turn, so that a round of concurrent requests holds different
-queries as in a game (--windows 1 posts one window again and again: warmer caches). Goals: binary match >= 35% of
-/healthz, JSON >= 10%, binary p50 <= 1 ms and p99 <= 3 ms, RSS <= 500 MB, ready <= 3 s.
+queries as in a game (--windows 1 posts one window again and again: warmer caches).
+Goals: binary match >= 35% of /healthz, JSON >= 10%, binary p50 <= 1 ms and p99 <= 3 ms,
+RSS <= 500 MB, ready <= 3 s.
 The numbers are indicative where other processes share the cores.
 """
 
@@ -109,7 +110,7 @@ def run_wrk(url: str, method: str, ctype: str, bodies: list[Path], conns: int, d
     body_lua = (WRK_BODIES.format(paths=", ".join(f'"{b}"' for b in bodies)) if bodies else "")
     script.write_text(WRK_LUA.format(method=method, ctype=ctype, body=body_lua))
     out = subprocess.run(["wrk", "-t1", f"-c{conns}", f"-d{duration:g}s", "--latency",
-                          "-s", str(script), url], capture_output=True, text=True,
+                          "-s", str(script), url], capture_output=True, check=True, text=True,
                          timeout=duration + 60).stdout
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     requests = int(re.search(r"(\d+) requests in", out).group(1))
@@ -126,7 +127,7 @@ def run_httpx(url: str, method: str, ctype: str, bodies: list[Path], conns: int,
               tmp: Path) -> dict:
     out = subprocess.run([sys.executable, "-c", LOADGEN, url, method, ctype,
                           ",".join(map(str, bodies)) or "-", str(conns), str(duration)],
-                         capture_output=True, text=True, timeout=duration + 60)
+                         capture_output=True, check=False, text=True, timeout=duration + 60)
     if out.returncode:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -142,11 +143,11 @@ def source_windows(args, tmp: Path) -> tuple[str, list[np.ndarray], float]:
         from phasematch.motion.synthetic import write_dataset
 
         write_dataset(tmp / "biped", "biped", clips=1, seed=7)
-        motion = read_bvh(sorted((tmp / "biped").glob("*.bvh"))[0])
+        motion = read_bvh(min((tmp / "biped").glob("*.bvh")))
         character = args.character or "biped"
     fps = float(motion.fps)
     positions = motion.global_positions()
-    n = int(round(fps * args.window_seconds)) + 1
+    n = round(fps * args.window_seconds) + 1
     if len(positions) < n:
         raise SystemExit(f"the source clip has {len(positions)} frames, a window needs {n}")
     ends = np.unique(np.linspace(n, len(positions), max(1, args.windows)).round().astype(int))
@@ -179,11 +180,12 @@ def main() -> int:
     base = f"http://127.0.0.1:{port}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PHASEMATCH_")}
     env["PHASEMATCH_THREADS"] = "1"
-    log = open(tmp / "server.log", "wb")  # a file, never an unread pipe that fills and blocks
     t0 = time.perf_counter()
-    server = subprocess.Popen([sys.executable, "-m", "phasematch.cli", "serve", args.bundle,
-                               "--port", str(port), "--log-level", "warning"], env=env,
-                              stdout=log, stderr=subprocess.STDOUT)
+    # a file, never an unread pipe that fills and blocks (the server keeps its own handle)
+    with open(tmp / "server.log", "wb") as log:
+        server = subprocess.Popen([sys.executable, "-m", "phasematch.cli", "serve", args.bundle,
+                                   "--port", str(port), "--log-level", "warning"], env=env,
+                                  stdout=log, stderr=subprocess.STDOUT)
     try:
         while True:
             if server.poll() is not None:

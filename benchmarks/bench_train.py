@@ -90,9 +90,11 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
             counts = np.bincount(codes, minlength=32)
             top = np.argsort(-counts)[:3]
             f = np.concatenate(freq_by_gait[name, g])  # (frames, 2): true, predicted
+            within = np.mean(abs(f[:, 1] / f[:, 0] - 1) < 0.1)
+            shares = ", ".join(f"{counts[t] / counts.sum():.0%}" for t in top)
             print(f"        {g:>7}: f true {np.median(f[:, 0]):.2f} Hz, predicted "
-                  f"{np.median(f[:, 1]):.2f} (within 10% on {np.mean(abs(f[:, 1] / f[:, 0] - 1) < 0.1):.0%}); "
-                  f"top codes {top.tolist()} ({', '.join(f'{counts[t] / counts.sum():.0%}' for t in top)})")
+                  f"{np.median(f[:, 1]):.2f} (within 10% on {within:.0%}); "
+                  f"top codes {top.tolist()} ({shares})")
 
 
 def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0) -> None:
@@ -117,7 +119,8 @@ def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0) -> 
     emb = embed_frames(model, dog)
     moving = dog.root_speed > 60
     print(f"dog frames moving > 60 cm/s: {moving.mean():.1%}; predicted f > 0.5 Hz on "
-          f"{np.mean(emb['frequency'][moving] > 0.5):.1%} of them; median f {np.median(emb['frequency'][moving]):.2f} Hz")
+          f"{np.mean(emb['frequency'][moving] > 0.5):.1%} of them; "
+          f"median f {np.median(emb['frequency'][moving]):.2f} Hz")
 
 
 def dog2000() -> None:

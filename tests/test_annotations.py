@@ -25,7 +25,7 @@ from phasematch.database_builder.annotations import (
     parse_annotations,
     resolve_annotations,
 )
-from phasematch.database_builder.gait_tags import GAITS, propose_gaits, tag_bundle
+from phasematch.database_builder.gait_tags import GAITS, propose_gaits
 from phasematch.matching.controls import MAX_TAGS, TagFilter
 
 LABELS = {"dataset": "dataset-1", "content": "walk", "style": "active", "take": "001"}
@@ -33,7 +33,7 @@ LABELS = {"dataset": "dataset-1", "content": "walk", "style": "active", "take": 
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "phasematch.cli", *args], capture_output=True,
-                          text=True, timeout=300, cwd=cwd)
+                          text=True, check=False, timeout=300, cwd=cwd)
 
 
 def _table(lengths=(100, 100, 50, 50), fps=10.0) -> ClipTable:
@@ -339,12 +339,12 @@ def bad_bundle(tiny_bundle, tmp_path_factory):
 
 
 @pytest.mark.parametrize("line, words", [
-    ("build --character biped={biped} --annotations biped={bad} --model {root}/none.pt "
-     "--out {root}/b", ["bad.toml, line 4", "clips[0].ranges[0].frames", "end 5"]),
-    ("reindex {bundle} --character biped={biped} --character quad={quad} "
-     "--annotations quad={bad} --out {root}/b", ["bad.toml, line 4"]),
-    ("reindex {bundle} --character biped={biped} --character quad={quad} "
-     "--annotations cat={bad} --out {root}/b", ["--annotations cat"]),
+    (("build --character biped={biped} --annotations biped={bad} --model {root}/none.pt "
+      "--out {root}/b"), ["bad.toml, line 4", "clips[0].ranges[0].frames", "end 5"]),
+    (("reindex {bundle} --character biped={biped} --character quad={quad} "
+      "--annotations quad={bad} --out {root}/b"), ["bad.toml, line 4"]),
+    (("reindex {bundle} --character biped={biped} --character quad={quad} "
+      "--annotations cat={bad} --out {root}/b"), ["--annotations cat"]),
     ("build --character biped={biped} --annotations biped={root}/missing.toml --out {root}/b",
      ["missing.toml"]),
     ("build --character biped={biped} --annotations biped --out {root}/b", ["NAME=FILE"]),
@@ -365,8 +365,8 @@ def test_a_bad_annotation_file_or_flag_is_one_line_and_exit_code_2(line, words, 
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr, result.stderr
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"phasematch {command}: ") or last.startswith(
-        f"usage: phasematch {command}") or f"phasematch {command}: error:" in last, last
+    assert (last.startswith((f"phasematch {command}: ", f"usage: phasematch {command}"))
+            or f"phasematch {command}: error:" in last), last
     assert all(word in last for word in words), last
     assert not (tmp_path / "b").exists()
 
@@ -383,7 +383,7 @@ def test_reindex_stores_the_file_tags_the_clips_and_applies_a_change(tiny_bundle
     quad.mkdir()
     for bvh in sorted(synth_dirs["quadruped"].glob("*.bvh")):
         os.symlink(bvh, quad / bvh.name)
-    first = sorted(p.stem for p in quad.glob("*.bvh"))[0]
+    first = min(p.stem for p in quad.glob("*.bvh"))
     (quad / "phasematch.toml").write_text(
         f"continuing_pose_bias = 0.5\n[[clips]]\nmatch = '{first}'\ntags = ['chosen']\n"
         "[[clips.ranges]]\nframes = [0, 60]\nblocked = true\ncost_bias = 1.5\n")

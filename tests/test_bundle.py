@@ -20,7 +20,7 @@ from phasematch.engine import Engine
 
 def _cli(*args, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "phasematch.cli", *args], capture_output=True,
-                          text=True, timeout=300, **kw)
+                          text=True, check=False, timeout=300, **kw)
 
 
 def test_bundle_manifest_describes_everything(tiny_bundle):

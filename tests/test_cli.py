@@ -11,7 +11,7 @@ import pytest
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "phasematch.cli", *args], capture_output=True,
-                          text=True, timeout=300, cwd=cwd)
+                          text=True, check=False, timeout=300, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +22,8 @@ def files(tmp_path_factory, synth_dirs):
     (root / "truncated.bvh").write_text(
         "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n")
     (root / "a-file").write_text("x")
-    quad = sorted(synth_dirs["quadruped"].glob("*.bvh"))[0]
-    biped = sorted(synth_dirs["biped"].glob("*.bvh"))[0]
+    quad = min(synth_dirs["quadruped"].glob("*.bvh"))
+    biped = min(synth_dirs["biped"].glob("*.bvh"))
     return {"root": root, "quad": quad, "biped": biped}
 
 

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 
 pytest.register_assert_rewrite("server_fixtures")
-from server_fixtures import free_port, run_server  # noqa: E402
+from server_fixtures import free_port, run_server
 
 pytest_plugins = ["server_fixtures"]  # bundles
 
-import phasematch.clients as clients  # noqa: E402
-from phasematch.clients import (  # noqa: E402
+from phasematch import clients
+from phasematch.clients import (
     ApiError,
     AsyncClient,
     BadRequest,
@@ -36,15 +36,15 @@ from phasematch.clients import (  # noqa: E402
     ServerError,
     Timeout,
 )
-from phasematch.clients.loadtest import is_loopback  # noqa: E402
-from phasematch.clients.remote import ServerMatcher, target_from_bundle  # noqa: E402
-from phasematch.clients.replay import (  # noqa: E402
+from phasematch.clients.loadtest import is_loopback
+from phasematch.clients.remote import ServerMatcher, target_from_bundle
+from phasematch.clients.replay import (
     EngineMatcher,
     load_source,
     run_replay,
     target_from_engine,
 )
-from phasematch.motion import read_bvh  # noqa: E402
+from phasematch.motion import read_bvh
 
 PUBLIC = ["ApiError", "AsyncClient", "AsyncStream", "BadRequest", "CharacterInfo", "Client",
           "ConnectionFailed", "Cost", "DatabaseInfo", "Databases", "Embedding", "Health",
@@ -124,7 +124,8 @@ def test_importing_the_sdk_loads_neither_torch_nor_the_server():
             "import phasematch.clients.remote, phasematch.clients.loadtest;"
             "bad = [m for m in sys.modules if m == 'torch' or m.startswith('phasematch.server')];"
             "assert not bad, bad")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            check=False, timeout=120)
     assert result.returncode == 0, result.stderr
 
 
@@ -277,7 +278,7 @@ def test_replay_cli_through_the_server_writes_the_target_bvh(server, bundles, so
     result = subprocess.run(CLI + ["replay", str(source), "--target", "quad", "--server", server.url,
                                    "--bundle", str(bundles["bundle"]), "--out", str(out),
                                    "--log", str(log), "--fast", "--payload", "binary"],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, check=False, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     written, src = read_bvh(out), read_bvh(source)
     target, _, _ = target_from_bundle(bundles["bundle"], "quad")
@@ -295,7 +296,7 @@ def test_replay_cli_through_the_server_without_a_bundle_writes_the_same_bvh(serv
         outs[name] = tmp_path / f"{name}.bvh"
         result = subprocess.run(CLI + ["replay", str(source), "--target", "quad", "--server",
                                        server.url, "--out", str(outs[name]), "--fast"] + extra,
-                                capture_output=True, text=True, timeout=300)
+                                capture_output=True, check=False, text=True, timeout=300)
         assert result.returncode == 0, result.stderr
     assert outs["server"].read_text() == outs["bundle"].read_text()
     assert read_bvh(outs["server"]).n_frames == read_bvh(source).n_frames
@@ -322,7 +323,7 @@ def test_loadtest_reports_the_requests_it_sent(server, source, tmp_path):
     result = subprocess.run(CLI + ["loadtest", "--url", server.url, "--source", str(source),
                                    "--requests", "50", "--concurrency", "4", "--duration", "120",
                                    "--payload", "binary", "--json", str(out)],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, check=False, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(out.read_text())
     assert report["requests"] == report["ok"] == 50 and report["errors"] == {}
@@ -334,7 +335,7 @@ def test_loadtest_reports_the_requests_it_sent(server, source, tmp_path):
 
 def test_loadtest_refuses_a_non_loopback_url(source):
     result = subprocess.run(CLI + ["loadtest", "--url", "http://10.1.2.3:8000", "--source", str(source)],
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, check=False, text=True, timeout=120)
     assert result.returncode == 2 and "--allow-remote" in result.stderr
     for url in ("http://127.0.0.1:8000", "http://127.8.9.10", "http://localhost:1", "http://[::1]:80"):
         assert is_loopback(url), url

@@ -131,7 +131,7 @@ def _assert_same_motion(a, b, tol=1e-4):
 
 def test_writer_round_trip_on_real_clips(dog_dir, human_dir, tmp_path):
     for folder in (dog_dir, human_dir):
-        motion = read_bvh(sorted(folder.glob("*.bvh"))[0])
+        motion = read_bvh(min(folder.glob("*.bvh")))
         write_bvh(motion, tmp_path / "out.bvh")
         _assert_same_motion(motion, read_bvh(tmp_path / "out.bvh"))
 
@@ -274,7 +274,7 @@ def test_static_channels_stay_finite_after_normalisation(tmp_path):
 
 
 def test_human_static_root_has_no_nan_features(human_dir):
-    data = CharacterData.from_motions("human", [read_bvh(sorted(human_dir.glob("*.bvh"))[0])])
+    data = CharacterData.from_motions("human", [read_bvh(min(human_dir.glob("*.bvh")))])
     vel = data.clips[0].features.velocities
     norm = Normalizer.fit([vel])
     assert np.isfinite(norm.apply(vel)).all()
@@ -337,7 +337,7 @@ def test_empty_folder_is_a_clear_error(tmp_path):
 
 def _run_cli(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "phasematch.cli", *args],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, check=False, text=True, timeout=120)
 
 
 def test_inspect_json_on_real_folders(dog_dir, human_dir):

@@ -29,7 +29,7 @@ READY_TIMEOUT_S = 600.0  # install + train + build on a loaded 2-core machine; n
 
 def readme_commands() -> list[str]:
     """The README's first code block: the two commands."""
-    block = re.search(r"```bash\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+    block = re.search(r"```bash\n(.*?)```", (REPO / "README.md").read_text(), re.DOTALL)
     assert block, "README.md has no bash block"
     return [line for line in block.group(1).splitlines() if line.strip()]
 
@@ -88,7 +88,8 @@ def test_a_fresh_clone_runs_the_demo_and_every_command_it_prints(tmp_path):
                     break
             except httpx.HTTPError:
                 pass
-            assert time.monotonic() < deadline, f"no server after {READY_TIMEOUT_S} s:\n{log_path.read_text()}"
+            assert time.monotonic() < deadline, (
+                f"no server after {READY_TIMEOUT_S} s:\n{log_path.read_text()}")
             time.sleep(0.5)
         output = log_path.read_text()
         assert "\r" not in output, "progress bars wrote carriage returns into a log"
@@ -104,7 +105,7 @@ def test_a_fresh_clone_runs_the_demo_and_every_command_it_prints(tmp_path):
         elsewhere.mkdir()
         for command in commands:
             run = subprocess.run(["bash", "-c", command], cwd=elsewhere, env=new_shell_env(),
-                                 capture_output=True, text=True, timeout=300)
+                                 capture_output=True, check=False, text=True, timeout=300)
             assert run.returncode == 0, f"{command}\n{run.stdout}\n{run.stderr}"
             assert "Traceback" not in run.stderr, f"{command}\n{run.stderr}"
             if "/v1/match" in command:

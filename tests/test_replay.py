@@ -35,7 +35,7 @@ def test_replay_cli_writes_a_target_bvh_and_a_log(tiny_bundle, synth_dirs, tmp_p
     out, log = tmp_path / "dog.bvh", tmp_path / "log.json"
     result = subprocess.run([sys.executable, "-m", "phasematch.cli", "replay", str(src), "--target", "quad",
                              "--bundle", str(tiny_bundle), "--out", str(out), "--log", str(log), "--fast"],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, check=False, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     written = read_bvh(out)
     source = read_bvh(src)

@@ -4,6 +4,7 @@ built from synthetic data. Bounded in requests and time; nothing asserts on spee
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 import signal
 import subprocess
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 pytest.register_assert_rewrite("server_fixtures")
-from server_fixtures import ADMIN, SECRET, run_server  # noqa: E402
+from server_fixtures import ADMIN, SECRET, run_server
 
 from phasematch.motion import read_bvh
 from phasematch.server.tokens import Continuation, TokenSigner
@@ -208,7 +209,8 @@ def test_server_process_never_imports_torch(server, server_bundles):
             "with TestClient(app) as c:\n"
             "    assert c.get('/readyz').status_code == 200\n"
             "print('torch' in sys.modules)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=False, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "False"
 
@@ -243,22 +245,22 @@ def test_streaming_with_the_token_continues_where_the_last_segment_ended(
     weight = engine.match_config.lambda_pose
     end = 30 + len(answers[0]["results"][0]["frames"])
     token_pose, free_pose, continued = [], [], 0
-    for prev, cur in zip(answers, answers[1:]):
+
+    def pose_cost(r, j_start):
+        j = db.index.database.pose[int(db.clip_starts[r["clip_index"]] + r["frame"])]
+        return weight * float(np.square(np.asarray(j, np.float64) - j_start).sum())
+
+    for prev, cur in itertools.pairwise(answers):
         p, c = prev["results"][0], cur["results"][0]
         continued += c["clip_index"] == p["clip_index"] and abs(c["frame"] - p["next_frame"]) <= 2
         clip = p["clip_index"]
         j_start = engine.start_pose(db, (clip, min(p["next_frame"], db.clips[clip].frames - 1)))
-
-        def pose_cost(r):
-            j = db.index.database.pose[int(db.clip_starts[r["clip_index"]] + r["frame"])]
-            return weight * float(np.square(np.asarray(j, np.float64) - j_start).sum())
-
         # The server used the pose of the frame the token names ...
-        assert c["cost"]["pose"] == pytest.approx(pose_cost(c), rel=1e-6, abs=1e-9)
+        assert c["cost"]["pose"] == pytest.approx(pose_cost(c, j_start), rel=1e-6, abs=1e-9)
         # ... and no token (pose term off) lands further from it.
         free = api.post("/v1/match", json=match_body(window(biped_positions, end))).json()
         token_pose.append(c["cost"]["pose"])
-        free_pose.append(pose_cost(free["results"][0]))
+        free_pose.append(pose_cost(free["results"][0], j_start))
         end += len(c["frames"])
     assert all(t <= f + 1e-6 for t, f in zip(token_pose, free_pose)), (token_pose, free_pose)
     assert sum(token_pose) < sum(free_pose) or sum(free_pose) == 0, (token_pose, free_pose)

@@ -16,7 +16,7 @@ def test_demo_steps_build_a_servable_bundle(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "phasematch.cli", "demo", "--out", str(tmp_path), "--no-serve",
          "--steps", "80", "--minutes", "2", "--clips", "3", "--quiet"],
-        capture_output=True, text=True, timeout=600)
+        capture_output=True, check=False, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "curl" in result.stdout and "/docs" in result.stdout and "phasematch replay" in result.stdout
     engine = Engine(tmp_path / "bundle")
@@ -26,7 +26,7 @@ def test_demo_steps_build_a_servable_bundle(tmp_path):
 def _stages(text: str) -> dict[str, list[str]]:
     stages, current = {}, None
     for line in text.splitlines():
-        m = re.match(r"FROM\s+\S+\s+AS\s+(\w+)", line, re.I)
+        m = re.match(r"FROM\s+\S+\s+AS\s+(\w+)", line, re.IGNORECASE)
         if m:
             current = m.group(1)
             stages[current] = []

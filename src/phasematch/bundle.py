@@ -118,7 +118,8 @@ def save_array(path: Path, array: np.ndarray) -> None:
     np.save(path, np.ascontiguousarray(array), allow_pickle=False)
 
 
-def load_array(path: Path, *, dtype: Any = None, shape: tuple | None = None, mmap: bool = False) -> np.ndarray:
+def load_array(path: Path, *, dtype: Any = None, shape: tuple | None = None,
+               mmap: bool = False) -> np.ndarray:
     """Load an .npy without pickle and check its dtype and shape (None entries match anything)."""
     try:
         array = np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
@@ -126,9 +127,9 @@ def load_array(path: Path, *, dtype: Any = None, shape: tuple | None = None, mma
         raise BundleError(f"{path}: not a readable array ({exc})") from None
     if dtype is not None and array.dtype != np.dtype(dtype):
         raise BundleError(f"{path}: dtype {array.dtype}, expected {np.dtype(dtype)}")
-    if shape is not None:
-        if array.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, array.shape)):
-            raise BundleError(f"{path}: shape {array.shape}, expected {shape}")
+    if shape is not None and (array.ndim != len(shape)
+                              or any(s is not None and s != a for s, a in zip(shape, array.shape))):
+        raise BundleError(f"{path}: shape {array.shape}, expected {shape}")
     return array
 
 

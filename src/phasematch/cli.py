@@ -86,7 +86,7 @@ def _inspect(args: argparse.Namespace) -> int:
         print(f"  {c['name']:<48} {c['frames']:>7} frames  {c['duration_s']:>8.2f} s")
     print(f"joints ({skel.n_joints}):")
     for j in report["joints"]:
-        print(f"  {j['name']:<20} parent {str(j['parent']):<20} {' '.join(j['channels'])}")
+        print(f"  {j['name']:<20} parent {j['parent']!s:<20} {' '.join(j['channels'])}")
     print(f"root (character frame): {report['root']} (file ROOT: {report['bvh_root']})")
     print("left/right pairs: " + ", ".join(f"{a}/{b}" for a, b in report["pairs"]))
     print("feet: " + ", ".join(report["feet"]))

@@ -35,7 +35,7 @@ def run_demo(out: Path, *, minutes: float, max_steps: int, clips: int, serve: bo
                       model=_demo_model_config()))
     bundle = out / "bundle"
     assemble_bundle(bundle, characters, checkpoint=checkpoint, progress=not quiet)
-    print(ready_message(bundle, sorted(data["biped"].glob("*.bvh"))[0], port))
+    print(ready_message(bundle, min(data["biped"].glob("*.bvh")), port))
     if not serve:
         return 0
     return cli_main(["serve", str(bundle), "--host", "127.0.0.1", "--port", str(port)])
@@ -54,13 +54,16 @@ def ready_message(bundle: Path, source: Path, port: int) -> str:
               '"positions": p.tolist()}))')
     url = f"http://127.0.0.1:{port}"
     q = shlex.quote
+    replay = (f"{phasematch} replay {q(str(source))} --target quadruped --bundle {q(str(bundle))}"
+              f" --out {q(str(window.with_name('quadruped.bvh')))}"
+              f" --log {q(str(window.with_name('quadruped.json')))}")
     return f"""
 ready. Bundle: {bundle}
   curl -s {url}/v1/databases | {q(str(python))} -m json.tool
   {q(str(python))} -c {q(script)} {q(str(source))} > {q(str(window))}
   curl -s -X POST {url}/v1/match -H 'content-type: application/json' -d @{q(str(window))}
   API docs: {url}/docs
-  {phasematch} replay {q(str(source))} --target quadruped --bundle {q(str(bundle))} --out {q(str(window.with_name("quadruped.bvh")))} --log {q(str(window.with_name("quadruped.json")))}
+  {replay}
 
 Viewer (the quadruped playing beside the biped, live through /v1/match):
   {url}/viewer/?source=biped&target=quadruped

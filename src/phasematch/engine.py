@@ -176,14 +176,14 @@ class Engine:
         self.version = self.manifest["bundle_hash"]
         try:
             export = LoadedExport(self.path / "model", threads=threads)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 (a model folder that will not load is a bad bundle)
             raise BundleError(f"{self.path / 'model'}: {exc}") from None
         self.match_config = MatchConfig(**self.manifest["match_config"])
         self.characters: dict[str, Character] = {}
         for name, meta in self.manifest["characters"].items():
             try:
                 encoder, avgpose = export.encoder(name), export.avgpose(name)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 (ONNX files that will not load: a bad bundle)
                 raise BundleError(f"{self.path}: cannot load the ONNX files of {name!r} ({exc})") from None
             skeleton = Skeleton.from_dict(meta["skeleton"])
             info = SkeletonInfo.from_dict(meta["skeleton_info"])
@@ -216,7 +216,8 @@ class Engine:
                   "manifold": (n, L)}
         embedding = {k: load_array(root / "embedding" / f"{k}.npy", shape=shapes[k]) for k in EMBEDDING_KEYS}
         J = self.characters[name].skeleton.n_joints
-        rotations = load_array(root / "motion" / "rotations.npy", dtype=np.float32, shape=(n, J, 4), mmap=True)
+        rotations = load_array(root / "motion" / "rotations.npy", dtype=np.float32,
+                               shape=(n, J, 4), mmap=True)
         translations = load_array(root / "motion" / "translations.npy", dtype=np.float32,
                                   shape=(n, J, 3), mmap=True)
         root_speed = load_array(root / "motion" / "root_speed.npy", shape=(n,))
@@ -314,8 +315,8 @@ class Engine:
         if start is None:
             return None
         g = db.global_frame(int(start[0]), float(start[1]))
-        return np.asarray(db.index.database.pose[int(round(min(g, db.clip_starts[start[0]]
-                                                           + db.clips[start[0]].frames - 1)))])
+        return np.asarray(db.index.database.pose[round(min(g, db.clip_starts[start[0]]
+                                                       + db.clips[start[0]].frames - 1))])
 
     def match_many(self, db: Database, queries: list[Query], starts: list, ks: list[int], *,
                    fallback: bool = True) -> list[list[Result]]:

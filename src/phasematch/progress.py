@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Iterable, Iterator
+from typing import Self
 
 
 def progress_bar(iterable: Iterable | None = None, *, total: int | None = None, desc: str = "",
@@ -55,7 +56,7 @@ class LineProgress:
         finally:
             self.close()
 
-    def __enter__(self) -> LineProgress:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

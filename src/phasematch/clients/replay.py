@@ -67,7 +67,8 @@ class TargetDatabase:
 
     def sample(self, clip_index: int, frames: np.ndarray, clip_frames: int) -> Motion:
         start = int(self.clip_starts[clip_index])
-        clip = Motion(self.skeleton, self.fps, np.asarray(self.rotations[start:start + clip_frames], dtype=np.float64),
+        clip = Motion(self.skeleton, self.fps,
+                      np.asarray(self.rotations[start:start + clip_frames], dtype=np.float64),
                       np.asarray(self.translations[start:start + clip_frames], dtype=np.float64))
         return sample_frames(clip, frames)
 

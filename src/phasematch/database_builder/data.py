@@ -90,7 +90,7 @@ def split_clips(names: list[str], mirrored: np.ndarray, val_fraction: float,
     """Validation split by source clip (a clip and its mirror stay on one side)."""
     sources = sorted({n.removesuffix("_mirror") for n in names})
     rng = np.random.default_rng(seed)
-    n_val = int(round(val_fraction * len(sources)))
+    n_val = round(val_fraction * len(sources))
     if len(sources) >= 2:
         n_val = min(max(n_val, 1), len(sources) - 1) if val_fraction > 0 else 0
     else:

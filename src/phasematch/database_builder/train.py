@@ -282,8 +282,10 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
     steps_per_epoch = cfg.steps_per_epoch or max(
         math.ceil(len(p) / B) for p in prep.train_pivots.values())
     eval_sets = {n: {
-        "train": rng.choice(prep.train_pivots[n], min(cfg.eval_windows, len(prep.train_pivots[n])), replace=False),
-        "val": rng.choice(prep.val_pivots[n], min(cfg.eval_windows, len(prep.val_pivots[n])), replace=False)
+        "train": rng.choice(prep.train_pivots[n], min(cfg.eval_windows, len(prep.train_pivots[n])),
+                            replace=False),
+        "val": rng.choice(prep.val_pivots[n], min(cfg.eval_windows, len(prep.val_pivots[n])),
+                          replace=False)
         if len(prep.val_pivots[n]) else np.zeros(0, dtype=np.int64),
     } for n in names}
     started = time.monotonic()
@@ -366,7 +368,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
                 va = evaluate(model, prep.arrays[n], eval_sets[n]["val"], device)
                 record["characters"][n] = {"train": tr, "val": va}
                 log(f"epoch {epoch} {n:>10}: recon train {tr['recon']:.4f} val "
-                    f"{va.get('recon', float('nan')):.4f} (mean baseline {va.get('mean_baseline', tr['mean_baseline']):.4f}) "
+                    f"{va.get('recon', float('nan')):.4f} "
+                    f"(mean baseline {va.get('mean_baseline', tr['mean_baseline']):.4f}) "
                     f"vq {tr['vq']:.4f} codes {tr['codes_used']} perplexity {tr['perplexity']:.2f} "
                     f"f median {tr['frequency_median']:.2f} Hz")
             shared = set.intersection(*(set(c["train"]["codes"])

@@ -33,7 +33,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(report, indent=1))
     failed = [c for c in checks if not c["ok"]]
     for c in checks:
-        print(f"{'ok  ' if c['ok'] else 'FAIL'} {c['message']}", file=sys.stderr if not c["ok"] else sys.stdout)
+        print(f"{'ok  ' if c['ok'] else 'FAIL'} {c['message']}",
+              file=sys.stderr if not c["ok"] else sys.stdout)
     if failed:
         print(f"phasematch evaluate: threshold failed: {'; '.join(c['message'] for c in failed)}",
               file=sys.stderr)

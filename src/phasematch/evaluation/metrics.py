@@ -115,7 +115,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
         out["label_retrieval"] = {
             "accuracy": rounded(hits / total) if total else None, "frames": total, "queries": used,
             "label_source": source,
-            "per_label": {k: {"accuracy": rounded(h / n), "frames": n} for k, (h, n) in sorted(per_label.items())},
+            "per_label": {k: {"accuracy": rounded(h / n), "frames": n}
+                          for k, (h, n) in sorted(per_label.items())},
             "reason": None if total else ("every query clip is in the database" if excluded and not used
                                           else "no query carries a content label or ground truth")}
 
@@ -134,7 +135,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
         clips_used += got
     if ratios:
         p25, med, p75 = np.percentile(ratios, [25, 50, 75])
-        out["cadence"] = {"median_ratio": rounded(med), "p25": rounded(p25), "p75": rounded(p75), "iqr": rounded(p75 - p25),
+        out["cadence"] = {"median_ratio": rounded(med), "p25": rounded(p25), "p75": rounded(p75),
+                          "iqr": rounded(p75 - p25),
                           "error": rounded(abs(med - 1)), "windows": len(ratios), "clips": clips_used,
                           "output_not_periodic": in_only}
     else:
@@ -155,8 +157,10 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
     for label in sorted({u[0] for u in units if u[0] is not None}):
         sel = [u for u in units if u[0] == label]
         r, _ = spearman([u[1] for u in sel], [u[2] for u in sel])
-        gaits[label] = {"units": len(sel), "median_query_speed": rounded(np.median([u[1] for u in sel]), 2),
-                        "median_target_speed": rounded(np.median([u[2] for u in sel]), 2), "spearman": rounded(r)}
+        gaits[label] = {"units": len(sel),
+                        "median_query_speed": rounded(np.median([u[1] for u in sel]), 2),
+                        "median_target_speed": rounded(np.median([u[2] for u in sel]), 2),
+                        "spearman": rounded(r)}
     counts = Counter()
     names = [c.name.removesuffix("_mirror") for c in db.clips]
     for _, p in items:
@@ -184,7 +188,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
     if len(diffs):
         offset = circular_mean(diffs)
         out["phase"] = {"median_error": rounded(np.median(np.abs(diffs))),
-                        "median_error_aligned": rounded(np.median(np.abs(circular_difference(diffs, offset)))),
+                        "median_error_aligned": rounded(
+                            np.median(np.abs(circular_difference(diffs, offset)))),
                         "offset": rounded(offset), "frames": len(diffs)}
     else:
         out["phase"] = {"median_error": None, "median_error_aligned": None, "offset": None, "frames": 0,
@@ -243,12 +248,15 @@ def smoothness_metrics(items: list[tuple[QueryClip, Played]], halflife: float) -
     items = [(q, p) for q, p in items if p.smooth is not None]
     agg = {}
     for key in ("inertialized", "hard"):
-        s = {k: sum(p.smooth[key][k] for _, p in items) for k in ("jump_sum", "jumps", "other_sum", "others")}
+        s = {k: sum(p.smooth[key][k] for _, p in items)
+             for k in ("jump_sum", "jumps", "other_sum", "others")}
         agg[key] = s
-    other = agg["inertialized"]["other_sum"] / max(agg["inertialized"]["others"], 1)
-    jump = agg["inertialized"]["jump_sum"] / agg["inertialized"]["jumps"] if agg["inertialized"]["jumps"] else None
+    inertialized = agg["inertialized"]
+    other = inertialized["other_sum"] / max(inertialized["others"], 1)
+    jump = inertialized["jump_sum"] / inertialized["jumps"] if inertialized["jumps"] else None
     hard = agg["hard"]["jump_sum"] / agg["hard"]["jumps"] if agg["hard"]["jumps"] else None
-    return {"halflife": halflife, "transitions": agg["inertialized"]["jumps"],
-            "jump": rounded(jump), "jump_no_inertialization": rounded(hard), "motion_elsewhere": rounded(other),
+    return {"halflife": halflife, "transitions": inertialized["jumps"],
+            "jump": rounded(jump), "jump_no_inertialization": rounded(hard),
+            "motion_elsewhere": rounded(other),
             "ratio": rounded(jump / other) if jump is not None and other > 0 else None,
             "ratio_no_inertialization": rounded(hard / other) if hard is not None and other > 0 else None}

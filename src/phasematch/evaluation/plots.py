@@ -114,8 +114,9 @@ def _pick_clips(engine, n: int) -> list[tuple[str, int]]:
 def plot_phase_frequency(engine, out: Path, *, clips: int = 4, truth_dirs: list | None = None) -> Path:
     plt = _pyplot()
     picked = _pick_clips(engine, clips)
-    truths = {name: DatabaseTruth(db, [Path(d) for d in truth_dirs]) for name, db in engine.databases.items()} \
-        if truth_dirs else {}
+    truths = ({name: DatabaseTruth(db, [Path(d) for d in truth_dirs])
+               for name, db in engine.databases.items()}
+              if truth_dirs else {})
     fig, axes = plt.subplots(len(picked), 1, figsize=(11, 2.4 * len(picked) + 0.6), dpi=100, squeeze=False)
     for ax, (name, ci) in zip(axes[:, 0], picked):
         db = engine.database(name)

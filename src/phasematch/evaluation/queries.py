@@ -110,7 +110,8 @@ class DatabaseTruth:
                 gait = _truth_at(t["gait"], n, clip.fps, t["fps"])
                 phase = np.array(_truth_at(t["phase"], n, clip.fps, t["fps"]), dtype=np.float64)
                 gait = [None if g == "transition" else g for g in gait]
-                self.frequency[i] = np.array(_truth_at(t["frequency"], n, clip.fps, t["fps"]), dtype=np.float64)
+                self.frequency[i] = np.array(_truth_at(t["frequency"], n, clip.fps, t["fps"]),
+                                             dtype=np.float64)
                 if clip.mirrored:
                     # The mirror's left leg is the original's right leg (legs[1]): its phase
                     # zero is that leg's strike, phase - offsets[1] of the frame's gait.

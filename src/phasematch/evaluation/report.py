@@ -38,8 +38,9 @@ def check_thresholds(report: dict, *, min_label_accuracy: float | None = None,
         if limit is None:
             continue
         if not names:
+            relation = "same" if names is same else "cross"
             checks.append({"flag": flag, "database": None, "value": None, "limit": limit, "ok": False,
-                           "message": f"{flag} {limit:g}: no {'same' if names is same else 'cross'}-character "
+                           "message": f"{flag} {limit:g}: no {relation}-character "
                                       "database to measure it on"})
         for n in names:
             add(flag, n, get(dbs[n]), limit, ok_fn, what)

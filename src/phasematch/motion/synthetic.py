@@ -111,7 +111,7 @@ def _skeleton(character: str) -> tuple[Skeleton, list[tuple[str, str, str]], str
 def _schedule(gaits: list[Gait], durations: list[float], transition: float, fps: float,
               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Per-frame blend weights over the clip's gait segments, and each frame's label."""
-    n = int(round(sum(durations) * fps))
+    n = round(sum(durations) * fps)
     t = np.arange(n) / fps
     bounds = np.cumsum(durations)[:-1]
     weights = np.zeros((n, len(gaits)))
@@ -121,7 +121,8 @@ def _schedule(gaits: list[Gait], durations: list[float], transition: float, fps:
         x = x * x * (3 - 2 * x)  # smoothstep
         weights[:, s + 1] = x
         weights[:, : s + 1] *= (1 - x)[:, None]
-    steady = np.abs(t[:, None] - bounds[None, :]).min(axis=1) >= transition / 2 if len(bounds) else np.ones(n, bool)
+    steady = (np.abs(t[:, None] - bounds[None, :]).min(axis=1) >= transition / 2 if len(bounds)
+              else np.ones(n, bool))
     labels = [gaits[int(np.argmax(w))].name if st else "transition" for w, st in zip(weights, steady)]
     return t, weights, labels
 
@@ -141,7 +142,8 @@ def generate_clip(character: str, gait_names: list[str], *, seed: int = 0,
     for g in gait_names:
         base = table[g]
         freq = (cadence or {}).get(g, base.frequency) * rng.uniform(0.92, 1.08)
-        gaits.append(Gait(g, freq, base.stride * rng.uniform(0.9, 1.1), base.hip_swing * rng.uniform(0.9, 1.1),
+        gaits.append(Gait(g, freq, base.stride * rng.uniform(0.9, 1.1),
+                          base.hip_swing * rng.uniform(0.9, 1.1),
                           base.knee_bend * rng.uniform(0.9, 1.1), base.bob, base.offsets))
     durations = [segment_seconds * rng.uniform(0.85, 1.15) for _ in gaits]
     t, w, labels = _schedule(gaits, durations, transition, fps, rng)

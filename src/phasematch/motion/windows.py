@@ -13,7 +13,7 @@ import numpy as np
 
 def window_frames(fps: float, window_seconds: float = 1.0) -> int:
     """T = round(fps * seconds) + 1: 61 frames at 60 fps, 31 at 30 fps (centred on a pivot)."""
-    return int(round(fps * window_seconds)) + 1
+    return round(fps * window_seconds) + 1
 
 
 def start_frames(lengths: np.ndarray) -> np.ndarray:

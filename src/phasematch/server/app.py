@@ -66,7 +66,7 @@ async def _sighup(state: ServerState) -> None:
     try:
         new, _ = await to_thread.run_sync(state.reload, None)
         log.info("SIGHUP: reloaded bundle %s", new.version)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 (a signal handler logs every failure, never dies)
         log.error("SIGHUP: reload refused, the old bundle keeps serving: %s", exc)
 
 

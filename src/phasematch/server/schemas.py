@@ -55,7 +55,9 @@ class MatchOptions(BaseModel):
                                 description="server-side stream from POST /v1/sessions (instead "
                                             "of a token or start)")
     frequency_scaling: bool = True
-    k: JsonInt = Field(1, ge=1, le=MAX_K, description="number of results, best first (at most the server's PHASEMATCH_MAX_K, default 10)")
+    k: JsonInt = Field(1, ge=1, le=MAX_K,
+                       description="number of results, best first (at most the server's "
+                                   "PHASEMATCH_MAX_K, default 10)")
 
 
 class MatchRequest(MatchOptions):
@@ -159,7 +161,8 @@ class SessionPublic(BaseModel):
 
 class ReloadRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=STRICT)
-    bundle: str | None = Field(None, max_length=4096, description="bundle directory (default: re-read the current one)")
+    bundle: str | None = Field(None, max_length=4096,
+                               description="bundle directory (default: re-read the current one)")
 
 
 class ReloadPublic(BaseModel):

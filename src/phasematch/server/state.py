@@ -119,7 +119,7 @@ def self_test(loaded: Loaded) -> str | None:
             index = loaded.engine.databases[name].index
             if search(index, [query], None, replace(index.policy, oracle_fallback=False))[0] is None:
                 return f"database {name!r} found no window for its probe query"
-    except Exception as exc:  # readiness reports, never raises
+    except Exception as exc:  # noqa: BLE001 (readiness reports, never raises)
         return f"{type(exc).__name__}: {exc}"
     return None
 
@@ -187,7 +187,7 @@ class ServerState:
             except BundleError:
                 self.metrics.reloads.labels(outcome="refused").inc()
                 raise
-            except Exception as exc:  # an unreadable path is a refused bundle too
+            except Exception as exc:  # noqa: BLE001 (an unreadable path is a refused bundle too)
                 self.metrics.reloads.labels(outcome="refused").inc()
                 raise BundleError(f"{target}: {type(exc).__name__}: {exc}") from None
             self.install(new)
