@@ -198,7 +198,7 @@ def test_the_walk_answers_the_cheapest_of_the_nearest_window_and_its_neighbours(
         f = first.frame
         near = np.arange(max(0, f - 6), min(db.fixed.valid.size, f + 7))
         near = near[db.fixed.valid[near]]
-        phase, pose_term, freq, _ = cost_rows(q.window, q.frequency, False, pose,
+        phase, pose_term, freq, _, _ = cost_rows(q.window, q.frequency, False, pose,
                                               db.fixed.vectors[near], db.pose[near],
                                               db.frequency[near], MatchConfig())
         cost = phase + pose_term + freq
@@ -412,8 +412,8 @@ def test_nothing_within_the_ratio_answers_the_least_cost_window_of_all_flagged(s
     q = query_from_embedding(0.0, 0.01, s.codebook[0], 30.0, WindowConfig(min_hz=0.01))
     pose = s.pose[123] if posed else None
     assert oracle_search(db, q, pose, widen=False) is None  # the filter leaves nothing
-    phase, pose_c, freq, eligible = cost_terms(q, pose, db.cycle.vectors, db.pose, db.frequency,
-                                               MatchConfig())
+    phase, pose_c, freq, _, eligible = cost_terms(q, pose, db.cycle.vectors, db.pose,
+                                                  db.frequency, MatchConfig())
     assert not eligible.any()
     total = np.where(db.cycle.valid, phase + pose_c + freq, np.inf)
     want = int(np.argmin(total))
@@ -749,7 +749,7 @@ def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth
     s, speed, db, index = synth_speed
     for scaled in (True, False):
         layout = db.layout(scaled, index.config)
-        assert [t.name for t in layout.terms] == ["phase", "speed", "pose", "frequency"]
+        assert [t.name for t in layout.terms] == ["phase", "speed", "pose", "frequency", "bias"]
         assert layout.window_size == db.windows(scaled).vectors.shape[1]
         assert layout.term("speed").size == 1 and layout.term("speed").weight == 4.0
         name = ("cycle" if scaled else "fixed") + "_pose"

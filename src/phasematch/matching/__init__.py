@@ -4,6 +4,8 @@ Used by the server, replay and evaluation (numpy + faiss only).  The modules, in
 order they build on each other:
 
 - windows: control windows and queries;  layout: the cost's terms, declared once;
+- controls: what a database's builders let the search pick (tags, biases, blocked and
+  excluded frames, a continuing bias) and a request's tag filter;
 - cost: the cost, computed in one place (``cost_rows``);
 - oracle: the brute-force optimum, the spec;
 - bounds: the index's vectors and the bounds they give;  mode_index: the index's types;
@@ -14,6 +16,7 @@ order they build on each other:
 
 from .build import build_index
 from .calibrate import QuerySource, agreement, calibrate, sample_queries
+from .controls import MAX_TAGS, FrameControls, NoCandidate, TagFilter
 from .cost import (
     Match,
     MatchConfig,
@@ -24,7 +27,7 @@ from .cost import (
 )
 from .layout import CostLayout, CostTerm
 from .mode_index import MODES, MatchIndex, ModeIndex
-from .oracle import oracle_search, top_k, widened_search
+from .oracle import continue_or, oracle_search, top_k, widened_search
 from .policy import DEFAULT_POLICY, ModePolicy, SearchPolicy
 from .search import search
 from .storage import index_load, index_save
@@ -43,6 +46,8 @@ __all__ = [
     "DEFAULT_POLICY",
     "CostLayout",
     "CostTerm",
+    "FrameControls",
+    "MAX_TAGS",
     "MODES",
     "Match",
     "MatchConfig",
@@ -50,9 +55,11 @@ __all__ = [
     "MatchIndex",
     "ModeIndex",
     "ModePolicy",
+    "NoCandidate",
     "Query",
     "QuerySource",
     "SearchPolicy",
+    "TagFilter",
     "WindowConfig",
     "Windows",
     "agreement",
@@ -60,6 +67,7 @@ __all__ = [
     "build_index",
     "build_windows",
     "calibrate",
+    "continue_or",
     "cost_terms",
     "frequency_clamp",
     "index_load",

@@ -1,7 +1,10 @@
 """The index's geometry: the vectors it stores, and the bounds they give of the exact cost.
 
 The first two cost terms are one squared L2 distance between x = [Q, sqrt(l1) J]
-vectors (``index_rows``).  The IVF stores each x as y (``index_vectors``): its
+vectors (``index_rows``).  When the database's biases b_k differ, x ends with
+sqrt(b_k - b_min) and a query's with 0: the squared distance then carries b_k - b_min
+exactly, and every bound below adds the constant b_min (``ModeIndex.bias_min``) as it adds
+lambda2; nothing else about the bounds changes (x is just one coordinate longer).  The IVF stores each x as y (``index_vectors``): its
 coordinates on the d leading principal axes of the database (d = 32 scaled, 96 fixed),
 the norms of its coordinates in bands of further axes (1.5d-2d, 2d-3d, 3d-4d) and the
 norm of the rest; in the scaled modes also c log f, with c (``frequency_weight``) chosen so
@@ -23,19 +26,28 @@ import numpy as np
 from .cost import MatchConfig, MatchDatabase
 from .windows import Windows
 
-__all__ = ["axis_layout", "block_edges", "frequency_weight", "index_rows", "index_vectors",
+__all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "index_rows", "index_vectors",
            "list_means", "padded", "segments_reduce"]
 
 
 def index_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, posed: bool,
                config: MatchConfig) -> np.ndarray:
-    """x rows (n, X) float64: [Q, sqrt(lambda_pose) J]."""
+    """x rows (n, X) float64: [Q, sqrt(lambda_pose) J], and sqrt(b_k - b_min) when the
+    database's biases differ (``bias_column``)."""
     x = windows.vectors[frames].astype(np.float64)
+    layout = database.layout(windows.scaled, config)
+    parts = [x]
     if posed:
-        j = database.pose[frames].astype(np.float64) * database.layout(windows.scaled,
-                                                                        config).index_scale()
-        x = np.concatenate([x, j], axis=1)
-    return x
+        parts.append(database.pose[frames].astype(np.float64) * layout.index_scale())
+    if layout.term("bias").size:
+        parts.append(bias_column(database, frames))
+    return np.concatenate(parts, axis=1) if len(parts) > 1 else x
+
+
+def bias_column(database: MatchDatabase, frames: np.ndarray) -> np.ndarray:
+    """(n, 1) float64: sqrt(b_k - b_min), the bias's coordinate of x (b_min over all frames)."""
+    bias = database.controls.bias[frames]
+    return np.sqrt(np.maximum(0.0, bias - database.controls.bias_floor()))[:, None]
 
 
 def axis_layout(dims: int, bands: tuple[int, ...], width: int) -> np.ndarray:

@@ -126,13 +126,18 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
         ivf.add_core(part.shape[0], faiss.swig_ptr(part), faiss.swig_ptr(ids[s : s + chunk]),
                      faiss.swig_ptr(assign[s : s + chunk]))
         decoded = ivf.sq.decode(ivf.sq.compute_codes(part)).astype(np.float64)
+        if not np.isfinite(decoded).all():  # (fp16 ends at 65,504)
+            raise ValueError("the index's vectors overflow fp16: a bias this large cannot be "
+                             "a coordinate; block those frames instead")
         code_error = max(code_error, float(np.sqrt(np.square(decoded - part).sum(1).max())))
         norm2_max = max(norm2_max, float(np.square(part, dtype=np.float64).sum(1).max()))
     norm_max = float(np.sqrt(norm2_max))
     return ModeIndex(scaled=scaled, posed=posed, ivf=ivf, mean=mean, basis=basis,
                      layout=layout, frame=frame, frequency=freq, edges=edges,
                      centroids=centroids, keys=keys, radius=radius, fmin=fmin, fmax=fmax,
-                     norm_max=norm_max, code_error=code_error, fweight=fweight)
+                     norm_max=norm_max, code_error=code_error, fweight=fweight,
+                     bias_min=database.controls.bias_floor(),
+                     bias_axis=bool(database.layout(scaled, config).term("bias").size))
 
 
 def build_index(
@@ -161,13 +166,14 @@ def build_index(
     modes = {}
     for scaled in (True, False):
         windows = database.windows(scaled)
-        valid = np.flatnonzero(windows.valid)
+        valid = np.flatnonzero(database.starts(scaled))  # (not blocked frames' windows)
         if valid.size == 0:
-            raise ValueError("database has no valid window")
+            raise ValueError("database has no valid window (that may start a segment)")
         freq = database.frequency[valid]
         order = np.argsort(freq, kind="stable")
         frame, freq = valid[order], freq[order]
-        # One covariance of [Q, sqrt(l1) J]; the no-pose mode uses its Q block. From a
+        # One covariance of [Q, sqrt(l1) J (, bias)]; the no-pose mode uses its Q (and bias)
+        # block. From a
         # random sample: any centre and any orthonormal basis keep the bounds exact (only
         # their tightness depends on them), and the full Gram matrix was a fifth of the build.
         rows = np.sort(np.random.default_rng(seed).choice(
@@ -180,8 +186,11 @@ def build_index(
         mean = total / rows.size
         cov = gram / rows.size - np.outer(mean, mean)
         p = windows.vectors.shape[1]
+        free = np.arange(p)  # the no-pose mode's coordinates of x
+        if database.layout(scaled, config).term("bias").size:
+            free = np.append(free, mean.size - 1)
         for posed in (True, False):
-            m, c = (mean, cov) if posed else (mean[:p].copy(), cov[:p, :p].copy())
+            m, c = (mean, cov) if posed else (mean[free], cov[np.ix_(free, free)])
             name = ("cycle" if scaled else "fixed") + ("_pose" if posed else "")
             d = dims if scaled else fixed_dims
             bands = tuple(int(d * f) for f in (1.5, 2, 3, 4))

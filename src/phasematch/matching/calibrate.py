@@ -60,17 +60,22 @@ def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_sourc
 
 
 def agreement(index: MatchIndex, queries: list[Query], poses: list | None = None,
-              policy: SearchPolicy | None = None, *, optima: list | None = None) -> dict:
+              policy: SearchPolicy | None = None, *, optima: list | None = None,
+              filters: list | None = None, continuing: list | None = None) -> dict:
     """search() against the oracle: the share of answers optimal (the oracle's frame, or a
     tie of its cost), the worst relative cost above the optimum, the share proven optimal,
     oracle fallbacks, and queries with no window within the frequency ratio (widened).
-    optima: the oracle's answers when known."""
+    optima: the oracle's answers when known; filters and continuing: per query, as
+    search's (the oracle gets the same)."""
     poses = [None] * len(queries) if poses is None else list(poses)
+    filters = [None] * len(queries) if filters is None else list(filters)
+    continuing = [None] * len(queries) if continuing is None else list(continuing)
     traces: list[dict] = [{} for _ in queries]
-    found = search(index, queries, poses, policy, traces=traces)
+    found = search(index, queries, poses, policy, traces=traces, filters=filters,
+                   continuing=continuing)
     if optima is None:
-        optima = [oracle_search(index.database, q, p, index.config)
-                  for q, p in zip(queries, poses)]
+        optima = [oracle_search(index.database, q, p, index.config, tag_filter=f, continuing=c)
+                  for q, p, f, c in zip(queries, poses, filters, continuing)]
     same = widened = 0
     worst = 0.0
     for got, want in zip(found, optima):

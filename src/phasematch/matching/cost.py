@@ -10,25 +10,34 @@ Without a start pose the pose term is 0; without frequency scaling the
 windows are fixed-length and there is neither a frequency term nor an
 exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
 + lambda_speed (s_i - s_k)^2 on body speeds, a coordinate of the windows themselves
-(WindowConfig.speed_weight), reported apart from the phase term.
+(WindowConfig.speed_weight), reported apart from the phase term;
++ b_k, the database's bias of frame k (controls.py), and, when a stream continues a
+segment, the continuing bias c on every answer but the continuing frame (oracle.py's
+``continue_or``).  The candidates are the windows that may start a segment
+(``MatchDatabase.starts``: valid, not blocked, passing the request's tag filter).
 """
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
+from .controls import FrameControls, NoCandidate, TagFilter
 from .layout import CostLayout
 from .windows import Query, WindowConfig, Windows, build_windows, frequency_clamp
 
 __all__ = [
+    "CostRows",
     "Match",
     "MatchConfig",
     "MatchDatabase",
     "build_database",
     "cost_rows",
     "cost_terms",
+    "check_continuing",
     "check_query",
     "make_match",
     "match_playback",
@@ -77,8 +86,57 @@ class MatchDatabase:
     clip_lengths: np.ndarray  # (C,) int64
     fps: float
     window_config: WindowConfig
+    controls: FrameControls | None = None  # None: FrameControls.none (no tags, biases, ranges)
     _norms: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        n = self.frequency.shape[0]
+        if self.controls is None:
+            self.controls = FrameControls.none(n)
+        elif self.controls.frames != n:
+            raise ValueError(f"controls cover {self.controls.frames} frames, the database {n}")
+
+    def tagged(self, tag_filter: TagFilter | None) -> np.ndarray | None:
+        """(F,) bool, the frames whose tags pass the filter (None: no filter, or an empty
+        one); cached per filter (a game uses few)."""
+        if tag_filter is None or tag_filter.is_empty():
+            return None
+        return self._cached(("tags", tag_filter), lambda: tag_filter.eligible(self.controls))
+
+    def starts(self, scaled: bool, tag_filter: TagFilter | None = None) -> np.ndarray:
+        """(F,) bool, the windows of a mode that may start a segment: valid (inside their
+        clip, covering no excluded frame), not blocked and, with a tag filter, passing it
+        (cached per filter).  Raises NoCandidate when the filter leaves none."""
+        tagged = self.tagged(tag_filter)
+
+        def make() -> np.ndarray:
+            found = self.windows(scaled).valid
+            if self.controls.blocked.any():  # (once per mode and filter: cached)
+                found = found & ~self.controls.blocked
+            if tagged is not None:
+                found = found & tagged
+                if not found.any():
+                    raise NoCandidate(tag_filter, "frequency-scaled" if scaled else "fixed-length")
+            return found
+
+        return self._cached((scaled, None if tagged is None else tag_filter), make)
+
+    def _cached(self, key, make):
+        found = self._starts.get(key)
+        if found is None:
+            found = make()
+            if len(self._starts) >= 96:  # (a bound on the cache, not a policy)
+                self._starts.pop(next(iter(self._starts)), None)
+            self._starts[key] = found
+        return found
+
+    def row_bias(self, frames) -> np.ndarray | None:
+        """The biases b_k of frames (float64), None when every bias is 0."""
+        if not self.controls.biased():
+            return None
+        return self.controls.bias[frames]
 
     def windows(self, scaled: bool) -> Windows:
         return self.cycle if scaled else self.fixed
@@ -91,7 +149,8 @@ class MatchDatabase:
             found = self._layouts[(scaled, config)] = CostLayout.of(
                 self.windows(scaled).vectors.shape[1], self.pose.shape[1],
                 speed_weight=self.window_config.speed_weight, lambda_pose=config.lambda_pose,
-                lambda_frequency=config.lambda_frequency)
+                lambda_frequency=config.lambda_frequency,
+                bias_coordinate=self.controls.bias_varies())
         return found
 
     def norms(self, name: str, chunk: int = 65_536) -> np.ndarray:
@@ -121,6 +180,8 @@ class Match:
     # all (widened_search); widened_ratio is its max(f_i / f_k, f_k / f_i), the cap it needed
     widened: bool = False
     widened_ratio: float | None = None
+    bias_cost: float = 0.0  # b_k (controls.bias), plus the continuing bias when it applied
+    continued: bool = False  # True: the window continues the segment playing (continue_or)
 
 
 def build_database(
@@ -133,10 +194,19 @@ def build_database(
     config: WindowConfig = WindowConfig(),
     *,
     speed: np.ndarray | None = None,
+    controls: FrameControls | None = None,
 ) -> MatchDatabase:
-    """speed (F,): body speeds, needed when config.speed_weight > 0 (see build_windows)."""
+    """speed (F,): body speeds, needed when config.speed_weight > 0 (see build_windows).
+    controls: the database's tags, biases, blocked and excluded frames (controls.py); a
+    window covering an excluded frame is not valid."""
     cycle, fixed = build_windows(manifold, frequency, clip_starts, clip_lengths, fps, config,
                                  speed=speed)
+    if controls is not None:
+        if controls.frames != cycle.valid.size:
+            raise ValueError(f"controls cover {controls.frames} frames, the database "
+                             f"{cycle.valid.size}")
+        cycle, fixed = (Windows(w.vectors, w.frames, w.valid & ~controls.covers_excluded(w.frames),
+                                w.scaled) for w in (cycle, fixed))
     return MatchDatabase(
         cycle=cycle,
         fixed=fixed,
@@ -146,7 +216,22 @@ def build_database(
         clip_lengths=np.asarray(clip_lengths, dtype=np.int64),
         fps=float(fps),
         window_config=config,
+        controls=controls,
     )
+
+
+class CostRows(NamedTuple):
+    """The cost's terms for rows of windows, (n,) each, and which rows are within the
+    frequency ratio.  total() is the cost: every path sums the terms by it."""
+
+    phase: np.ndarray  # the phase and speed terms (make_match reports the speed apart)
+    pose: np.ndarray
+    frequency: np.ndarray
+    bias: np.ndarray  # b_k
+    eligible: np.ndarray  # bool: max(f_i / f_k, f_k / f_i) <= max_frequency_ratio
+
+    def total(self) -> np.ndarray:
+        return self.phase + self.pose + self.frequency + self.bias
 
 
 def cost_terms(
@@ -156,15 +241,16 @@ def cost_terms(
     poses: np.ndarray,
     frequency: np.ndarray,
     config: MatchConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(phase, pose, frequency, eligible) for rows of windows; (n,) each.
+    bias: np.ndarray | None = None,
+) -> CostRows:
+    """(phase, pose, frequency, bias, eligible) for rows of windows; (n,) each.
 
     The single definition of the cost: the oracle and the index both call it (or
     `cost_rows`, its form for several queries at once), so one frame gets bit-identical
-    costs from either.
+    costs from either.  bias: the rows' b_k (MatchDatabase.row_bias; None: 0).
     """
     return cost_rows(query.window, query.frequency, query.scaled, start_pose, vectors, poses,
-                     frequency, config)
+                     frequency, config, bias=bias)
 
 
 def cost_rows(
@@ -177,7 +263,8 @@ def cost_rows(
     frequency: np.ndarray,
     config: MatchConfig,
     counts: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    bias: np.ndarray | None = None,
+) -> CostRows:
     """cost_terms with the query's window (D,), or several queries' windows (G, D) with
     counts (G,): the first counts[0] rows against query 0, the next counts[1] against
     query 1, ...; query_frequency () or (G,) and start_pose (J,), (G, J) or None alike.
@@ -199,7 +286,8 @@ def cost_rows(
     else:
         freq = np.zeros_like(phase)
         eligible = np.ones(phase.shape, dtype=bool)
-    return phase, pose, freq, eligible
+    bias = np.zeros_like(phase) if bias is None else np.asarray(bias, dtype=np.float64)
+    return CostRows(phase, pose, freq, bias, eligible)
 
 
 def _square_distances(rows: np.ndarray, q, counts: np.ndarray | None) -> np.ndarray:
@@ -228,7 +316,7 @@ def match_playback(frame: int, cycle_frames: float, query_frames: float) -> tupl
 
 
 def make_match(database: MatchDatabase, query: Query, frame: int, phase: float, pose: float,
-               freq: float) -> Match:
+               freq: float, bias: float = 0.0) -> Match:
     """The Match of a window from its cost terms (cost_rows'), with its playback."""
     windows = database.windows(query.scaled)
     cycle_frames = float(windows.frames[frame])
@@ -236,9 +324,10 @@ def make_match(database: MatchDatabase, query: Query, frame: int, phase: float, 
     part = database.layout(query.scaled).window_part("speed")
     speed = float(np.square(windows.vectors[frame, part].astype(np.float64)
                             - query.window[part].astype(np.float64)).sum())
-    return Match(frame=int(frame), cost=phase + pose + freq, phase_cost=phase - speed,
+    return Match(frame=int(frame), cost=phase + pose + freq + bias, phase_cost=phase - speed,
                  pose_cost=pose, frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
-                 query_frames=query.frames, frames=frames, speed_cost=speed)
+                 query_frames=query.frames, frames=frames, speed_cost=speed,
+                 bias_cost=float(bias))
 
 
 def check_query(database: MatchDatabase, query: Query, start_pose) -> None:
@@ -249,3 +338,18 @@ def check_query(database: MatchDatabase, query: Query, start_pose) -> None:
     if start_pose is not None and np.shape(start_pose) != database.pose.shape[1:]:
         raise ValueError(f"start pose has shape {np.shape(start_pose)}, database "
                          f"{database.pose.shape[1:]}")
+
+
+def check_continuing(database: MatchDatabase, frame) -> int | None:
+    """The continuing frame as an int (None: none); ValueError when it is not a frame of the
+    database (an integer in 0 .. F - 1)."""
+    if frame is None:
+        return None
+    try:
+        k = operator.index(frame)
+    except TypeError:
+        raise ValueError(f"a continuing frame must be an integer frame, got {frame!r}") from None
+    if not 0 <= k < database.frequency.size:
+        raise ValueError(f"continuing frame {k} is not a frame of the database (0 .. "
+                         f"{database.frequency.size - 1})")
+    return k

@@ -5,11 +5,14 @@
     speed      1 of a window (or none)   lambda_speed        Q's last, sqrt(lambda_speed) s
     pose       D of J                    lambda_pose         sqrt(lambda_pose) J (posed modes)
     frequency  1 (a ratio, not an L2)    lambda_frequency    c log f (scaled modes; bounds.py)
+    bias       1 of x when biases differ 1                   sqrt(b_k - b_min), the query's 0
+               (b_k per frame, controls)                     (+ b_min on every bound)
 
 The windows (windows.py) carry the phase and speed coordinates already weighted; the
-index's vectors add the weighted pose (``index_scale``); ``cost_rows`` computes every
-term; a Match reports each term and the answers' cost breakdown (``breakdown``) lists
-them with their total, checked to be their sum.
+index's vectors add the weighted pose (``index_scale``) and the bias coordinate; ``cost_rows``
+computes every term; a Match reports each term and the answers' cost breakdown
+(``breakdown``) lists them with their total, checked to be their sum.  The bias term also
+carries the continuing bias of an answer that pays it (oracle.py's continue_or).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ __all__ = ["CostLayout", "CostTerm"]
 @dataclass(frozen=True)
 class CostTerm:
     name: str  # as in Match (<name>_cost) and the answers' cost breakdown
-    size: int  # coordinates: of a window (phase, speed), of J (pose); frequency: a ratio
+    size: int  # coordinates: of a window (phase, speed), J (pose), x (bias); frequency: a ratio
     weight: float  # lambda: the factor on the term's squared distance (frequency: the ratio)
 
 
@@ -34,9 +37,10 @@ class CostLayout:
 
     @classmethod
     def of(cls, window_size: int, pose_size: int, *, speed_weight: float, lambda_pose: float,
-           lambda_frequency: float) -> CostLayout:
+           lambda_frequency: float, bias_coordinate: bool = False) -> CostLayout:
         """The layout of a database whose windows have window_size coordinates (the last the
-        speed's when speed_weight > 0) and whose poses J have pose_size."""
+        speed's when speed_weight > 0) and whose poses J have pose_size; bias_coordinate:
+        its biases differ between frames (the index's x then ends with sqrt(b_k - b_min))."""
         speed = 1 if speed_weight > 0 else 0
         if window_size - speed < 1 or pose_size < 1:
             raise ValueError(f"a cost layout needs phase and pose coordinates, got a window of "
@@ -44,7 +48,8 @@ class CostLayout:
         return cls((CostTerm("phase", window_size - speed, 1.0),
                     CostTerm("speed", speed, float(speed_weight)),
                     CostTerm("pose", pose_size, float(lambda_pose)),
-                    CostTerm("frequency", 1, float(lambda_frequency))))
+                    CostTerm("frequency", 1, float(lambda_frequency)),
+                    CostTerm("bias", int(bias_coordinate), 1.0)))
 
     def term(self, name: str) -> CostTerm:
         return next(t for t in self.terms if t.name == name)

@@ -1,7 +1,10 @@
 """The index of one database: per mode an IVF over the cost's lower bounds (bounds.py).
 
 Ids are ranks in frequency order, so the frequency-ratio exclusion is one id range, and
-invalid windows are not in the index.  Lists are ranked for a query by the distance of
+windows that may not start a segment (invalid, blocked) are not in the index.  A request's
+tag filter is a subset of the ids (``IdSubset``, one per distinct filter, cached): faiss
+scans its bitmap (and the id range), and each list's count of eligible ids is the
+subset's.  Lists are ranked for a query by the distance of
 their centroids and by a two-block bound over y's leading coordinates: far from the data
 (a human query over the dog's windows) the bound ranks the outlying lists better.
 """
@@ -14,10 +17,11 @@ from dataclasses import dataclass, field
 import faiss
 import numpy as np
 
+from .controls import FrameControls, TagFilter
 from .cost import MatchConfig, MatchDatabase
 from .policy import DEFAULT_POLICY, SearchPolicy
 
-__all__ = ["MODES", "MatchIndex", "ModeIndex", "nearest_lists"]
+__all__ = ["MODES", "IdSubset", "MatchIndex", "ModeIndex", "nearest_lists"]
 
 # The four modes by name: (frequency scaling, start pose).
 MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (False, True),
@@ -26,6 +30,49 @@ MODES = {"cycle_pose": (True, True), "cycle": (True, False), "fixed_pose": (Fals
 # fixed modes (all of a scaled mode's), as two blocks: the first _HEAD and the rest.  Fewer
 # coordinates rank faster and worse; 32 of the fixed modes' 100 gave answers as good as all.
 _HEAD, _RANK = 16, 32
+
+
+class IdSubset:
+    """Ids of one mode that may start a segment (every id, or a tag filter's): how many of
+    them each list holds (``sizes``) and below any id (``count_below``: scaled modes, whose
+    frequency range is an id range), and faiss's selector bitmap of them."""
+
+    def __init__(self, list_of: np.ndarray, nlist: int, member: np.ndarray | None,
+                 scaled: bool):
+        """list_of (n,): each id's list; member (n,) bool, None for every id."""
+        self.member = member
+        self.nlist = nlist
+        self.total = int(list_of.size if member is None else member.sum())
+        ids_list = list_of if member is None else list_of[member]
+        self.sizes = np.bincount(ids_list, minlength=nlist)
+        self.bitmap = None if member is None else np.packbits(member, bitorder="little")
+        self._cum = None if member is None else np.concatenate(
+            [[0], np.cumsum(member, dtype=np.int64)])
+        # each id's list, a non-member's past the last (nlist)
+        self._list_of = list_of if member is None else np.where(member, list_of, nlist)
+        self.cell = self._prefix = None
+        if scaled:
+            n = max(list_of.size, 1)
+            self.cell = cell = max(1, -(-n // 256))  # 256 cells: a table of 1 MB at 1024 lists
+            cells = n // cell + 1
+            at = np.arange(list_of.size) // cell * nlist + list_of
+            if member is not None:
+                at = at[member]
+            per_cell = np.bincount(at, minlength=cells * nlist).reshape(cells, nlist)
+            self._prefix = np.zeros((cells + 1, nlist), dtype=np.int32)
+            np.cumsum(per_cell, axis=0, out=self._prefix[1:])
+
+    def in_range(self, lo: int, hi: int) -> int:
+        """How many member ids lie in [lo, hi)."""
+        return max(0, hi - lo) if self._cum is None else max(0, int(self._cum[hi] - self._cum[lo]))
+
+    def count_below(self, x: int, lists: np.ndarray) -> np.ndarray:
+        """How many member ids below x each of lists holds: the table's count at x's cell,
+        plus the ids from the cell's start to x (fewer than cell) counted directly
+        (non-members count in a list past the last, nlist)."""
+        g = x // self.cell
+        rest = np.bincount(self._list_of[g * self.cell : x], minlength=self.nlist + 1)
+        return self._prefix[g, lists] + rest[lists]
 
 
 @dataclass(eq=False)
@@ -48,12 +95,15 @@ class ModeIndex:
     norm_max: float  # max |y| over the database, sets the rounding tolerance
     code_error: float  # max |y - its fp16 code| over the database (index distances: codes')
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see frequency_weight)
+    bias_min: float = 0.0  # b_min: every bound adds it (the least bias of the database)
+    bias_axis: bool = False  # x ends with sqrt(b_k - b_min) (the query's: 0; bounds.py)
     sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
-    # scaled modes, to count a list's ids below any id x (see count_below): the list of every id,
-    # and per list the count below each multiple of _cell
-    _list_of: np.ndarray = field(init=False, repr=False)  # (n,) int64
+    # every id (an IdSubset): sizes, count_below (scaled modes: per list the count below each
+    # multiple of _cell); the list of every id; the tag filters' subsets, cached
+    all_ids: IdSubset = field(init=False, repr=False)
     _cell: int = field(init=False, repr=False)
-    _prefix: np.ndarray = field(init=False, repr=False)  # (n // _cell + 2, nlist) int32
+    _list_of: np.ndarray = field(init=False, repr=False)  # (n,) int64
+    _subsets: dict = field(init=False, repr=False, default_factory=dict)
     # for centroid_distances and bound_lists: y's coordinates up to _rank cut into two blocks
     # at _head; per block -2 times the centroids as float32, their squared norms, and the
     # lists' radii (-inf for an empty list)
@@ -89,43 +139,63 @@ class ModeIndex:
         self._r_tail = np.nan_to_num(np.sqrt(r2[:, head:rank].sum(1)),
                                      nan=-np.inf).astype(np.float32)
         keys = np.asarray(self.keys)
-        self.sizes = np.bincount(keys // n, minlength=nlist)
-        if self.scaled:
-            self._list_of = np.empty(n, dtype=np.int64)
-            self._list_of[keys % n] = keys // n
-            self._cell = cell = max(1, -(-n // 256))  # 256 cells: a table of 1 MB at 1024 lists
-            cells = n // cell + 1
-            per_cell = np.bincount(np.arange(n) // cell * nlist + self._list_of,
-                                   minlength=cells * nlist).reshape(cells, nlist)
-            self._prefix = np.zeros((cells + 1, nlist), dtype=np.int32)
-            np.cumsum(per_cell, axis=0, out=self._prefix[1:])
+        self._list_of = np.empty(self.frame.size, dtype=np.int64)
+        self._list_of[keys % n] = keys // n
+        self.all_ids = IdSubset(self._list_of, nlist, None, self.scaled)
+        self.sizes, self._cell = self.all_ids.sizes, self.all_ids.cell
 
     def count_below(self, x: int, lists: np.ndarray) -> np.ndarray:
-        """How many ids below x each of lists holds: the table's count at x's cell, plus
-        the ids from the cell's start to x (fewer than _cell) counted directly."""
-        g = x // self._cell
-        rest = np.bincount(self._list_of[g * self._cell : x], minlength=self.ivf.nlist)
-        return self._prefix[g, lists] + rest[lists]
+        """How many ids below x each of lists holds (IdSubset.count_below)."""
+        return self.all_ids.count_below(x, lists)
 
-    def search_params(self, width: int, lo: int, hi: int) -> faiss.SearchParametersIVF:
+    def subset(self, tag_filter: TagFilter | None, controls: FrameControls) -> IdSubset:
+        """The ids whose frames pass tag_filter (every id without one, or when all pass);
+        cached per filter (a game uses few; building one costs a pass over the ids)."""
+        if tag_filter is None or tag_filter.is_empty():
+            return self.all_ids
+        found = self._subsets.get(tag_filter)
+        if found is None:
+            member = tag_filter.eligible(controls)[self.frame]
+            found = (self.all_ids if member.all() else
+                     IdSubset(self._list_of, self.ivf.nlist, member, self.scaled))
+            if len(self._subsets) >= 32:  # (a bound on the cache, not a policy)
+                self._subsets.pop(next(iter(self._subsets)), None)
+            self._subsets[tag_filter] = found
+        return found
+
+    def search_params(self, width: int, lo: int, hi: int,
+                      ids: IdSubset | None = None) -> faiss.SearchParametersIVF:
         """Search parameters for up to width lists and ids in [lo, hi) (every id when that is
-        all of them): objects of this index, one per thread and width (at least 64 lists,
-        else a power of two), reused (creating one and setting its selector through
-        faiss's wrapper cost 12 us, a tenth of a server query's search)."""
+        all of them) of ``ids`` (a tag filter's subset; None: every id): objects of this
+        index, one per thread, width (at least 64 lists, else a power of two) and subset,
+        reused (creating one and setting its selector through faiss's wrapper cost 12 us, a
+        tenth of a server query's search)."""
+        ids = self.all_ids if ids is None else ids
         everything = lo == 0 and hi == self.frame.size
         width = min(max(64, 1 << max(0, int(width) - 1).bit_length()), self.ivf.nlist)
         cache = self._params.__dict__.setdefault("by_width", {})
-        entry = cache.get((width, everything))
-        if entry is None:
-            params, selector = faiss.SearchParametersIVF(), None
+        key = (width, everything, None if ids is self.all_ids else id(ids))
+        entry = cache.get(key)
+        if entry is None or entry[2] is not ids:
+            params, selector, keep = faiss.SearchParametersIVF(), None, []
             params.nprobe = width
             if not everything:
                 # assume_sorted: each list holds its ids ascending (added in id order), so
                 # faiss bisects a list to the range instead of testing every member
                 selector = faiss.IDSelectorRange(0, 1, True)
-                params.sel = selector  # the wrapper keeps the selector alive
-            entry = cache[(width, everything)] = (params, selector)
-        params, selector = entry
+                keep.append(selector)
+            if ids.bitmap is not None:  # the filter's ids (and, not bisected, the range)
+                bitmap = faiss.IDSelectorBitmap(ids.bitmap)
+                keep.append(bitmap)
+                if selector is not None:
+                    keep.append(faiss.IDSelectorAnd(selector, bitmap))
+            if keep:
+                params.sel = keep[-1]
+            # (held: the wrappers of And's operands do not keep them alive)
+            entry = cache[key] = (params, selector, ids, keep)
+            if len(cache) > 256:
+                cache.pop(next(iter(cache)))
+        params, selector = entry[:2]
         if selector is not None:
             selector.imin, selector.imax = lo, hi
         return params

@@ -1,9 +1,10 @@
 """One query's search through a mode's index: rounds of lists, k smallest bounds, exact costs.
 
-A round takes the k smallest bounds among eligible windows of the probed lists,
-evaluates them with ``cost_rows`` (the oracle's own arithmetic and tie-break) and stops
-once the best exact cost is <= every bound left (the k-th index distance + lambda2 for
-windows not evaluated, the list bounds for lists not probed).
+A round takes the k smallest bounds among eligible windows of the probed lists (ids in the
+frequency range and, with a tag filter, in its subset), evaluates them with ``cost_rows``
+(the oracle's own arithmetic and tie-break) and stops once the best exact cost is <= every
+bound left (the k-th index distance + lambda2 + b_min for windows not evaluated, the list
+bounds for lists not probed).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import faiss
 import numpy as np
 
 from .bounds import index_vectors, padded
-from .cost import Match, cost_rows, make_match
+from .controls import TagFilter
+from .cost import CostRows, Match, cost_rows, make_match
 from .mode_index import MatchIndex
 from .windows import Query
 
@@ -57,7 +59,11 @@ def lists_bound(searches: list[QuerySearch], lists: list[np.ndarray]) -> list[np
         fmin, fmax = mi.fmin[flat], mi.fmax[flat]
         ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
         by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
+        if mi.bias_min:
+            by_range += mi.bias_min
         bound = np.maximum(bound + s0.floor, by_range)
+    elif s0.floor:  # (b_min)
+        bound += s0.floor
     if len(lists) == 1:
         return [bound]
     ends = np.cumsum([a.size for a in lists])
@@ -65,15 +71,18 @@ def lists_bound(searches: list[QuerySearch], lists: list[np.ndarray]) -> list[np
 
 
 class QuerySearch:
-    """One query's search state: the eligible id range, the best exact cost so far."""
+    """One query's search state: the eligible ids (a frequency range, a tag filter's subset),
+    the best exact cost so far."""
 
     def __init__(self, index: MatchIndex, query: Query, start_pose, y: np.ndarray,
-                 y32: np.ndarray):
+                 y32: np.ndarray, tag_filter: TagFilter | None = None):
         """y: the query's index vector, y32 the same as the IVF's vectors (see query_searches)."""
         db, cfg = index.database, index.config
         self.index, self.query, self.start_pose = index, query, start_pose
         self.mi = mi = index.mode(query.scaled, start_pose is not None)
         self.windows = db.windows(query.scaled)
+        self.ids = mi.subset(tag_filter, db.controls)
+        self.allowed = db.starts(query.scaled, tag_filter)  # frames (the walk's neighbours)
         self.y = y
         self.y32 = y32
         self.tol = 1e-5 * (math.sqrt(y @ y) + mi.norm_max) + 1e-9
@@ -86,19 +95,24 @@ class QuerySearch:
             self.hi = int(mi.frequency.searchsorted(self.f_hi, "right"))
             self.everything = self.lo == 0 and self.hi == mi.frame.size
             self.floor = cfg.lambda_frequency
-        self.best = (np.inf, -1, 0.0, 0.0, 0.0)  # cost, frame, phase, pose, frequency terms
+        if mi.bias_min:
+            self.floor += mi.bias_min
+        self.count = self.ids.in_range(self.lo, self.hi)  # eligible ids
+        # cost, frame, phase, pose, frequency and bias terms
+        self.best = (np.inf, -1, 0.0, 0.0, 0.0, 0.0)
         self.candidates = self.probed = 0
 
     def params(self, width: int) -> faiss.SearchParametersIVF:
-        return self.mi.search_params(width, self.lo, self.hi)
+        return self.mi.search_params(width, self.lo, self.hi, self.ids)
 
     def lists_eligible(self, lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The lists holding eligible windows (ids in [lo, hi)), and how many each."""
-        mi = self.mi
+        """The lists holding eligible windows (ids in [lo, hi) of the subset), and how many
+        each."""
+        ids = self.ids
         if self.everything:
-            count = mi.sizes[lists]
+            count = ids.sizes[lists]
         else:  # (a binary search of the keys per list bound cost 4x as much)
-            count = mi.count_below(self.hi, lists) - mi.count_below(self.lo, lists)
+            count = ids.count_below(self.hi, lists) - ids.count_below(self.lo, lists)
         keep = count > 0
         return lists[keep], count[keep]
 
@@ -110,7 +124,7 @@ class QuerySearch:
         """Frames of the k smallest bounds among the lists' eligible windows, and the bound
         of the members left (inf when none is)."""
         mi = self.mi
-        k = max(1, min(k, self.hi - self.lo))
+        k = max(1, min(k, self.count))
         dist, ids = _faiss_search(mi.ivf, self.y32, k, lists, self.params(lists.size))
         got = ids >= 0
         frames = mi.frame[ids[got]]
@@ -120,14 +134,14 @@ class QuerySearch:
         gap = np.sqrt(max(0.0, float(dist[-1]))) - self.tol - mi.code_error
         return frames, max(0.0, gap) ** 2 + self.floor
 
-    def keep_best(self, frames: np.ndarray, phase, pose, freq, eligible) -> None:
-        """Keep the cheapest of frames (cost terms from cost_rows; ties: lowest frame)."""
+    def keep_best(self, frames: np.ndarray, terms: CostRows) -> None:
+        """Keep the cheapest of frames (their terms from cost_rows; ties: lowest frame)."""
         if frames.size:
-            cost = phase + pose + freq
-            cost[~eligible] = np.inf
+            cost = terms.total()
+            cost[~terms.eligible] = np.inf
             i = np.lexsort((frames, cost))[0]
             if (cost[i], frames[i]) < self.best[:2]:
-                self.best = (float(cost[i]), int(frames[i]), phase[i], pose[i], freq[i])
+                self.best = (float(cost[i]), int(frames[i]), *(t[i] for t in terms[:4]))
 
     def evaluate(self, lists: np.ndarray, k: int) -> float:
         """Exact costs of the k smallest bounds in lists; returns the bound of the rest."""
@@ -180,10 +194,10 @@ class QuerySearch:
         return False, rounds, k
 
     def neighbours(self, f: int, radius: int) -> np.ndarray:
-        """The valid windows within radius frames of frame f, but f (a window's neighbours
-        in time lie near it, yet often in other lists)."""
-        lo, hi = max(0, f - radius), min(self.windows.valid.size, f + radius + 1)
-        keep = self.windows.valid[lo:hi].copy()
+        """The candidate windows within radius frames of frame f, but f (a window's
+        neighbours in time lie near it, yet often in other lists)."""
+        lo, hi = max(0, f - radius), min(self.allowed.size, f + radius + 1)
+        keep = self.allowed[lo:hi].copy()
         keep[f - lo] = False
         return np.arange(lo, hi)[keep]
 
@@ -202,9 +216,9 @@ def score(searches: list[QuerySearch], found: list[np.ndarray]) -> None:
     db, cfg = s0.index.database, s0.index.config
     if len(searches) == 1:
         f = found[0]
-        s0.keep_best(f, *cost_rows(s0.query.window, s0.query.frequency, s0.query.scaled,
-                                   s0.start_pose, s0.windows.vectors[f], db.pose[f],
-                                   db.frequency[f], cfg))
+        s0.keep_best(f, cost_rows(s0.query.window, s0.query.frequency, s0.query.scaled,
+                                  s0.start_pose, s0.windows.vectors[f], db.pose[f],
+                                  db.frequency[f], cfg, bias=db.row_bias(f)))
         return
     frames = np.concatenate(found)
     window = np.stack([s.query.window for s in searches])
@@ -212,16 +226,19 @@ def score(searches: list[QuerySearch], found: list[np.ndarray]) -> None:
     pose = None if s0.start_pose is None else np.stack(
         [np.asarray(s.start_pose, dtype=np.float64) for s in searches])
     terms = cost_rows(window, freq, s0.query.scaled, pose, s0.windows.vectors[frames],
-                      db.pose[frames], db.frequency[frames], cfg, counts=np.array(sizes))
+                      db.pose[frames], db.frequency[frames], cfg, counts=np.array(sizes),
+                      bias=db.row_bias(frames))
     ends = np.cumsum(sizes)
     for s, f, lo, hi in zip(searches, found, ends - sizes, ends):
         if f.size:
-            s.keep_best(f, *(t[lo:hi] for t in terms))
+            s.keep_best(f, CostRows(*(t[lo:hi] for t in terms)))
 
 
-def query_searches(index: MatchIndex, queries: list[Query], poses: list) -> list[QuerySearch]:
-    """The searches of queries of one mode, their index vectors y (the module docstring's y
-    of [Q, sqrt(l1) J]) computed together."""
+def query_searches(index: MatchIndex, queries: list[Query], poses: list,
+                   filters: list | None = None) -> list[QuerySearch]:
+    """The searches of queries of one mode (filters: each one's TagFilter or None), their
+    index vectors y (bounds.py's y of x = [Q, sqrt(l1) J (, 0 for the bias)]) computed
+    together."""
     mi = index.mode(queries[0].scaled, poses[0] is not None)
     if len(queries) == 1:
         q = queries[0].window[None].astype(np.float64)
@@ -231,10 +248,13 @@ def query_searches(index: MatchIndex, queries: list[Query], poses: list) -> list
         scale = index.database.layout(mi.scaled, index.config).index_scale()
         j = np.asarray(poses, dtype=np.float64) * scale
         q = np.concatenate([q, j], axis=1)
+    if mi.bias_axis:  # (the query's bias coordinate: 0)
+        q = np.concatenate([q, np.zeros((q.shape[0], 1))], axis=1)
     y = index_vectors(q - mi.mean, mi.basis, mi.layout)
     if mi.fweight > 0:
         f = np.array([query.frequency for query in queries])
         y = np.concatenate([y, mi.fweight * np.log(f)[:, None]], axis=1)
     y32 = padded(y, mi.ivf.d)  # (one array for all: the IVF's vectors, _mode_build)
-    return [QuerySearch(index, query, pose, row, row32)
-            for query, pose, row, row32 in zip(queries, poses, y, y32)]
+    filters = [None] * len(queries) if filters is None else filters
+    return [QuerySearch(index, query, pose, row, row32, tag_filter)
+            for query, pose, row, row32, tag_filter in zip(queries, poses, y, y32, filters)]

@@ -8,6 +8,11 @@ then the oracle (``oracle_fallback``) or the best found.  ``policy.exact`` prove
 answer optimal over the whole database, else asks the oracle: verify's path.  When no
 window is within the frequency ratio the answer is the oracle's widened one; None only
 for a mode without valid windows.
+
+The database's controls (controls.py): blocked frames are not in the index, the biases are
+a coordinate of its vectors and a term of cost_rows; per query, a tag filter restricts the
+ids searched (the oracle's candidates alike; NoCandidate when none is left), and a
+continuing frame gets oracle.py's ``continue_or`` on the optimum found, as the oracle does.
 """
 
 from __future__ import annotations
@@ -16,9 +21,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from .cost import Match, check_query, cost_rows, make_match
+from .controls import TagFilter
+from .cost import Match, check_continuing, check_query, cost_rows, make_match
 from .mode_index import MatchIndex, nearest_lists
-from .oracle import oracle_search, widened_search
+from .oracle import continue_or, oracle_search, widened_search
 from .policy import SearchPolicy
 from .probe import QuerySearch, lists_bound, query_searches, score
 from .windows import Query
@@ -27,32 +33,59 @@ __all__ = ["search"]
 
 
 def search(index: MatchIndex, queries: list[Query], poses: list | np.ndarray | None = None,
-           policy: SearchPolicy | None = None, *, traces: list[dict] | None = None
+           policy: SearchPolicy | None = None, *, traces: list[dict] | None = None,
+           filters: list[TagFilter | None] | None = None, continuing: list | None = None
            ) -> list[Match | None]:
     """The best window for each query (poses: each one's start pose J or None; policy: the
     index's own by default).  ``traces``, one dict per query, receive rounds, k, nprobe
     (lists probed), candidates, certified (proven optimal over the whole database),
     fallback (the oracle answered) and pose_bound (the pose-free search ran too).
+    ``filters``: each query's TagFilter or None (only frames passing it may start the
+    segment; NoCandidate when it leaves none); ``continuing``: each query's global frame
+    where its playing segment continues, or None (every other answer pays the database's
+    continuing bias; Match.continued).
 
     With a bounded pose term (MatchConfig.max_pose_cost) and a start pose: the better of
     the pose search and, where it could win, the pose-free search plus the bound, each on
     the unbounded index (what its lists and bounds are built for)."""
     policy = index.policy if policy is None else policy
+    db = index.database
     poses = [None] * len(queries) if poses is None else list(poses)
-    if len(poses) != len(queries):
-        raise ValueError(f"{len(queries)} queries but {len(poses)} start poses")
+    filters = [None] * len(queries) if filters is None else list(filters)
+    continuing = [None] * len(queries) if continuing is None else list(continuing)
+    for name, given in (("start poses", poses), ("filters", filters),
+                        ("continuing frames", continuing)):
+        if len(given) != len(queries):
+            raise ValueError(f"{len(queries)} queries but {len(given)} {name}")
     if traces is not None and len(traces) != len(queries):
         raise ValueError(f"{len(queries)} queries but {len(traces)} traces")
-    for query, pose in zip(queries, poses):
-        check_query(index.database, query, pose)
+    for i, (query, pose, tag_filter) in enumerate(zip(queries, poses, filters)):
+        check_query(db, query, pose)
+        continuing[i] = check_continuing(db, continuing[i])
+        if tag_filter is not None and tag_filter.is_empty():
+            filters[i] = None
+        elif tag_filter is not None:
+            db.starts(query.scaled, tag_filter)  # (unknown tags: ValueError; none left: NoCandidate)
+    found = _search_bounded(index, queries, poses, filters, policy, traces)
+    if any(c is not None for c in continuing):
+        for i, frame in enumerate(continuing):
+            if frame is not None:
+                found[i] = continue_or(db, queries[i], poses[i], index.config, found[i], frame,
+                                       filters[i])
+    return found
+
+
+def _search_bounded(index: MatchIndex, queries: list[Query], poses: list, filters: list,
+                    policy: SearchPolicy, traces: list[dict] | None) -> list[Match | None]:
     if index.config.max_pose_cost is None or all(p is None for p in poses):
-        return _search(index, queries, poses, policy, traces)
+        return _search(index, queries, poses, filters, policy, traces)
     inner = _unbounded(index)
-    found = _search(inner, queries, poses, policy, traces)
+    found = _search(inner, queries, poses, filters, policy, traces)
     again = [i for i, (q, p, m) in enumerate(zip(queries, poses, found))
              if p is not None and _needs_free(index, q, m)]
     if again:
-        free = _search(inner, [queries[i] for i in again], [None] * len(again), policy, None)
+        free = _search(inner, [queries[i] for i in again], [None] * len(again),
+                       [filters[i] for i in again], policy, None)
         for i, m in zip(again, free):
             found[i] = _bounded(index, queries[i], poses[i], found[i], m)
             if traces is not None:
@@ -60,16 +93,16 @@ def search(index: MatchIndex, queries: list[Query], poses: list | np.ndarray | N
     return found
 
 
-def _search(index: MatchIndex, queries: list[Query], poses: list, policy: SearchPolicy,
-            traces: list[dict] | None) -> list[Match | None]:
+def _search(index: MatchIndex, queries: list[Query], poses: list, filters: list,
+            policy: SearchPolicy, traces: list[dict] | None) -> list[Match | None]:
     if policy.exact:
-        return [_search_exact(index, q, p, policy, None if traces is None else traces[i])
-                for i, (q, p) in enumerate(zip(queries, poses))]
-    return _search_rounds(index, queries, poses, policy, traces)
+        return [_search_exact(index, q, p, f, policy, None if traces is None else traces[i])
+                for i, (q, p, f) in enumerate(zip(queries, poses, filters))]
+    return _search_rounds(index, queries, poses, filters, policy, traces)
 
 
-def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, policy: SearchPolicy,
-                   traces: list[dict] | None) -> list[Match | None]:
+def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters: list,
+                   policy: SearchPolicy, traces: list[dict] | None) -> list[Match | None]:
     """Per query: the ``near`` lists nearest it; the first round over those holding nprobe
     lists' worth of eligible windows and the ``by_bound`` lists of the least bound (in the
     scaled modes of the near lists, by lists_bound; in the fixed modes of all lists, by
@@ -83,7 +116,7 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, policy:
     out: list[Match | None] = [None] * len(queries)
     for mode, members in groups.items():
         searches = query_searches(index, [queries[i] for i in members],
-                                  [poses[i] for i in members])
+                                  [poses[i] for i in members], [filters[i] for i in members])
         mi = searches[0].mi
         mp = policy.mode(*mode)
         near, nprobe, max_probe, k, by_bound, walk = (mp.near, mp.nprobe, mp.max_probe, mp.k,
@@ -91,15 +124,15 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, policy:
         width = min(mi.ivf.nlist, max(near, nprobe))
         live, lists, firsts = [], [], []
         for j, s in enumerate(searches):
-            if s.lo >= s.hi:  # no eligible window: the oracle's widened answer
+            if s.count == 0:  # no eligible window: the oracle's widened answer
                 out[members[j]] = widened_search(index.database, s.query, s.start_pose,
-                                                 index.config)
+                                                 index.config, tag_filter=filters[members[j]])
                 continue
             dist = mi.centroid_distances(s.y32)
             cand, count = _candidate_lists(s, nearest_lists(dist[0] + dist[1], width), near)
             if cand.size == 0:  # (none among the near lists; the caller's near was small)
                 out[members[j]] = oracle_search(index.database, s.query, s.start_pose,
-                                                index.config)
+                                                index.config, tag_filter=filters[members[j]])
                 continue
             first = _first_round(s, count, nprobe, max_probe)
             if by_bound > 0 and not mi.scaled:
@@ -135,24 +168,26 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, policy:
             if traces is not None:
                 traces[i].update(rounds=rounds, k=k_used, nprobe=s.probed,
                                  candidates=s.candidates, certified=False, fallback=fallback)
-            out[i] = (oracle_search(index.database, queries[i], poses[i], index.config)
-                      if fallback else s.match())
+            out[i] = (oracle_search(index.database, queries[i], poses[i], index.config,
+                                    tag_filter=filters[i]) if fallback else s.match())
     return out
 
 
-def _search_exact(index: MatchIndex, query: Query, start_pose, policy: SearchPolicy,
-                  trace: dict | None) -> Match | None:
+def _search_exact(index: MatchIndex, query: Query, start_pose, tag_filter: TagFilter | None,
+                  policy: SearchPolicy, trace: dict | None) -> Match | None:
     """The oracle's answer: probes the lists nearest the query holding nprobe lists' worth
     of eligible windows, then, while the bounds cannot prove the best so far optimal over
     the whole database, the lists whose bound is below it and a larger k; when max_probe
     lists and k_max do not settle it, the oracle answers."""
     mp = policy.mode(query.scaled, start_pose is not None)
-    found = query_searches(index, [query], [start_pose])[0]
-    if found.lo >= found.hi:
-        return widened_search(index.database, query, start_pose, index.config)
+    found = query_searches(index, [query], [start_pose], [tag_filter])[0]
+    if found.count == 0:
+        return widened_search(index.database, query, start_pose, index.config,
+                              tag_filter=tag_filter)
     lists, count = _candidate_lists(found, None, None)
     if lists.size == 0:
-        return widened_search(index.database, query, start_pose, index.config)
+        return widened_search(index.database, query, start_pose, index.config,
+                              tag_filter=tag_filter)
     first = _first_round(found, count, mp.nprobe, mp.max_probe)
     bounded, rounds, k = found.run(lists, first, mp.k, policy.k_max, mp.max_probe,
                                    policy.max_rounds)
@@ -160,7 +195,8 @@ def _search_exact(index: MatchIndex, query: Query, start_pose, policy: SearchPol
         trace.update(rounds=rounds, k=k, nprobe=found.probed, candidates=found.candidates,
                      certified=bounded, fallback=not bounded)
     if not bounded:
-        return oracle_search(index.database, query, start_pose, index.config)
+        return oracle_search(index.database, query, start_pose, index.config,
+                             tag_filter=tag_filter)
     return found.match()
 
 
@@ -212,6 +248,7 @@ def _needs_free(index: MatchIndex, query: Query, posed: Match | None) -> bool:
     if posed is None:
         return False
     floor = index.config.lambda_frequency if query.scaled else 0.0
+    floor += index.database.controls.bias_floor()  # (the least bias: b_min, maybe < 0)
     return posed.cost > floor + index.config.max_pose_cost
 
 
@@ -226,11 +263,11 @@ def _bounded(index: MatchIndex, query: Query, start_pose, posed: Match, free: Ma
         frames = np.array([posed.frame, free.frame])
     db = index.database
     windows = db.windows(query.scaled)
-    phase, pose, freq, _ = cost_rows(query.window, query.frequency, query.scaled, start_pose,
-                                     windows.vectors[frames], db.pose[frames],
-                                     db.frequency[frames], index.config)
-    i = int(np.lexsort((frames, phase + pose + freq))[0])
-    found = make_match(db, query, int(frames[i]), phase[i], pose[i], freq[i])
+    terms = cost_rows(query.window, query.frequency, query.scaled, start_pose,
+                      windows.vectors[frames], db.pose[frames], db.frequency[frames],
+                      index.config, bias=db.row_bias(frames))
+    i = int(np.lexsort((frames, terms.total()))[0])
+    found = make_match(db, query, int(frames[i]), *(t[i] for t in terms[:4]))
     found.widened, found.widened_ratio = posed.widened, posed.widened_ratio
     if found.widened:
         f = float(db.frequency[found.frame])

@@ -1,4 +1,9 @@
-"""A database's index on disk: .npy arrays, .faiss indices and matching.json (no pickle)."""
+"""A database's index on disk: .npy arrays, .faiss indices and matching.json (no pickle).
+
+A database with controls (controls.py) adds controls_{tags,bias,blocked,excluded}.npy and
+matching.json's "controls" (tag names, continuing bias); an index without them loads with
+none (FrameControls.none), as every bundle from before them.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from .controls import FrameControls
 from .cost import MatchConfig, MatchDatabase
 from .mode_index import MODES, MatchIndex, ModeIndex
 from .policy import DEFAULT_POLICY, SearchPolicy
@@ -17,11 +23,12 @@ from .windows import WindowConfig, Windows
 __all__ = ["FORMAT_VERSION", "index_load", "index_save"]
 
 # matching.json's "policy" and "calibration" are optional within version 3: older bundles
-# load with DEFAULT_POLICY.
+# load with DEFAULT_POLICY; so are "controls" and a mode's "bias_min" and "bias_axis" (none).
 FORMAT_VERSION = 3
 
 _DB_ARRAYS = ("cycle_vectors", "cycle_frames", "cycle_valid", "fixed_vectors", "fixed_frames",
               "fixed_valid", "frequency", "pose", "clip_starts", "clip_lengths")
+_CONTROL_ARRAYS = ("tags", "bias", "blocked", "excluded")
 _MODE_ARRAYS = ("mean", "basis", "layout", "frame", "frequency", "edges", "centroids", "keys",
                 "radius", "fmin", "fmax")
 
@@ -39,6 +46,11 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
         "frequency": db.frequency, "pose": db.pose, "clip_starts": db.clip_starts,
         "clip_lengths": db.clip_lengths,
     }
+    controls = None
+    if not db.controls.is_none():
+        arrays.update({f"controls_{key}": getattr(db.controls, key) for key in _CONTROL_ARRAYS})
+        controls = {"tag_names": list(db.controls.tag_names),
+                    "continuing_bias": db.controls.continuing_bias}
     files = []
     for name, arr in arrays.items():
         np.save(out / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
@@ -52,6 +64,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
             files.append(f"{name}_{key}.npy")
         modes[name] = {"norm_max": mi.norm_max, "code_error": mi.code_error,
                        "fweight": mi.fweight}
+        if mi.bias_axis or mi.bias_min:
+            modes[name].update(bias_min=mi.bias_min, bias_axis=mi.bias_axis)
     meta = {
         "format": "phasematch.matching",
         "format_version": FORMAT_VERSION,
@@ -63,6 +77,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
         "calibration": index.calibration,
         "files": files,
     }
+    if controls is not None:
+        meta["controls"] = controls
     (out / "matching.json").write_text(json.dumps(meta, indent=2))
     return files + ["matching.json"]
 
@@ -86,12 +102,21 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
         return a.view(np.ndarray) if mmap else a
 
     a = {name: load(name) for name in _DB_ARRAYS}
+    controls = None
+    if meta.get("controls") is not None:
+        c = meta["controls"]
+        try:
+            controls = FrameControls(tuple(c["tag_names"]),
+                                     *(load(f"controls_{key}") for key in _CONTROL_ARRAYS),
+                                     continuing_bias=float(c["continuing_bias"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{src / 'matching.json'}: unusable controls ({exc})") from None
     db = MatchDatabase(
         cycle=Windows(a["cycle_vectors"], a["cycle_frames"], a["cycle_valid"], scaled=True),
         fixed=Windows(a["fixed_vectors"], a["fixed_frames"], a["fixed_valid"], scaled=False),
         frequency=a["frequency"], pose=a["pose"], clip_starts=a["clip_starts"],
         clip_lengths=a["clip_lengths"], fps=float(meta["fps"]),
-        window_config=WindowConfig(**meta["window_config"]),
+        window_config=WindowConfig(**meta["window_config"]), controls=controls,
     )
     modes = {}
     for name, (scaled, posed) in MODES.items():
@@ -103,6 +128,8 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
                                 norm_max=float(info["norm_max"]),
                                 code_error=float(info["code_error"]),
                                 fweight=float(info["fweight"]),
+                                bias_min=float(info.get("bias_min", 0.0)),
+                                bias_axis=bool(info.get("bias_axis", False)),
                                 **arrays)
     # a bundle from before calibration: the policy it was built with, today's defaults
     policy = DEFAULT_POLICY
