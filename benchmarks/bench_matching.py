@@ -2,6 +2,7 @@
 
     python benchmarks/bench_matching.py                       # synthetic dog-sized database
     python benchmarks/bench_matching.py --real-npz db.npz     # real per-frame arrays
+    python benchmarks/bench_matching.py --filter              # a tag filter's cost
 
 The synthetic database has the dog's size: 86,634 frames, mirrored (173,268),
 L = 10, D = 63, 60 fps.  A real .npz holds phase, frequency, amplitude, code,
@@ -12,6 +13,12 @@ query's fps, and in the pose modes a start pose J of another random frame.
 Everything runs on one thread (faiss and BLAS).  Timed: search() as the
 server calls it (exact=False; --exact for the proven path) and oracle_search.
 "fallback" counts searches the index handed to the oracle (far queries).
+
+--filter tags half the frames "walk" (runs of --tag-seconds, every other run, as an
+annotation marks stretches of clips) and times, per query and interleaved (alternating
+which goes first), search() without a filter and with TagFilter(required={"walk"}) on the
+same index; it prints both medians, their ratio, the filtered search's agreement with the
+filtered oracle, and the first filtered search's time (it builds the filter's id subsets).
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from phasematch.matching import (
+    FrameControls,
+    TagFilter,
     WindowConfig,
     build_database,
     build_index,
@@ -83,6 +92,11 @@ def main() -> None:
     ap.add_argument("--exact", action="store_true",
                     help="time the exact policy (verify's) instead of the server's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--filter", action="store_true",
+                    help="time a tag filter keeping half the frames against no filter")
+    ap.add_argument("--tag-seconds", type=float, default=2.0,
+                    help="--filter: length of the tagged and untagged runs (0: every frame "
+                         "tagged at random)")
     args = ap.parse_args()
     faiss.omp_set_num_threads(1)
 
@@ -91,9 +105,10 @@ def main() -> None:
     print(f"database: {data['source']}: {frames} frames, {data['clip_starts'].size} clips, "
           f"L={data['manifold'].shape[1]}, D={data['pose'].shape[1]}, fps={data['fps']:g}")
     config = WindowConfig()
+    controls = tag_controls(frames, data["fps"], args) if args.filter else None
     t0 = time.perf_counter()
     db = build_database(data["manifold"], data["frequency"], data["pose"], data["clip_starts"],
-                        data["clip_lengths"], data["fps"], config)
+                        data["clip_lengths"], data["fps"], config, controls=controls)
     t1 = time.perf_counter()
     index = build_index(db)
     t2 = time.perf_counter()
@@ -113,9 +128,13 @@ def main() -> None:
         z = np.load(args.query_npz, allow_pickle=False)
         source, query_fps = (z["amplitude"], z["frequency"]), float(z["fps"])
         print(f"queries: embeddings of {args.query_npz} at {query_fps:g} fps")
+    policy = replace(index.policy, exact=args.exact)
+    if args.filter:
+        filtered_times(index, db, source, data["pose"], query_fps, config, policy, args)
+        print(f"\npeak RSS {peak_mib():.0f} MiB")
+        return
     print(f"\n{args.queries} queries per mode, one thread; times in ms "
           f"(search, exact={args.exact})")
-    policy = replace(index.policy, exact=args.exact)
     print(f"{'mode':12s} {'index med':>9s} {'p99':>7s} {'oracle med':>10s} {'p99':>7s} "
           f"{'ratio':>6s} {'agree':>7s} {'mismatch':>8s} {'worst excess':>12s} {'fallback':>8s}")
     for scaled in (True, False):
@@ -144,6 +163,53 @@ def main() -> None:
                   f"{mo_med / mi_med:5.0f}x {same / len(queries):7.1%} {len(excess):8d} "
                   f"{max(excess, default=0.0):12.2%} {fallbacks:8d}")
     print(f"\npeak RSS {peak_mib():.0f} MiB")
+
+
+def tag_controls(frames: int, fps: float, args) -> FrameControls:
+    """Half the frames tagged "walk": every other run of --tag-seconds (0: at random)."""
+    if args.tag_seconds > 0:
+        run = max(1, round(args.tag_seconds * fps))
+        walk = (np.arange(frames) // run) % 2 == 0
+    else:
+        walk = np.random.default_rng(args.seed).random(frames) < 0.5
+    return FrameControls(("walk",), walk.astype(np.uint64), np.zeros(frames),
+                         np.zeros(frames, bool), np.zeros(frames, bool))
+
+
+def filtered_times(index, db, source, pose, query_fps, config, policy, args) -> None:
+    walk = TagFilter(required={"walk"})
+    print(f"\n{args.queries} queries per mode, one thread; times in ms (search, exact="
+          f"{args.exact}); half the frames tagged walk "
+          f"({'runs of %g s' % args.tag_seconds if args.tag_seconds > 0 else 'at random'})")
+    print(f"{'mode':12s} {'plain med':>9s} {'p99':>7s} {'walk med':>9s} {'p99':>7s} "
+          f"{'ratio':>6s} {'agree':>7s} {'worst excess':>12s} {'first walk':>10s}")
+    for scaled in (True, False):
+        queries, poses = synthetic_queries(*source, pose, args.queries, fps=query_fps,
+                                           config=config, scaled=scaled, seed=args.seed + 1)
+        for posed in (True, False):
+            starts = [p if posed else None for p in poses]
+            t = time.perf_counter()
+            search(index, queries[:1], starts[:1], policy, filters=[walk])  # builds the subset
+            first = (time.perf_counter() - t) * 1e3
+            plain, walked, got = [], [], []
+            for n, (q, p) in enumerate(zip(queries, starts)):
+                for use in ((None, walk) if n % 2 else (walk, None)):
+                    t = time.perf_counter()
+                    m = search(index, [q], [p], policy, filters=[use])[0]
+                    (walked if use else plain).append((time.perf_counter() - t) * 1e3)
+                    if use:
+                        got.append(m)
+            want = [oracle_search(db, q, p, index.config, tag_filter=walk)
+                    for q, p in zip(queries, starts)]
+            same = sum(a.frame == b.frame for a, b in zip(got, want))
+            excess = [(a.cost - b.cost) / b.cost for a, b in zip(got, want) if a.frame != b.frame]
+            assert all(db.controls.tags[m.frame] & 1 for m in got)
+            p_med, p_p99 = percentiles(plain)
+            w_med, w_p99 = percentiles(walked)
+            name = ("scaled" if scaled else "fixed") + ("+pose" if posed else "")
+            print(f"{name:12s} {p_med:9.3f} {p_p99:7.3f} {w_med:9.3f} {w_p99:7.3f} "
+                  f"{w_med / p_med:5.2f}x {same / len(queries):7.1%} "
+                  f"{max(excess, default=0.0):12.2%} {first:10.2f}")
 
 
 if __name__ == "__main__":

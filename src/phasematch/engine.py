@@ -226,7 +226,7 @@ class Engine:
             if rows.shape[0] != n:
                 raise BundleError(f"{root}: {key} windows have {rows.shape[0]} rows, frames {n}")
         for mode, mi in index.modes.items():
-            valid = index.database.windows(mi.scaled).valid
+            valid = index.database.starts(mi.scaled)  # (valid windows, not blocked frames')
             if mi.ivf.ntotal != int(valid.sum()):
                 raise BundleError(f"{root}: index {mode} has {mi.ivf.ntotal} rows, "
                                   f"{int(valid.sum())} candidate windows")

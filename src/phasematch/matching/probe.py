@@ -102,6 +102,14 @@ class QuerySearch:
         self.best = (np.inf, -1, 0.0, 0.0, 0.0, 0.0)
         self.candidates = self.probed = 0
 
+    def probe_cap(self, max_probe: int) -> int:
+        """The policy's cap on lists probed, in lists' worth of eligible windows as its
+        nprobe: under a tag filter that keeps a share p of the ids, max_probe / p lists."""
+        ids, mi = self.ids, self.mi
+        if ids is mi.all_ids or ids.total == 0:
+            return max_probe
+        return min(mi.ivf.nlist, -(-max_probe * mi.frame.size // ids.total))
+
     def params(self, width: int) -> faiss.SearchParametersIVF:
         return self.mi.search_params(width, self.lo, self.hi, self.ids)
 
