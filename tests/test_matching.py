@@ -12,10 +12,13 @@ from hypothesis import strategies as st
 from phasematch.matching import (
     DEFAULT_POLICY,
     MODES,
+    FrameControls,
     MatchConfig,
     ModePolicy,
+    NoCandidate,
     QuerySource,
     SearchPolicy,
+    TagFilter,
     WindowConfig,
     agreement,
     build_database,
@@ -32,7 +35,9 @@ from phasematch.matching import (
     query_from_sequence,
     sample_queries,
     search,
+    top_k,
 )
+from phasematch.matching.windows import Query
 from phasematch.matching.bounds import index_rows, index_vectors
 from phasematch.matching.cost import cost_rows
 from phasematch.matching.probe import query_searches
@@ -764,3 +769,275 @@ def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth
     m.speed_cost += 1.0
     with pytest.raises(ValueError, match="do not add up"):
         db.layout(True).breakdown(m)
+
+
+# ----------------------------------------------------------------------------- controls
+# A database's controls (controls.py): tags, biases, blocked and excluded frames, a
+# continuing bias; a request's tag filter.  Frames 1000-1599 are blocked, 3000-3299
+# excluded; tag bit 0 ("walk") is on about half the frames, bit 1 ("left") on a third.
+
+BLOCKED, EXCLUDED = slice(1000, 1600), slice(3000, 3300)
+WALK, NOT_WALK = TagFilter(frozenset({"walk"})), TagFilter(excluded=frozenset({"walk"}))
+BOTH = TagFilter(frozenset({"walk", "left"}))
+
+
+def _controls(n: int, seed: int = 0, *, bias: bool = True, ranges: bool = True,
+              continuing_bias: float = 0.3) -> FrameControls:
+    rng = np.random.default_rng(seed)
+    tags = np.where(rng.random(n) < 0.5, 1, 0).astype(np.uint64)
+    tags |= np.where(rng.random(n) < 0.3, 2, 0).astype(np.uint64)
+    b = np.where(rng.random(n) < 0.2, rng.normal(0.0, 0.5, n), 0.0) if bias else np.zeros(n)
+    blocked, excluded = np.zeros(n, bool), np.zeros(n, bool)
+    if ranges:
+        blocked[BLOCKED] = True
+        excluded[EXCLUDED] = True
+    return FrameControls(("walk", "left"), tags, b, blocked, excluded,
+                         continuing_bias=continuing_bias)
+
+
+@pytest.fixture(scope="module")
+def synth_controls(synth):
+    s = synth[0]
+    db = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths, s.fps,
+                        controls=_controls(s.phase.size))
+    return s, db, build_index(db)
+
+
+def _own_query(db, frame: int, scaled: bool = True) -> Query:
+    """The database's own window at frame as a query: that window costs only lambda2."""
+    w = db.windows(scaled)
+    return Query(window=w.vectors[frame].copy(), frequency=float(db.frequency[frame]),
+                 frames=float(w.frames[frame]), scaled=scaled)
+
+
+def _touched(m) -> np.ndarray:
+    """The frames a match's playback interpolates, and the one after it."""
+    f = np.asarray(m.frames)
+    return np.unique(np.concatenate([np.floor(f), np.ceil(f), [np.ceil(f[-1] + m.rate)]]))
+
+
+def test_a_database_without_controls_answers_as_before_to_the_bit(synth):
+    """Controls that change nothing (tags, but no bias, range or filter) leave the index's
+    codes and every answer bit-identical to a database built without controls."""
+    import faiss
+
+    s, db, index = synth
+    ctl = _controls(s.phase.size, bias=False, ranges=False, continuing_bias=0.0)
+    tagged = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths,
+                            s.fps, controls=ctl)
+    other = build_index(tagged)
+    for name, mi in index.modes.items():
+        mj = other.modes[name]
+        assert not mj.bias_axis and mj.mean.size == mi.mean.size
+        for lst in range(0, mi.ivf.nlist, 7):
+            n = mi.ivf.invlists.list_size(lst)
+            assert n == mj.ivf.invlists.list_size(lst)
+            codes = [faiss.rev_swig_ptr(m.ivf.invlists.get_codes(lst), n * m.ivf.code_size)
+                     for m in (mi, mj)]
+            assert np.array_equal(*codes), (name, lst)
+    for scaled in (True, False):
+        queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0,
+                                           scaled=scaled, seed=51)
+        for pp in (poses, None):
+            for policy in (EXACT, None):
+                a, b = search(index, queries, pp, policy), search(other, queries, pp, policy)
+                assert [(m.frame, m.cost, m.phase_cost, m.pose_cost) for m in a] == [
+                    (m.frame, m.cost, m.phase_cost, m.pose_cost) for m in b]
+                assert all(m.bias_cost == 0.0 and not m.continued for m in b)
+
+
+def test_blocked_frames_never_start_a_segment_but_are_played_through(synth_controls):
+    s, db, index = synth_controls
+    blocked = np.arange(BLOCKED.start, BLOCKED.stop)
+    inside = _own_query(db, 1300)  # a blocked window: without the block, its own answer
+    for m in (oracle_search(db, inside), search_one(index, inside, None, EXACT),
+              search_one(index, inside)):
+        assert m.frame not in blocked
+    before = next(k for k in range(BLOCKED.start - 1, 0, -1)
+                  if db.cycle.valid[k] and db.controls.bias[k] == 0
+                  and k + db.cycle.frames[k] > BLOCKED.start + 2)
+    q = _own_query(db, before)
+    for m in (oracle_search(db, q), search_one(index, q, None, EXACT), search_one(index, q)):
+        assert m.frame == before and np.isin(_touched(m), blocked).any()  # played through
+    assert index.modes["cycle"].ivf.ntotal == int(db.starts(True).sum())
+    assert not db.starts(True)[blocked].any() and db.cycle.valid[blocked].any()
+
+
+def test_excluded_frames_are_never_started_nor_played(synth_controls):
+    s, db, index = synth_controls
+    excluded = np.arange(EXCLUDED.start, EXCLUDED.stop)
+    for scaled in (True, False):
+        w = db.windows(scaled)
+        k = np.arange(w.valid.size)
+        covers = (k <= EXCLUDED.stop - 1) & (np.ceil(k + w.frames) >= EXCLUDED.start)
+        assert not w.valid[covers].any()
+        queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0,
+                                           scaled=scaled, seed=53)
+        queries += [_own_query(db, f, scaled) for f in (2990, 3100, 3299)]
+        for m in search(index, queries, None, EXACT) + search(index, queries):
+            assert not np.isin(_touched(m), excluded).any(), m.frame
+
+
+def test_a_negative_bias_wins_a_near_tie(synth):
+    """A query's best window and the best of another stretch of motion (over a second
+    away), a near tie: a bias on the runner-up below minus the gap makes it the answer of
+    the oracle and the index alike; above, it does not."""
+    s, db, _ = synth
+    q = synthetic_queries(s.amplitude, s.frequency, s.pose, 10, fps=30.0, seed=57)[0][2:3]
+    ranked = top_k(db, q[0], None, 40)
+    first = ranked[0]
+    second = next(m for m in ranked if abs(m.frame - first.frame) > 60)
+    gap = second.cost - first.cost
+    assert 0 < gap < 0.02 * first.cost  # a near tie
+    for factor, winner in ((-1.5, second.frame), (-0.5, first.frame)):
+        ctl = FrameControls.none(s.phase.size)
+        ctl.bias[second.frame] = factor * gap
+        ctl = FrameControls((), ctl.tags, ctl.bias, ctl.blocked, ctl.excluded)
+        biased = build_database(s.manifold, s.frequency, s.pose, s.clip_starts,
+                                s.clip_lengths, s.fps, controls=ctl)
+        index = build_index(biased)
+        assert index.modes["cycle"].bias_axis and index.modes["cycle"].bias_min < 0
+        for m in (oracle_search(biased, q[0]), search_one(index, q[0], None, EXACT),
+                  search_one(index, q[0]), top_k(biased, q[0], None, 1)[0]):
+            assert m.frame == winner
+            assert m.bias_cost == (factor * gap if winner == second.frame else 0.0)
+            assert m.cost == pytest.approx(m.phase_cost + m.speed_cost + m.pose_cost
+                                           + m.frequency_cost + m.bias_cost, rel=1e-12)
+
+
+def test_required_and_excluded_tags_are_respected(synth_controls):
+    s, db, index = synth_controls
+    tags = db.controls.tags
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0, seed=59)
+    plain = search(index, queries, poses)
+    for tag_filter, passes in ((WALK, lambda t: t & 1), (NOT_WALK, lambda t: not t & 1),
+                               (BOTH, lambda t: t & 3 == 3)):
+        filters = [tag_filter] * len(queries)
+        for policy in (EXACT, None):
+            got = search(index, queries, poses, policy, filters=filters)
+            assert all(passes(int(tags[m.frame])) for m in got)
+        assert sum(a.frame != b.frame for a, b in zip(plain, got)) >= 10  # the filter matters
+        assert all(passes(int(tags[m.frame])) for m in top_k(db, queries[0], poses[0], 10,
+                                                            tag_filter=tag_filter))
+    assert search(index, queries[:5], poses[:5], filters=[TagFilter()] * 5)[0].frame == \
+        plain[0].frame  # an empty filter is no filter
+
+
+def test_a_filter_that_leaves_nothing_raises_no_candidate_naming_it(synth_controls):
+    s, db, index = synth_controls
+    q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=61)
+    never = TagFilter(frozenset({"walk"}), frozenset({"walk"}))
+    for call in (lambda: search(index, q, poses, filters=[never]),
+                 lambda: search(index, q, poses, EXACT, filters=[never]),
+                 lambda: oracle_search(db, q[0], poses[0], tag_filter=never),
+                 lambda: top_k(db, q[0], poses[0], 3, tag_filter=never)):
+        with pytest.raises(NoCandidate, match=r"tag filter \(required walk; excluded walk\)"):
+            call()
+    assert issubclass(NoCandidate, ValueError)
+    with pytest.raises(ValueError, match="unknown tag 'run'.*walk, left"):
+        search(index, q, poses, filters=[TagFilter(frozenset({"run"}))])
+    with pytest.raises(ValueError, match="1 queries but 2 filters"):
+        search(index, q, poses, filters=[None, None])
+
+
+def test_the_continuing_bias_keeps_a_stream_on_its_segment_within_c(synth_controls):
+    """Every answer but the continuing frame's pays c = 0.3: a continuing frame within c of
+    the best is kept (even when blocked), one beyond c is not, and the best then pays c."""
+    s, db, index = synth_controls
+    c = db.controls.continuing_bias
+    q = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=71)[0][0]
+    ranked = top_k(db, q, None, db.frequency.size)
+    best = ranked[0]
+    near = next(m for m in ranked[1:] if 0.2 * c < m.cost - best.cost < 0.8 * c)
+    far = next(m for m in ranked[1:] if m.cost - best.cost > 1.2 * c)
+    blocked = next(f for f in range(BLOCKED.start, BLOCKED.stop) if db.cycle.valid[f])
+    on_blocked = _own_query(db, blocked)  # the blocked window's own: it is the optimum
+    for query, frame in ((q, near.frame), (q, far.frame), (q, blocked),
+                         (q, EXCLUDED.start + 10), (on_blocked, blocked)):
+        own = oracle_search(db, query, continuing=frame, screen=False)
+        answers = [oracle_search(db, query, continuing=frame),
+                   top_k(db, query, None, 1, continuing=frame)[0]]
+        for policy in (EXACT, None):
+            answers += search(index, [query], None, policy, continuing=[frame])
+        for m in answers:
+            assert (m.frame, m.cost, m.continued) == (own.frame, own.cost, own.continued)
+    kept = oracle_search(db, q, continuing=near.frame)
+    assert kept.frame == near.frame and kept.continued and kept.cost == near.cost
+    left = oracle_search(db, q, continuing=far.frame)
+    assert left.frame == best.frame and not left.continued
+    assert left.cost == best.cost + c and left.bias_cost == best.bias_cost + c
+    assert db.layout(True).breakdown(left)["bias"] == left.bias_cost
+    assert oracle_search(db, on_blocked).frame != blocked  # a blocked frame never starts...
+    assert oracle_search(db, on_blocked, continuing=blocked).continued  # ...but continues
+    assert oracle_search(db, q, continuing=EXCLUDED.start + 10).frame == best.frame
+    assert oracle_search(db, q, continuing=best.frame).continued  # the best continues anyway
+    with pytest.raises(ValueError, match="continuing frame"):
+        search(index, [q], continuing=[db.frequency.size])
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+@pytest.mark.parametrize("posed", [True, False])
+@pytest.mark.parametrize(("exact", "seed"), [(True, 63), (False, 67)], ids=["exact", "server"])
+def test_with_controls_the_index_answers_the_oracles_optimum(synth_controls, scaled, posed,
+                                                             exact, seed):
+    """Biases, blocked and excluded frames, tag filters and continuing frames: the exact
+    policy always answers the oracle's optimum, the server's on >= 99% of queries."""
+    s, db, index = synth_controls
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
+                                       scaled=scaled, seed=seed)
+    rng = np.random.default_rng(seed)
+    filters = [(None, WALK, NOT_WALK, BOTH)[i % 4] for i in range(len(queries))]
+    continuing = [int(rng.integers(db.frequency.size)) if i % 3 == 0 else None
+                  for i in range(len(queries))]
+    pp = list(poses) if posed else None
+    report = agreement(index, queries, pp, EXACT if exact else None, filters=filters,
+                       continuing=continuing)
+    assert report["agreement"] == 1.0 if exact else report["agreement"] >= 0.99
+    assert report["worst_excess"] <= (1e-9 if exact else 0.01)
+    if exact:
+        got = search(index, queries, pp, EXACT, filters=filters, continuing=continuing)
+        for q, p, f, c, m in zip(queries, pp or [None] * len(queries), filters, continuing, got):
+            want = oracle_search(db, q, p, tag_filter=f, continuing=c)
+            assert (m.frame, m.cost, m.continued) == (want.frame, want.cost, want.continued)
+
+
+def test_a_filters_lists_count_only_its_ids(synth_controls):
+    """The first round's counts: a filter's subset counts, per list, its ids below any id
+    as a count over the keys of its members does."""
+    _, db, index = synth_controls
+    rng = np.random.default_rng(7)
+    for name in ("cycle", "fixed_pose"):
+        mi = index.modes[name]
+        ids = mi.subset(WALK, db.controls)
+        n, lists = mi.frame.size, np.arange(mi.ivf.nlist)
+        member = (db.controls.tags[mi.frame] & 1).astype(bool)
+        keys = mi.keys[member[mi.keys % n]]
+        assert ids.total == member.sum() and ids.total < n
+        assert np.array_equal(ids.sizes, np.bincount(keys // n, minlength=mi.ivf.nlist))
+        assert mi.subset(WALK, db.controls) is ids  # cached
+        if mi.scaled:
+            for x in [0, 1, n - 1, n, ids.cell, ids.cell + 1, *rng.integers(0, n, 20)]:
+                want = keys.searchsorted(lists * n + x) - keys.searchsorted(lists * n)
+                assert np.array_equal(ids.count_below(int(x), lists), want), (name, x)
+                assert ids.in_range(0, int(x)) == member[:x].sum()
+
+
+def test_controls_are_saved_and_an_index_without_them_loads_with_none(synth, synth_controls,
+                                                                       tmp_path):
+    s, db, index = synth_controls
+    files = index_save(index, tmp_path / "ctl")
+    assert "controls_bias.npy" in files
+    loaded = index_load(tmp_path / "ctl", mmap=True)
+    ctl = loaded.database.controls
+    assert ctl.tag_names == ("walk", "left") and ctl.continuing_bias == 0.3
+    assert np.array_equal(ctl.bias, db.controls.bias)
+    assert np.array_equal(ctl.excluded, db.controls.excluded)
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 20, fps=30.0, seed=69)
+    filters, cont = [WALK, None] * 10, [None, 400] * 10
+    for policy in (EXACT, None):
+        a = search(index, queries, poses, policy, filters=filters, continuing=cont)
+        b = search(loaded, queries, poses, policy, filters=filters, continuing=cont)
+        assert [(m.frame, m.cost) for m in a] == [(m.frame, m.cost) for m in b]
+    plain = index_save(synth[2], tmp_path / "plain")
+    assert not any(f.startswith("controls") for f in plain)
+    assert index_load(tmp_path / "plain").database.controls.is_none()
