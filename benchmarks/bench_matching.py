@@ -180,7 +180,7 @@ def filtered_times(index, db, source, pose, query_fps, config, policy, args) -> 
     walk = TagFilter(required={"walk"})
     print(f"\n{args.queries} queries per mode, one thread; times in ms (search, exact="
           f"{args.exact}); half the frames tagged walk "
-          f"({'runs of %g s' % args.tag_seconds if args.tag_seconds > 0 else 'at random'})")
+          f"({f'runs of {args.tag_seconds:g} s' if args.tag_seconds > 0 else 'at random'})")
     print(f"{'mode':12s} {'plain med':>9s} {'p99':>7s} {'walk med':>9s} {'p99':>7s} "
           f"{'ratio':>6s} {'agree':>7s} {'worst excess':>12s} {'first walk':>10s}")
     for scaled in (True, False):

@@ -16,6 +16,7 @@ from phasematch.matching import (
     MatchConfig,
     ModePolicy,
     NoCandidate,
+    Query,
     QuerySource,
     SearchPolicy,
     TagFilter,
@@ -37,7 +38,6 @@ from phasematch.matching import (
     search,
     top_k,
 )
-from phasematch.matching.windows import Query
 from phasematch.matching.bounds import index_rows, index_vectors
 from phasematch.matching.cost import cost_rows
 from phasematch.matching.probe import query_searches
@@ -821,7 +821,7 @@ def test_a_database_without_controls_answers_as_before_to_the_bit(synth):
     codes and every answer bit-identical to a database built without controls."""
     import faiss
 
-    s, db, index = synth
+    s, _, index = synth
     ctl = _controls(s.phase.size, bias=False, ranges=False, continuing_bias=0.0)
     tagged = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths,
                             s.fps, controls=ctl)
@@ -847,7 +847,7 @@ def test_a_database_without_controls_answers_as_before_to_the_bit(synth):
 
 
 def test_blocked_frames_never_start_a_segment_but_are_played_through(synth_controls):
-    s, db, index = synth_controls
+    _, db, index = synth_controls
     blocked = np.arange(BLOCKED.start, BLOCKED.stop)
     inside = _own_query(db, 1300)  # a blocked window: without the block, its own answer
     for m in (oracle_search(db, inside), search_one(index, inside, None, EXACT),
@@ -871,8 +871,8 @@ def test_excluded_frames_are_never_started_nor_played(synth_controls):
         k = np.arange(w.valid.size)
         covers = (k <= EXCLUDED.stop - 1) & (np.ceil(k + w.frames) >= EXCLUDED.start)
         assert not w.valid[covers].any()
-        queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0,
-                                           scaled=scaled, seed=53)
+        queries = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0,
+                                    scaled=scaled, seed=53)[0]
         queries += [_own_query(db, f, scaled) for f in (2990, 3100, 3299)]
         for m in search(index, queries, None, EXACT) + search(index, queries):
             assert not np.isin(_touched(m), excluded).any(), m.frame
@@ -890,15 +890,19 @@ def test_a_negative_bias_wins_a_near_tie(synth):
     gap = second.cost - first.cost
     assert 0 < gap < 0.02 * first.cost  # a near tie
     for factor, winner in ((-1.5, second.frame), (-0.5, first.frame)):
-        ctl = FrameControls.none(s.phase.size)
-        ctl.bias[second.frame] = factor * gap
-        ctl = FrameControls((), ctl.tags, ctl.bias, ctl.blocked, ctl.excluded)
+        bias = np.zeros(s.phase.size)
+        bias[second.frame] = factor * gap
+        none = FrameControls.none(s.phase.size)
         biased = build_database(s.manifold, s.frequency, s.pose, s.clip_starts,
-                                s.clip_lengths, s.fps, controls=ctl)
-        index = build_index(biased)
-        assert index.modes["cycle"].bias_axis and index.modes["cycle"].bias_min < 0
-        for m in (oracle_search(biased, q[0]), search_one(index, q[0], None, EXACT),
-                  search_one(index, q[0]), top_k(biased, q[0], None, 1)[0]):
+                                s.clip_lengths, s.fps, controls=FrameControls(
+                                    (), none.tags, bias, none.blocked, none.excluded))
+        answers = [oracle_search(biased, q[0]), oracle_search(biased, q[0], screen=False),
+                   top_k(biased, q[0], None, 1)[0]]
+        if winner == second.frame:  # (one index: the build is the test's time)
+            index = build_index(biased)
+            assert index.modes["cycle"].bias_axis and index.modes["cycle"].bias_min < 0
+            answers += [search_one(index, q[0], None, EXACT), search_one(index, q[0])]
+        for m in answers:
             assert m.frame == winner
             assert m.bias_cost == (factor * gap if winner == second.frame else 0.0)
             assert m.cost == pytest.approx(m.phase_cost + m.speed_cost + m.pose_cost
