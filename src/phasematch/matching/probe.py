@@ -102,13 +102,15 @@ class QuerySearch:
         self.best = (np.inf, -1, 0.0, 0.0, 0.0, 0.0)
         self.candidates = self.probed = 0
 
-    def probe_cap(self, max_probe: int) -> int:
-        """The policy's cap on lists probed, in lists' worth of eligible windows as its
-        nprobe: under a tag filter that keeps a share p of the ids, max_probe / p lists."""
+    def lists_for(self, count: int) -> int:
+        """A policy's number of lists (max_probe) in lists' worth of eligible windows, as its
+        nprobe: under a tag filter that keeps a share p of the ids, count / p lists (at most
+        all), so that a filtered search may read as many eligible windows (without it, the
+        exact policy fell back to the oracle on 1 in 12 queries keeping half the frames)."""
         ids, mi = self.ids, self.mi
         if ids is mi.all_ids or ids.total == 0:
-            return max_probe
-        return min(mi.ivf.nlist, -(-max_probe * mi.frame.size // ids.total))
+            return count
+        return min(mi.ivf.nlist, -(-count * mi.frame.size // ids.total))
 
     def params(self, width: int) -> faiss.SearchParametersIVF:
         return self.mi.search_params(width, self.lo, self.hi, self.ids)

@@ -121,6 +121,10 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
         mp = policy.mode(*mode)
         near, nprobe, max_probe, k, by_bound, walk = (mp.near, mp.nprobe, mp.max_probe, mp.k,
                                                       mp.by_bound, mp.walk)
+        # near and by_bound choose lists by where they lie, whatever a tag filter keeps of
+        # them (counted in its windows instead, a filter keeping half the synthetic dog read
+        # 1.4-1.5 times as long, for one more optimal answer in 400); nprobe and max_probe
+        # count its windows
         width = min(mi.ivf.nlist, max(near, nprobe))
         live, lists, firsts = [], [], []
         for j, s in enumerate(searches):
@@ -134,7 +138,7 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
                 out[members[j]] = oracle_search(index.database, s.query, s.start_pose,
                                                 index.config, tag_filter=filters[members[j]])
                 continue
-            first = _first_round(s, count, nprobe, s.probe_cap(max_probe))
+            first = _first_round(s, count, nprobe, s.lists_for(max_probe))
             if by_bound > 0 and not mi.scaled:
                 extra = s.lists_eligible(mi.bound_lists(*dist, cand[:first], by_bound))[0]
                 cand, first = _probe_next(cand, first, extra, mi.ivf.nlist), first + extra.size
@@ -162,7 +166,7 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
             bounded, rounds, k_used = True, 1, k
             if s.best[0] > rests[n]:  # far from the data: more rounds, from here
                 bounded, rounds, k_used = s.run(lists[n], firsts[n], k, policy.k_max,
-                                                s.probe_cap(max_probe), policy.max_rounds,
+                                                s.lists_for(max_probe), policy.max_rounds,
                                                 first_rest=rests[n])
             fallback = not bounded and policy.oracle_fallback
             if traces is not None:
@@ -188,7 +192,7 @@ def _search_exact(index: MatchIndex, query: Query, start_pose, tag_filter: TagFi
     if lists.size == 0:
         return widened_search(index.database, query, start_pose, index.config,
                               tag_filter=tag_filter)
-    max_probe = found.probe_cap(mp.max_probe)
+    max_probe = found.lists_for(mp.max_probe)
     first = _first_round(found, count, mp.nprobe, max_probe)
     bounded, rounds, k = found.run(lists, first, mp.k, policy.k_max, max_probe,
                                    policy.max_rounds)
