@@ -766,6 +766,7 @@ def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth
     m = oracle_search(db, q[0], poses[0])
     costs = db.layout(True).breakdown(m)
     assert costs["speed"] > 0 and costs["total"] == m.cost
+    assert "bias" not in costs  # (reported where a database has biases)
     m.speed_cost += 1.0
     with pytest.raises(ValueError, match="do not add up"):
         db.layout(True).breakdown(m)

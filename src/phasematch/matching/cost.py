@@ -150,7 +150,8 @@ class MatchDatabase:
                 self.windows(scaled).vectors.shape[1], self.pose.shape[1],
                 speed_weight=self.window_config.speed_weight, lambda_pose=config.lambda_pose,
                 lambda_frequency=config.lambda_frequency,
-                bias_coordinate=self.controls.bias_varies())
+                bias_coordinate=self.controls.bias_varies(),
+                biased=self.controls.biased() or self.controls.continuing_bias > 0)
         return found
 
     def norms(self, name: str, chunk: int = 65_536) -> np.ndarray:

@@ -29,6 +29,7 @@ class CostTerm:
     name: str  # as in Match (<name>_cost) and the answers' cost breakdown
     size: int  # coordinates: of a window (phase, speed), J (pose), x (bias); frequency: a ratio
     weight: float  # lambda: the factor on the term's squared distance (frequency: the ratio)
+    reported: bool = True  # in the answers' breakdown (the bias: only where a database has one)
 
 
 @dataclass(frozen=True)
@@ -37,10 +38,13 @@ class CostLayout:
 
     @classmethod
     def of(cls, window_size: int, pose_size: int, *, speed_weight: float, lambda_pose: float,
-           lambda_frequency: float, bias_coordinate: bool = False) -> CostLayout:
+           lambda_frequency: float, bias_coordinate: bool = False,
+           biased: bool = False) -> CostLayout:
         """The layout of a database whose windows have window_size coordinates (the last the
         speed's when speed_weight > 0) and whose poses J have pose_size; bias_coordinate:
-        its biases differ between frames (the index's x then ends with sqrt(b_k - b_min))."""
+        its biases differ between frames (the index's x then ends with sqrt(b_k - b_min));
+        biased: it has a bias or a continuing bias (the breakdown reports the bias term:
+        answers of a database without controls keep the keys they had)."""
         speed = 1 if speed_weight > 0 else 0
         if window_size - speed < 1 or pose_size < 1:
             raise ValueError(f"a cost layout needs phase and pose coordinates, got a window of "
@@ -49,7 +53,7 @@ class CostLayout:
                     CostTerm("speed", speed, float(speed_weight)),
                     CostTerm("pose", pose_size, float(lambda_pose)),
                     CostTerm("frequency", 1, float(lambda_frequency)),
-                    CostTerm("bias", int(bias_coordinate), 1.0)))
+                    CostTerm("bias", int(bias_coordinate), 1.0, reported=biased)))
 
     def term(self, name: str) -> CostTerm:
         return next(t for t in self.terms if t.name == name)
@@ -70,9 +74,9 @@ class CostLayout:
         return float(np.sqrt(self.term("pose").weight))
 
     def breakdown(self, match) -> dict[str, float]:
-        """A Match's cost by term, and the total, which must be their sum."""
+        """A Match's cost by reported term, and the total, which must be the sum of all."""
         out = {t.name: float(getattr(match, f"{t.name}_cost")) for t in self.terms}
         total = float(match.cost)
         if abs(sum(out.values()) - total) > 1e-9 * max(1.0, abs(total)):
             raise ValueError(f"the cost terms {out} do not add up to the total {total}")
-        return {"total": total, **out}
+        return {"total": total, **{t.name: out[t.name] for t in self.terms if t.reported}}
