@@ -150,10 +150,8 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
     # -- end of the annotation hook
     db = build_database(emb["manifold"], emb["frequency"], arr.poses, arr.clip_starts,
                         arr.clip_lengths, arr.fps, window_config,
-                        speed=arr.body_speed() if window_config.speed_weight > 0 else None)
-    # LEAD: once the `filters` branch's build_database(..., controls=) is merged, pass
-    # `controls=controls` in the call above (issue 27); until then the controls reach
-    # clips.json's tags only.
+                        speed=arr.body_speed() if window_config.speed_weight > 0 else None,
+                        controls=controls)
     index = build_index(db, match_config)
     calibrated = ""
     if calibration_queries > 0:

@@ -16,7 +16,7 @@ order they build on each other:
 
 from .build import build_index
 from .calibrate import QuerySource, agreement, calibrate, sample_queries
-from .controls import MAX_TAGS, FrameControls, NoCandidate, TagFilter
+from .controls import MAX_TAGS, FrameControls, NoCandidate, TagFilter, UnknownTag
 from .cost import (
     Match,
     MatchConfig,
@@ -56,6 +56,7 @@ __all__ = [
     "ModeIndex",
     "ModePolicy",
     "NoCandidate",
+    "UnknownTag",
     "Query",
     "QuerySource",
     "SearchPolicy",

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["MAX_TAGS", "FrameControls", "NoCandidate", "TagFilter"]
+__all__ = ["MAX_TAGS", "FrameControls", "NoCandidate", "TagFilter", "UnknownTag"]
 
 MAX_TAGS = 64  # tags are bits of one uint64 per frame
 
@@ -93,12 +93,12 @@ class FrameControls:
         return self._biased
 
     def mask(self, names) -> np.uint64:
-        """The bits of tag names (ValueError naming one the database does not have)."""
+        """The bits of tag names (UnknownTag naming one the database does not have)."""
         bits = 0
         for name in names:
             if name not in self.tag_names:
                 known = ", ".join(self.tag_names) or "none"
-                raise ValueError(f"unknown tag {name!r} (this database's tags: {known})")
+                raise UnknownTag(f"unknown tag {name!r} (this database's tags: {known})")
             bits |= 1 << self.tag_names.index(name)
         return np.uint64(bits)
 
@@ -145,6 +145,10 @@ class TagFilter:
         need, avoid = controls.mask(sorted(self.required)), controls.mask(sorted(self.excluded))
         tags = controls.tags
         return ((tags & need) == need) & ((tags & avoid) == 0)
+
+
+class UnknownTag(ValueError):
+    """A request names a tag its database does not have."""
 
 
 class NoCandidate(ValueError):

@@ -1,26 +1,34 @@
-"""A loaded bundle that embeds pose windows and matches them: the runtime core.
-
-Used by the server, the in-process replay and evaluation; numpy, onnxruntime and
-faiss only (never torch). The server wraps `Engine.match` in HTTP; nothing here
-knows about HTTP.
-"""
+"""The Engine: a loaded bundle that embeds pose windows and answers what to play."""
 
 from __future__ import annotations
 
 import json
-import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from phasematch.bundle import BundleError, load_array, read_manifest, verify_files
+from phasematch.engine.types import (
+    Character,
+    Clip,
+    Database,
+    Embedding,
+    MatchAnswer,
+    MatchRequest,
+    MatchRequestError,
+    Result,
+    frames_needed,
+    resample_positions,
+)
 from phasematch.matching import (
     Match,
     MatchConfig,
-    MatchIndex,
+    NoCandidate,
     Query,
+    TagFilter,
+    UnknownTag,
     index_load,
     query_from_embedding,
     query_from_sequence,
@@ -28,144 +36,10 @@ from phasematch.matching import (
     top_k,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
-from phasematch.motion.features import WindowVelocities, body_speed
+from phasematch.motion.features import body_speed
 from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
-
-
-def frames_needed(window: int, character_fps: float, fps: float) -> int:
-    """The fewest frames at ``fps`` that span a character's window of ``window`` frames at
-    its own rate (one second)."""
-    return int(np.ceil((window - 1) * fps / character_fps)) + 1
-
-
-class MatchRequestError(ValueError):
-    """A request the engine cannot answer; `code` is a short machine-readable reason."""
-
-    def __init__(self, code: str, detail: str):
-        super().__init__(detail)
-        self.code = code
-        self.detail = detail
-
-
-@dataclass
-class Embedding:
-    phase: float  # cycles at the window's pivot (centre) frame
-    frequency: float  # Hz
-    amplitude: np.ndarray  # (L, 2)
-    code: int
-    manifold: np.ndarray  # (L,) P at the pivot
-    phase_now: float  # advanced to the window's last frame
-    speed: float = 0.0  # log(1 + mean root speed over the window in leg lengths per second)
-
-
-@dataclass
-class Character:
-    name: str
-    fps: float
-    window: int  # T frames
-    skeleton: Skeleton
-    info: SkeletonInfo
-    encoder: object  # runtime.sessions.OnnxEncoder
-    avgpose: object
-    pose_norm: Normalizer
-    leg: float = 1.0  # leg length (units): the body size speeds are measured in
-    # motion.features.WindowVelocities by tail length (a window and up to two more frames)
-    velocities: dict[int, WindowVelocities] = field(default_factory=dict, repr=False)
-
-    def window_velocities(self, n_frames: int) -> WindowVelocities:
-        found = self.velocities.get(n_frames)
-        if found is None:
-            found = self.velocities[n_frames] = WindowVelocities(
-                self.info, self.skeleton.parents, self.skeleton.n_joints, self.fps, n_frames,
-                self.window)
-        return found
-
-
-@dataclass
-class Clip:
-    name: str
-    start: int
-    frames: int
-    fps: float
-    mirrored: bool
-    labels: dict
-
-
-@dataclass
-class Database:
-    name: str
-    index: MatchIndex
-    clips: list[Clip]
-    clip_starts: np.ndarray
-    embedding: dict[str, np.ndarray]
-    rotations: np.ndarray  # (F, J, 4) float32, memory-mapped
-    translations: np.ndarray  # (F, J, 3) float32, memory-mapped
-    root_speed: np.ndarray  # (F,)
-    body_speed: np.ndarray  # (F,) motion.features.body_speed of every frame
-
-    @property
-    def fps(self) -> float:
-        return self.index.database.fps
-
-    def locate(self, frame: float) -> tuple[int, float]:
-        """Global database frame -> (clip index, frame within the clip)."""
-        c = int(self.clip_starts.searchsorted(math.floor(frame), side="right")) - 1
-        return c, float(frame - self.clip_starts[c])
-
-    def global_frame(self, clip: int, frame: float) -> float:
-        if not 0 <= clip < len(self.clips):
-            raise MatchRequestError("unknown_clip", f"clip index {clip} is outside 0..{len(self.clips) - 1}")
-        if not 0 <= frame < self.clips[clip].frames:
-            raise MatchRequestError("bad_frame", f"frame {frame} is outside clip "
-                                    f"{self.clips[clip].name!r} (0..{self.clips[clip].frames - 1})")
-        return self.clip_starts[clip] + frame
-
-
-@dataclass
-class Result:
-    clip: str
-    clip_index: int
-    frame: float  # first database frame, within the clip
-    frames: np.ndarray  # fractional frames within the clip, one per output frame
-    playback_rate: float
-    cost: dict[str, float]
-    next_frame: float  # within the clip: where the following segment continues
-    # no window was within the frequency-ratio cap: the least-cost window of all, whose
-    # max(f_query / f_target, f_target / f_query) is widened_ratio (matching.widened_search)
-    widened: bool = False
-    widened_ratio: float | None = None
-
-
-@dataclass
-class MatchAnswer:
-    results: list[Result]
-    query: dict
-    scaled: bool
-    pose_used: bool
-    timings: dict = field(default_factory=dict)
-
-
-@dataclass
-class MatchRequest:
-    """One window to answer (Engine.answer_many)."""
-
-    character: str
-    database: str
-    tail: np.ndarray  # Engine.window_tail of its positions
-    start: tuple[int, float] | None  # (clip, frame) the stream continues from; None: new
-    k: int = 1
-    frequency_scaling: bool = True
-
-
-def _grouped(items: list, key) -> dict:
-    """Indices of items (None: skipped) by key(item), in order."""
-    groups: dict = {}
-    for i, item in enumerate(items):
-        if item is not None:
-            groups.setdefault(key(item), []).append(i)
-    return groups
 
 
 class Engine:
@@ -205,7 +79,8 @@ class Engine:
         try:
             clips_raw = json.loads((root / "clips.json").read_text())
             clips = [Clip(c["name"], int(c["start"]), int(c["frames"]), float(c["fps"]),
-                          bool(c["mirrored"]), dict(c["labels"])) for c in clips_raw]
+                          bool(c["mirrored"]), dict(c["labels"]), tuple(c.get("tags", ())))
+                     for c in clips_raw]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise BundleError(f"{root / 'clips.json'}: unreadable clip table ({exc})") from None
         if sum(c.frames for c in clips) != n:
@@ -319,28 +194,73 @@ class Engine:
                                                        + db.clips[start[0]].frames - 1))])
 
     def match_many(self, db: Database, queries: list[Query], starts: list, ks: list[int], *,
-                   fallback: bool = True) -> list[list[Result]]:
+                   fallback: bool = True, filters: list[TagFilter | None] | None = None
+                   ) -> list[list[Result]]:
         """The one match path (the server's rounds, replay, evaluation): each query with the
-        start it continues from (None: a new stream) and how many results it wants.  k == 1
-        through the index with the bundle's calibrated policy, all together (search);
-        fallback=False, the server's latency bound, never asks the brute-force oracle (its
-        answer may then be a near-optimum: calibration measured how often, in
-        matching.json).  k > 1 by brute force (top_k, for inspection)."""
+        start it continues from (None: a new stream; the window starting there is the one
+        that continues the segment, spared the continuing bias), how many results it wants
+        and its tag filter.  k == 1 through the index with the bundle's calibrated policy,
+        all together (search); fallback=False, the server's latency bound, never asks the
+        brute-force oracle (its answer may then be a near-optimum: calibration measured how
+        often, in matching.json).  k > 1 by brute force (top_k, for inspection).  Raises
+        MatchRequestError for an unknown tag or a filter that leaves no candidate."""
         poses = [self.start_pose(db, s) for s in starts]
+        continuing = [None if s is None else self.start_frame(db, s) for s in starts]
+        filters = [None] * len(queries) if filters is None else filters
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
-        if single:
-            policy = db.index.policy if fallback else replace(db.index.policy,
-                                                              oracle_fallback=False)
-            found = search(db.index, [queries[i] for i in single], [poses[i] for i in single],
-                           policy)
-            for i, m in zip(single, found):
-                out[i] = [self._result(db, m)] if m is not None else []
-        for i, k in enumerate(ks):
-            if k != 1:
-                out[i] = [self._result(db, m) for m in top_k(db.index.database, queries[i],
-                                                              poses[i], k, db.index.config)]
+        try:
+            if single:
+                policy = db.index.policy if fallback else replace(db.index.policy,
+                                                                  oracle_fallback=False)
+                found = search(db.index, [queries[i] for i in single],
+                               [poses[i] for i in single], policy,
+                               filters=[filters[i] for i in single],
+                               continuing=[continuing[i] for i in single])
+                for i, m in zip(single, found):
+                    out[i] = [self._result(db, m)] if m is not None else []
+            for i, k in enumerate(ks):
+                if k != 1:
+                    out[i] = [self._result(db, m) for m in top_k(
+                        db.index.database, queries[i], poses[i], k, db.index.config,
+                        tag_filter=filters[i], continuing=continuing[i])]
+        except NoCandidate as exc:
+            raise MatchRequestError("no_candidate", f"database {db.name!r}: {exc}") from None
+        except UnknownTag as exc:
+            raise MatchRequestError("unknown_tag", f"database {db.name!r}: {exc}") from None
         return out
+
+    def start_frame(self, db: Database, start: tuple[int, float]) -> int:
+        """The database frame whose window continues the segment playing at start."""
+        g = db.global_frame(int(start[0]), float(start[1]))
+        last = db.clip_starts[start[0]] + db.clips[start[0]].frames - 1
+        return int(min(round(g), last))
+
+    def targets(self, request: MatchRequest) -> tuple[str, ...]:
+        """The databases a request searches: its own, then the others it names (checked).
+        Across databases the costs compare as they are, but for the start pose: a start
+        belongs to its own database, so an answer elsewhere pays the bounded pose term's
+        most (max_pose_cost, leaving the pose) and the continuing bias; with the paper's
+        unbounded pose term a start cannot be weighed against another database."""
+        names = tuple(dict.fromkeys((request.database, *request.databases)))
+        for name in names:
+            self.database(name)
+        if len(names) > 1 and request.start is not None and self.match_config.max_pose_cost is None:
+            raise MatchRequestError("unbounded_pose", "several databases with a start need a "
+                                    "bounded pose term (build --max-pose-cost): a start pose "
+                                    "cannot be compared with another database's poses")
+        return names
+
+    def _elsewhere(self, result: Result, request: MatchRequest) -> Result:
+        """An answer from another database than the start's: it leaves the start pose (the
+        pose term's bound) and does not continue the segment (the continuing bias)."""
+        own = self.databases[request.database].index.database.controls
+        cost = dict(result.cost)
+        extra_pose = float(self.match_config.max_pose_cost) - cost["pose"]
+        cost["pose"] = float(self.match_config.max_pose_cost)
+        cost["bias"] = cost.get("bias", 0.0) + float(own.continuing_bias)
+        cost["total"] += extra_pose + float(own.continuing_bias)
+        return replace(result, cost=cost)
 
     def _result(self, db: Database, m: Match) -> Result:
         clip, local = db.locate(m.frame)
@@ -351,7 +271,9 @@ class Engine:
             cost=db.index.database.layout(True, db.index.config).breakdown(m),
             next_frame=float(m.frame + len(m.frames) * m.rate - start),
             widened=bool(m.widened),
-            widened_ratio=None if m.widened_ratio is None else float(m.widened_ratio))
+            widened_ratio=None if m.widened_ratio is None else float(m.widened_ratio),
+            database=db.name, tags=db.clips[clip].tags, mirrored=db.clips[clip].mirrored,
+            continued=bool(m.continued))
 
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
               start: tuple[int, float] | None = None, frequency_scaling: bool = True,
@@ -397,29 +319,65 @@ class Engine:
                 queries[i] = self.query(requests[i], emb)
             except MatchRequestError as exc:
                 out[i] = exc
-        for database, members in _grouped([requests[i] if i in queries else None
-                                           for i in range(len(requests))],
-                                          lambda r: r.database).items():
-            db = self.databases[database]
+        jobs: dict[str, list[int]] = {}  # target database -> the requests searching it
+        for i in list(queries):
+            try:
+                for name in self.targets(requests[i]):
+                    jobs.setdefault(name, []).append(i)
+            except MatchRequestError as exc:
+                out[i] = exc
+                del queries[i]
+        found: dict[int, list[Result]] = {i: [] for i in queries}
+        errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
+        for name, members in jobs.items():
+            db = self.databases[name]
+            members = [i for i in members if i in queries]  # (not failed in another database)
+            if not members:
+                continue
+            own = [requests[i].database == name for i in members]
             t1 = time.perf_counter()
-            found = self.match_many(db, [queries[i] for i in members],
-                                    [requests[i].start for i in members],
-                                    [requests[i].k for i in members], fallback=fallback)
+            try:
+                results = self.match_many(
+                    db, [queries[i] for i in members],
+                    [requests[i].start if o else None for i, o in zip(members, own)],
+                    [requests[i].k for i in members], fallback=fallback,
+                    filters=[_tag_filter(requests[i]) for i in members])
+            except MatchRequestError:  # some of the round have no candidate here: one by one
+                results = []
+                for i, o in zip(members, own):
+                    try:
+                        results += self.match_many(db, [queries[i]],
+                                                   [requests[i].start if o else None],
+                                                   [requests[i].k], fallback=fallback,
+                                                   filters=[_tag_filter(requests[i])])
+                    except MatchRequestError as exc:  # the request's others may answer
+                        results.append([])
+                        errors[i] = exc
             share = (time.perf_counter() - t1) / len(members)
-            for i, results in zip(members, found):
-                r, emb, query = requests[i], embedded[i], queries[i]
-                timings[i]["search"] = share
-                if not results:
-                    # (no window within the frequency ratio is answered widened: empty only
-                    # when the database has no window that ends inside its clip)
-                    out[i] = MatchRequestError("no_match", f"the database {database!r} has no "
-                                               "window to play in this mode (every clip is "
-                                               "shorter than one)")
-                    continue
-                out[i] = MatchAnswer(results=results, scaled=r.frequency_scaling,
-                                     pose_used=r.start is not None, timings=timings[i],
-                                     query={"phase": emb.phase_now, "frequency": query.frequency,
-                                            "code": emb.code, "cycle_frames": query.frames})
+            for i, o, got in zip(members, own, results):
+                timings[i]["search"] = timings[i].get("search", 0.0) + share
+                if not o and requests[i].start is not None:
+                    got = [self._elsewhere(r, requests[i]) for r in got]
+                found[i] += got
+        for i, results in found.items():
+            r, emb, query = requests[i], embedded[i], queries.get(i)
+            if query is None or isinstance(out[i], Exception):
+                continue
+            if not results and i in errors:
+                out[i] = errors[i]
+                continue
+            if not results:
+                # (no window within the frequency ratio is answered widened: empty only
+                # when the database has no window that ends inside its clip)
+                out[i] = MatchRequestError("no_match", f"the database {r.database!r} has no "
+                                           "window to play in this mode (every clip is "
+                                           "shorter than one)")
+                continue
+            results = sorted(results, key=lambda x: x.cost["total"])[: r.k]
+            out[i] = MatchAnswer(results=results, scaled=r.frequency_scaling,
+                                 pose_used=r.start is not None, timings=timings[i],
+                                 query={"phase": emb.phase_now, "frequency": query.frequency,
+                                        "code": emb.code, "cycle_frames": query.frames})
         return out
 
     def embed_clip_frames(self, character: str, positions: np.ndarray, batch: int = 1024) -> dict:
@@ -445,13 +403,16 @@ class Engine:
                                    scaled=scaled, speed=float(emb["speed"][frame]))
 
 
-def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:
-    """Linear resampling of positions (F, J, 3) to another rate, ending on the last frame."""
-    duration = (len(positions) - 1) / fps
-    n = int(np.floor(duration * target + 1e-9)) + 1
-    t = duration - np.arange(n)[::-1] / target  # aligned so the last sample is "now"
-    u = t * fps
-    lo = np.clip(np.floor(u).astype(int), 0, len(positions) - 1)
-    hi = np.minimum(lo + 1, len(positions) - 1)
-    w = (u - lo)[:, None, None]
-    return positions[lo] * (1 - w) + positions[hi] * w
+def _grouped(items: list, key) -> dict:
+    """Indices of items (None: skipped) by key(item), in order."""
+    groups: dict = {}
+    for i, item in enumerate(items):
+        if item is not None:
+            groups.setdefault(key(item), []).append(i)
+    return groups
+
+
+def _tag_filter(request: MatchRequest) -> TagFilter | None:
+    if not request.tags and not request.exclude_tags:
+        return None
+    return TagFilter(frozenset(request.tags), frozenset(request.exclude_tags))
