@@ -98,30 +98,45 @@ def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *
     """The policy, from ``start`` (the index's), whose every mode meets the target on its
     sample (sample_queries), measured on the server's path; per mode the report has the
     final agreement, worst excess, the steps taken and whether it met.  A mode that has
-    not met after max_steps keeps its last (largest) numbers."""
+    not met after max_steps keeps its last (largest) numbers.
+
+    With a bounded pose term a posed query's answer may be the pose-free search's (plus
+    the bound), so a posed mode that misses grows its pose-free mode too; every mode's
+    agreement is measured again at the end, with the policy as it ended."""
     base = start or index.policy
     policy = replace(base, exact=False, oracle_fallback=False)
-    report = {}
+    bounded = index.config.max_pose_cost is not None
+    optima, steps = {}, {}
     for name in _ORDER:
         queries, poses = samples.get(name, ([], []))
         if not queries:
             continue
         scaled, posed = MODES[name]
-        nlist = index.modes[name].ivf.nlist
-        optima = [oracle_search(index.database, q, p, index.config)
-                  for q, p in zip(queries, poses)]
-        steps = 0
-        while True:
-            result = agreement(index, queries, poses, policy, optima=optima)
-            met = result["agreement"] >= target and result["worst_excess"] <= max_excess
-            mode = policy.mode(scaled, posed)
-            if met or steps >= max_steps or mode.grown(nlist) == mode:
+        optima[name] = [oracle_search(index.database, q, p, index.config)
+                        for q, p in zip(queries, poses)]
+        steps[name] = 0
+        while steps[name] < max_steps:
+            result = agreement(index, queries, poses, policy, optima=optima[name])
+            if result["agreement"] >= target and result["worst_excess"] <= max_excess:
                 break
-            policy = policy.with_mode(scaled, posed, mode.grown(nlist))
-            steps += 1
+            grown = policy
+            for mode_posed in ((True, False) if posed and bounded else (posed,)):
+                mode = grown.mode(scaled, mode_posed)
+                nlist = index.mode(scaled, mode_posed).ivf.nlist
+                grown = grown.with_mode(scaled, mode_posed, mode.grown(nlist))
+            if grown == policy:  # every list read already
+                break
+            policy = grown
+            steps[name] += 1
+    report = {}
+    for name, want in optima.items():
+        queries, poses = samples[name]
+        result = agreement(index, queries, poses, policy, optima=want)
         report[name] = {"queries": result["queries"],
                         "agreement": round(float(result["agreement"]), 4),
                         "worst_excess": round(float(result["worst_excess"]), 6),
-                        "steps": steps, "met": bool(met)}
+                        "steps": steps[name],
+                        "met": bool(result["agreement"] >= target
+                                    and result["worst_excess"] <= max_excess)}
     calibrated = replace(policy, exact=base.exact, oracle_fallback=base.oracle_fallback)
     return calibrated, {"target": target, "max_excess": max_excess, "modes": report}
