@@ -51,7 +51,8 @@ PUBLIC = ["ApiError", "AsyncClient", "AsyncStream", "BadRequest", "CharacterInfo
           "MatchResult", "MatchSegment", "NotReady", "PhasematchError", "ProtocolError", "Query",
           "ServerError", "Stream", "Timeout"]
 PRIVATE = ["phasematch.clients._client", "phasematch.clients._exceptions",
-           "phasematch.clients._models", "phasematch.clients._bodies"]
+           "phasematch.clients._models", "phasematch.clients._bodies",
+           "phasematch.clients._streams"]
 CLI = [sys.executable, "-m", "phasematch.cli"]
 
 

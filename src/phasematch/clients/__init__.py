@@ -15,7 +15,7 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from phasematch.clients._client import AsyncClient, AsyncStream, Client, Stream
+    from phasematch.clients._client import AsyncClient, Client
     from phasematch.clients._exceptions import (
         ApiError,
         BadRequest,
@@ -37,9 +37,11 @@ if TYPE_CHECKING:
         MatchSegment,
         Query,
     )
+    from phasematch.clients._streams import AsyncStream, Stream
 
 _SOURCES = {
-    "phasematch.clients._client": ["AsyncClient", "AsyncStream", "Client", "Stream"],
+    "phasematch.clients._client": ["AsyncClient", "Client"],
+    "phasematch.clients._streams": ["AsyncStream", "Stream"],
     "phasematch.clients._exceptions": ["ApiError", "BadRequest", "ConnectionFailed", "NotReady",
                                        "PhasematchError", "ProtocolError", "ServerError", "Timeout"],
     "phasematch.clients._models": ["CharacterInfo", "Cost", "DatabaseInfo", "Databases",

@@ -45,10 +45,18 @@ def as_positions(positions) -> np.ndarray:
 
 def match_options(*, character: str, database: str, fps: float, joints=None,
                   continuation: str | None = None, start: tuple[int | str, float] | None = None,
-                  frequency_scaling: bool = True, k: int = 1) -> dict:
-    """The fields of a match request but the positions (None-valued ones left out)."""
+                  frequency_scaling: bool = True, k: int = 1, tags=(), exclude_tags=(),
+                  databases=()) -> dict:
+    """The fields of a match request but the positions (None-valued and empty ones left
+    out)."""
     opts = {"character": character, "database": database, "fps": float(fps),
             "frequency_scaling": bool(frequency_scaling), "k": int(k)}
+    for name, values in (("tags", tags), ("exclude_tags", exclude_tags),
+                         ("databases", databases)):
+        if values:
+            if isinstance(values, str):
+                raise TypeError(f"{name} is a list of names, got the string {values!r}")
+            opts[name] = [str(v) for v in values]
     if joints is not None:
         opts["joints"] = list(joints)
     if continuation is not None:

@@ -22,10 +22,9 @@ Authentication: `api_key="..."` sends `Authorization: Bearer <key>` with every r
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Self
 from urllib.parse import quote
 
@@ -35,15 +34,15 @@ import numpy as np
 from phasematch.clients import _bodies
 from phasematch.clients._bodies import Payload
 from phasematch.clients._exceptions import (
-    BadRequest,
     ConnectionFailed,
     ProtocolError,
     Timeout,
     error_for_status,
 )
-from phasematch.clients._models import Databases, Embedding, Health, MatchResult, MatchSegment
+from phasematch.clients._models import Databases, Embedding, Health, MatchResult
+from phasematch.clients._streams import AsyncStream, Stream, StreamState
 
-__all__ = ["AsyncClient", "AsyncStream", "Client", "Stream"]
+__all__ = ["AsyncClient", "Client"]
 
 USER_AGENT = "phasematch-client/1"
 MAX_RETRIES = 10
@@ -110,10 +109,12 @@ class _Base:
 
     def _match_call(self, positions, *, character: str, database: str, fps: float, joints=None,
                     continuation: str | None = None, start=None, frequency_scaling: bool = True,
-                    k: int = 1, payload: Payload | None = None) -> _Call:
+                    k: int = 1, payload: Payload | None = None, tags=(), exclude_tags=(),
+                    databases=()) -> _Call:
         options = _bodies.match_options(character=character, database=database, fps=fps,
-                                      joints=joints, continuation=continuation, start=start,
-                                      frequency_scaling=frequency_scaling, k=k)
+                                        joints=joints, continuation=continuation, start=start,
+                                        frequency_scaling=frequency_scaling, k=k, tags=tags,
+                                        exclude_tags=exclude_tags, databases=databases)
         body, kind = _bodies.match_body(options, _bodies.as_positions(positions),
                                         payload or self.payload)
         return _Call("POST", "/v1/match", MatchResult.from_json, body, kind)
@@ -230,15 +231,17 @@ class Client(_Base):
 
     def match(self, positions, *, character: str, database: str, fps: float, joints=None,
               continuation: str | None = None, start: tuple[int | str, float] | None = None,
-              frequency_scaling: bool = True, k: int = 1,
-              payload: Payload | None = None) -> MatchResult:
+              frequency_scaling: bool = True, k: int = 1, payload: Payload | None = None,
+              tags=(), exclude_tags=(), databases=()) -> MatchResult:
         """A window of the source character (F, J, 3; the last frame is now; at least one
         second) -> what the target database plays next. `start` = (clip, frame) playing now,
-        or the previous answer's `continuation`."""
+        or the previous answer's `continuation`.  `tags`: the segment starts on a frame
+        carrying all of them, `exclude_tags`: none of them; `databases`: more target
+        databases searched (the answer's `database` says which one it came from)."""
         return self._send(self._match_call(
             positions, character=character, database=database, fps=fps, joints=joints,
             continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
-            payload=payload))
+            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases))
 
     def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
         """A window of a character -> its phase, frequency, code and manifold point."""
@@ -247,6 +250,10 @@ class Client(_Base):
     def databases(self) -> Databases:
         """The characters and target databases of the bundle being served."""
         return self._send(self._databases_call())
+
+    def known_databases(self) -> Databases:
+        """databases(), asked once: the streams' characters and windows."""
+        return self._databases or self.databases()
 
     def health(self) -> Health:
         """Readiness (GET /readyz); not ready is an answer, not an exception."""
@@ -264,11 +271,14 @@ class Client(_Base):
 
     def stream(self, *, character: str, database: str, fps: float, joints=None,
                frequency_scaling: bool = True, payload: Payload | None = None,
-               window: int | None = None) -> Stream:
-        """A stream of source frames that asks for the next segment when one is due."""
-        return Stream(self, _StreamState(character=character, database=database, fps=fps,
-                                         joints=joints, frequency_scaling=frequency_scaling,
-                                         payload=payload, window=window))
+               window: int | None = None, tags=(), exclude_tags=(), databases=()) -> Stream:
+        """A stream of source frames that asks for the next segment when one is due (tags,
+        exclude_tags and databases: as `match`'s, for every segment)."""
+        return Stream(self, StreamState(character=character, database=database, fps=fps,
+                                        joints=joints, frequency_scaling=frequency_scaling,
+                                        payload=payload, window=window, tags=tuple(tags),
+                                        exclude_tags=tuple(exclude_tags),
+                                        databases=tuple(databases)))
 
     def close(self) -> None:
         self._http.close()
@@ -317,13 +327,13 @@ class AsyncClient(_Base):
 
     async def match(self, positions, *, character: str, database: str, fps: float, joints=None,
                     continuation: str | None = None, start: tuple[int | str, float] | None = None,
-                    frequency_scaling: bool = True, k: int = 1,
-                    payload: Payload | None = None) -> MatchResult:
+                    frequency_scaling: bool = True, k: int = 1, payload: Payload | None = None,
+                    tags=(), exclude_tags=(), databases=()) -> MatchResult:
         """See `Client.match`."""
         return await self._send(self._match_call(
             positions, character=character, database=database, fps=fps, joints=joints,
             continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
-            payload=payload))
+            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases))
 
     async def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
         return await self._send(self._embed_call(positions, character=character, fps=fps,
@@ -332,15 +342,21 @@ class AsyncClient(_Base):
     async def databases(self) -> Databases:
         return await self._send(self._databases_call())
 
+    async def known_databases(self) -> Databases:
+        return self._databases or await self.databases()
+
     async def health(self) -> Health:
         return await self._send(self._health_call())
 
     def stream(self, *, character: str, database: str, fps: float, joints=None,
                frequency_scaling: bool = True, payload: Payload | None = None,
-               window: int | None = None) -> AsyncStream:
-        return AsyncStream(self, _StreamState(character=character, database=database, fps=fps,
-                                              joints=joints, frequency_scaling=frequency_scaling,
-                                              payload=payload, window=window))
+               window: int | None = None, tags=(), exclude_tags=(),
+               databases=()) -> AsyncStream:
+        return AsyncStream(self, StreamState(character=character, database=database, fps=fps,
+                                             joints=joints, frequency_scaling=frequency_scaling,
+                                             payload=payload, window=window, tags=tuple(tags),
+                                             exclude_tags=tuple(exclude_tags),
+                                             databases=tuple(databases)))
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -350,150 +366,3 @@ class AsyncClient(_Base):
 
     async def __aexit__(self, *exc) -> None:
         await self.aclose()
-
-
-# ---------------------------------------------------------------- streams
-
-
-@dataclass
-class _StreamState:
-    """The bookkeeping of a stream, apart from sending: the last frames, the segment playing,
-    the token. One output frame is played per source frame pushed."""
-
-    character: str
-    database: str
-    fps: float
-    joints: Any = None
-    frequency_scaling: bool = True
-    payload: Payload | None = None
-    window: int | None = None  # the character's window (frames at its own fps)
-    character_fps: float | None = None
-    continuation: str | None = None
-    result: MatchResult | None = None
-    segment_start: int | None = None  # source frame at which the current segment started
-    frames_pushed: int = 0
-    segments: int = 0
-    _buffer: np.ndarray | None = field(default=None, repr=False)
-
-    def needs_window(self) -> bool:
-        return self.window is None or self.character_fps is None
-
-    def learn(self, info: Databases) -> None:
-        try:
-            ch = info.characters[self.character]
-        except KeyError:
-            raise BadRequest(422, "unknown_character", f"unknown character {self.character!r}; "
-                             f"known: {', '.join(info.characters)}") from None
-        self.window = self.window or ch.window
-        self.character_fps = ch.fps
-
-    @property
-    def keep(self) -> int:
-        """Frames sent per query: the window plus two (central differences at its edges)."""
-        return math.ceil((self.window + 1) * self.fps / self.character_fps - 1e-9) + 1
-
-    @property
-    def segment(self) -> MatchSegment | None:
-        return self.result.best if self.result is not None else None
-
-    def add(self, frames) -> np.ndarray | None:
-        """Append frames; the query window (oldest frames repeated to fill it) when due."""
-        arr = np.asarray(frames, dtype=np.float64)
-        if arr.ndim == 2:
-            arr = arr[None]
-        if arr.ndim != 3 or arr.shape[-1] != 3:
-            raise ValueError(f"push frames x joints x 3 (or one joints x 3 pose), got {arr.shape}")
-        if not len(arr):
-            return None
-        if self._buffer is not None and self._buffer.shape[1] != arr.shape[1]:
-            raise ValueError(f"{arr.shape[1]} joints pushed, the stream has {self._buffer.shape[1]}")
-        keep = self.keep
-        buf = arr if self._buffer is None else np.concatenate([self._buffer, arr])
-        self._buffer = buf[-keep:]
-        self.frames_pushed += len(arr)
-        now = self.frames_pushed - 1
-        seg = self.segment
-        if seg is not None and now < self.segment_start + len(seg.frames):
-            return None
-        if len(self._buffer) < keep:  # the stream's first second: its first frame repeats
-            pad = np.repeat(self._buffer[:1], keep - len(self._buffer), axis=0)
-            return np.concatenate([pad, self._buffer])
-        return self._buffer
-
-    def options(self, continuation: str | None) -> dict:
-        return dict(character=self.character, database=self.database, fps=self.fps,
-                    joints=self.joints, continuation=continuation,
-                    frequency_scaling=self.frequency_scaling, payload=self.payload)
-
-    def accept(self, result: MatchResult) -> MatchSegment:
-        self.result, self.continuation = result, result.continuation
-        self.segment_start = self.frames_pushed - 1
-        self.segments += 1
-        return result.best
-
-
-def _stale_token(exc: BadRequest, token: str | None) -> bool:
-    return token is not None and exc.error == "bad_token"
-
-
-class Stream:
-    """Feeds source frames and hands back the next segment when the current one has run out.
-
-    `push(frames)` appends (F, J, 3) frames (or one (J, 3) pose); one output frame plays per
-    source frame. When the segment playing has no frames left for the newest frame, it sends
-    the last second (ending at the newest frame) with the previous answer's continuation
-    token and returns the new `MatchSegment`, else None. Pushing many frames at once skips
-    the segments that would have played in between: only the newest is asked for. A token
-    the server refuses (expired, another bundle) is dropped and the window sent again
-    without it, once.
-    """
-
-    def __init__(self, client: Client, state: _StreamState):
-        self._client, self._state = client, state
-
-    def __getattr__(self, name):  # continuation, result, segment, segment_start, frames_pushed, ...
-        if name.startswith("_"):  # private and dunder names: not the state's
-            raise AttributeError(name)
-        return getattr(self._state, name)
-
-    def push(self, frames) -> MatchSegment | None:
-        s = self._state
-        if s.needs_window():
-            s.learn(self._client._databases or self._client.databases())
-        window = s.add(frames)
-        if window is None:
-            return None
-        try:
-            result = self._client.match(window, **s.options(s.continuation))
-        except BadRequest as exc:
-            if not _stale_token(exc, s.continuation):
-                raise
-            result = self._client.match(window, **s.options(None))
-        return s.accept(result)
-
-
-class AsyncStream:
-    """`Stream` for the `AsyncClient`: `await stream.push(frames)`."""
-
-    def __init__(self, client: AsyncClient, state: _StreamState):
-        self._client, self._state = client, state
-
-    def __getattr__(self, name):
-        if name.startswith("_"):  # private and dunder names: not the state's
-            raise AttributeError(name)
-        return getattr(self._state, name)
-
-    async def push(self, frames) -> MatchSegment | None:
-        s = self._state
-        if s.needs_window():
-            s.learn(self._client._databases or await self._client.databases())
-        window = s.add(frames)
-        if window is None:
-            return None
-        try:
-            result = await self._client.match(window, **s.options(s.continuation))
-        except BadRequest as exc:
-            if not _stale_token(exc, s.continuation):
-                raise
-            result = await self._client.match(window, **s.options(None))
-        return s.accept(result)

@@ -33,11 +33,12 @@ class Cost:
     phase: float
     pose: float
     frequency: float
+    bias: float = 0.0  # the database's cost bias (and continuing bias), where it has biases
 
     @classmethod
     def from_json(cls, d: dict) -> Cost:
         return _parse(cls, d, lambda d: cls(float(d["total"]), float(d["phase"]), float(d["pose"]),
-                                            float(d["frequency"])))
+                                            float(d["frequency"]), float(d.get("bias", 0.0))))
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,10 @@ class MatchSegment:
     cost: Cost
     widened: bool = False  # no window within the frequency ratio: the least-cost one of all
     widened_ratio: float | None = None  # its frequency ratio, when widened
+    database: str = ""  # the target database it comes from
+    tags: tuple[str, ...] = ()  # its clip's tags
+    mirrored: bool = False  # its clip is a mirrored copy
+    continued: bool = False  # it continues the segment playing
 
     @classmethod
     def from_json(cls, d: dict) -> MatchSegment:
@@ -64,7 +69,10 @@ class MatchSegment:
                 frames=tuple(float(x) for x in d["frames"]), next_frame=float(d["next_frame"]),
                 playback_rate=float(d["playback_rate"]), cost=Cost.from_json(d["cost"]),
                 widened=bool(d.get("widened", False)),
-                widened_ratio=None if ratio is None else float(ratio))
+                widened_ratio=None if ratio is None else float(ratio),
+                database=str(d.get("database", "")),  # (older servers send none of these)
+                tags=tuple(str(x) for x in d.get("tags", ())),
+                mirrored=bool(d.get("mirrored", False)), continued=bool(d.get("continued", False)))
         return _parse(cls, d, build)
 
 

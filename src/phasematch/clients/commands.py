@@ -50,7 +50,8 @@ def _replay(args: argparse.Namespace) -> int:
         motion = load_source(args.source, fps)
         positions = motion.global_positions()
         matcher = EngineMatcher(engine, source, args.target, positions, fps, online=args.online,
-                                frequency_scaling=not args.no_frequency_scaling)
+                                frequency_scaling=not args.no_frequency_scaling,
+                                tags=args.tag, exclude_tags=args.exclude_tag)
         target, clip_frames = target_from_engine(engine, args.target)
     else:
         from phasematch.clients.remote import remote_setup
@@ -109,6 +110,11 @@ def register(sub) -> None:
     p.add_argument("--log", metavar="OUT.json", help="write every segment (frames, rate, costs)")
     p.add_argument("--source-character", help="the source's character (default: by skeleton)")
     p.add_argument("--no-frequency-scaling", action="store_true")
+    p.add_argument("--tag", action="append", default=[], metavar="TAG",
+                   help="segments start only on frames carrying this tag (repeat: all of them; "
+                   "docs/annotations.md)")
+    p.add_argument("--exclude-tag", action="append", default=[], metavar="TAG",
+                   help="segments never start on frames carrying this tag (repeat)")
     p.add_argument("--halflife", type=float, default=0.1, metavar="S",
                    help="inertialization half-life in seconds (default 0.1; 0 turns it off)")
     p.add_argument("--fast", action="store_true", help="as fast as possible, not at the clip's rate")

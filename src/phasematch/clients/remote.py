@@ -44,8 +44,9 @@ class ServerMatcher:
 
     def __init__(self, client: Client, source: str, target: str, positions: np.ndarray, fps: float,
                  frequency_scaling: bool = True, *, window: int | None = None,
-                 payload: Payload | None = None):
+                 payload: Payload | None = None, tags=(), exclude_tags=()):
         self.client, self.source, self.target = client, source, target
+        self.tags, self.exclude_tags = tuple(tags), tuple(exclude_tags)
         self.positions, self.fps = np.asarray(positions, dtype=np.float64), float(fps)
         self.scaled, self.payload = frequency_scaling, payload
         if window is None:
@@ -61,7 +62,8 @@ class ServerMatcher:
         window = online_window(self.positions, frame, self.window)
         answer = self.client.match(window, character=self.source, database=self.target,
                                    fps=self.fps, continuation=self.continuation,
-                                   frequency_scaling=self.scaled, payload=self.payload)
+                                   frequency_scaling=self.scaled, payload=self.payload,
+                                   tags=self.tags, exclude_tags=self.exclude_tags)
         self.continuation = answer.continuation
         r = answer.best
         return Segment(frame, r.clip, r.clip_index, list(r.frames), r.playback_rate,
@@ -163,7 +165,9 @@ def remote_setup(args):
         check_joints(args.source, joints, source, list(ch.joints))
         motion = load_source(args.source, ch.fps)
         matcher = ServerMatcher(client, source, args.target, motion.global_positions(), ch.fps,
-                                frequency_scaling=not args.no_frequency_scaling, window=ch.window)
+                                frequency_scaling=not args.no_frequency_scaling, window=ch.window,
+                                tags=getattr(args, "tag", ()),
+                                exclude_tags=getattr(args, "exclude_tag", ()))
     except BaseException:
         client.close()
         raise

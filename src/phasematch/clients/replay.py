@@ -81,12 +81,14 @@ class EngineMatcher:
     """
 
     def __init__(self, engine, source: str, target: str, positions: np.ndarray, fps: float, *,
-                 online: bool = False, frequency_scaling: bool = True, embedding: dict | None = None):
+                 online: bool = False, frequency_scaling: bool = True, embedding: dict | None = None,
+                 tags=(), exclude_tags=()):
         if online and embedding is not None:
             raise ValueError("the online matcher embeds each query: no clip embedding")
         self.engine, self.source, self.target = engine, source, target
         self.positions, self.fps = positions, fps
         self.online, self.scaled = online, frequency_scaling
+        self.tags, self.exclude_tags = tuple(tags), tuple(exclude_tags)
         self.db = engine.database(target)
         self.start: tuple[int, float] | None = None
         if not online and embedding is None:
@@ -97,12 +99,15 @@ class EngineMatcher:
         if self.online:
             window = online_window(self.positions, frame, self.engine.character(self.source).window)
             answer = self.engine.match(self.source, self.target, window, self.fps, start=self.start,
-                                       frequency_scaling=self.scaled)
+                                       frequency_scaling=self.scaled, tags=self.tags,
+                                       exclude_tags=self.exclude_tags)
             results = answer.results
         else:
             query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
                                               scaled=self.scaled)
-            results = self.engine.match_many(self.db, [query], [self.start], [1])[0]
+            results = self.engine.match_many(
+                self.db, [query], [self.start], [1],
+                filters=[self.engine.tag_filter(self.tags, self.exclude_tags)])[0]
         r = results[0]  # never empty: with none within the ratio, the widened answer
         self.start = (r.clip_index, min(r.next_frame, self.db.clips[r.clip_index].frames - 1))
         return Segment(frame, r.clip, r.clip_index, [float(x) for x in r.frames], r.playback_rate,

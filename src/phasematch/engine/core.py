@@ -230,6 +230,13 @@ class Engine:
             raise MatchRequestError("unknown_tag", f"database {db.name!r}: {exc}") from None
         return out
 
+    @staticmethod
+    def tag_filter(tags=(), exclude_tags=()) -> TagFilter | None:
+        """The filter of a request's tags (None: none given)."""
+        if not tags and not exclude_tags:
+            return None
+        return TagFilter(frozenset(tags), frozenset(exclude_tags))
+
     def start_frame(self, db: Database, start: tuple[int, float]) -> int:
         """The database frame whose window continues the segment playing at start."""
         g = db.global_frame(int(start[0]), float(start[1]))
@@ -277,11 +284,14 @@ class Engine:
 
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
               start: tuple[int, float] | None = None, frequency_scaling: bool = True,
-              k: int = 1, fallback: bool = True) -> MatchAnswer:
-        """A window of the source character (last frame = now) -> what the target plays next."""
+              k: int = 1, fallback: bool = True, tags=(), exclude_tags=(),
+              databases=()) -> MatchAnswer:
+        """A window of the source character (last frame = now) -> what the target plays next
+        (tags, exclude_tags, databases: MatchRequest's)."""
         self.database(database)
         request = MatchRequest(character, database, self.window_tail(character, positions, fps),
-                               start, k, frequency_scaling)
+                               start, k, frequency_scaling, tags=tuple(tags),
+                               exclude_tags=tuple(exclude_tags), databases=tuple(databases))
         answer = self.answer_many([request], fallback=fallback)[0]
         if isinstance(answer, MatchRequestError):
             raise answer
@@ -413,6 +423,4 @@ def _grouped(items: list, key) -> dict:
 
 
 def _tag_filter(request: MatchRequest) -> TagFilter | None:
-    if not request.tags and not request.exclude_tags:
-        return None
-    return TagFilter(frozenset(request.tags), frozenset(request.exclude_tags))
+    return Engine.tag_filter(request.tags, request.exclude_tags)

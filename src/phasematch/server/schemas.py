@@ -22,6 +22,8 @@ JsonInt = Annotated[int, BeforeValidator(_integral)]
 MAX_K = 100  # hard cap; PHASEMATCH_MAX_K (default 10) sets the served limit
 MAX_FRAMES = 4096
 MAX_JOINTS = 512
+MAX_TAGS = 64  # a database holds at most 64 tags (matching.controls)
+TagName = Annotated[str, Field(min_length=1, max_length=64)]
 
 Positions = Annotated[
     list[Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]],
@@ -55,6 +57,16 @@ class MatchOptions(BaseModel):
                                 description="server-side stream from POST /v1/sessions (instead "
                                             "of a token or start)")
     frequency_scaling: bool = True
+    tags: list[TagName] = Field(default_factory=list, max_length=MAX_TAGS,
+                                description="the segment must start on a frame carrying all "
+                                            "of these tags (docs/annotations.md)")
+    exclude_tags: list[TagName] = Field(default_factory=list, max_length=MAX_TAGS,
+                                        description="and on none of these")
+    databases: list[Annotated[str, Field(min_length=1, max_length=128)]] = Field(
+        default_factory=list, max_length=16,
+        description="more target databases searched beside `database`: the best answer of "
+                    "all; a start or continuation stays in `database` (an answer elsewhere "
+                    "pays the bounded pose term's most)")
     k: JsonInt = Field(1, ge=1, le=MAX_K,
                        description="number of results, best first (at most the server's "
                                    "PHASEMATCH_MAX_K, default 10)")
@@ -74,6 +86,9 @@ class CostPublic(BaseModel):
     phase: float
     pose: float
     frequency: float
+    bias: float = Field(0.0, description="the database's cost bias of the segment's first frame, "
+                        "plus the continuing bias when it applied; present where the database "
+                        "has biases (docs/annotations.md)")
     speed: float = Field(0.0, description="lambda_speed (s_query - s_target)^2, body speeds in "
                          "log(1 + leg lengths per second); 0 unless the bundle's windows carry "
                          "a speed coordinate")
@@ -91,6 +106,11 @@ class ResultPublic(BaseModel):
                           "ratio cap (1.5): this is the least-cost window without that filter")
     widened_ratio: float | None = Field(None, description="when widened: max(f_query / f_target, "
                                         "f_target / f_query) of this window, the ratio it needed")
+    database: str = Field(description="the target database the segment comes from")
+    tags: list[str] = Field(description="the clip's tags")
+    mirrored: bool = Field(description="the clip is a mirrored copy of a source clip")
+    continued: bool = Field(False, description="the segment continues the one playing (the "
+                            "database's continuing_pose_bias was not added)")
 
 
 class QueryPublic(BaseModel):

@@ -103,8 +103,13 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
     check_positions(loaded, opts.character, positions, opts.joints)
     positions = pad_to_window(loaded, opts.character, positions, opts.fps)
     tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
-    return Pending(loaded, opts, MatchRequest(opts.character, opts.database, tail, start, opts.k,
-                                              opts.frequency_scaling), session)
+    if opts.databases and session is not None:
+        raise ApiError(422, "invalid_request", "a session streams in one database: give "
+                       "several databases with a continuation token instead of a session")
+    return Pending(loaded, opts, MatchRequest(
+        opts.character, opts.database, tail, start, opts.k, opts.frequency_scaling,
+        tags=tuple(opts.tags), exclude_tags=tuple(opts.exclude_tags),
+        databases=tuple(opts.databases)), session)
 
 
 def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
@@ -148,8 +153,10 @@ def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> di
     session = pending.session
     if session is not None:
         session.bundle, session.clip, session.frame = loaded.version, best.clip_index, best.next_frame
+    # the token continues in the database the answer came from (a request may search
+    # several): the next request names it as its `database`
     token = state.signer.issue(Continuation(
-        bundle=loaded.version, database=opts.database, character=opts.character,
+        bundle=loaded.version, database=best.database, character=opts.character,
         clip=best.clip_index, frame=best.next_frame, issued=time.time()))
     q = answer.query
     return {
@@ -157,7 +164,9 @@ def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> di
                      "frames": np.asarray(r.frames, dtype=np.float64).round(4).tolist(),
                      "next_frame": float(r.next_frame), "playback_rate": float(r.playback_rate),
                      "cost": {k: float(v) for k, v in r.cost.items()},
-                     "widened": bool(r.widened), "widened_ratio": r.widened_ratio}
+                     "widened": bool(r.widened), "widened_ratio": r.widened_ratio,
+                     "database": r.database, "tags": list(r.tags), "mirrored": bool(r.mirrored),
+                     "continued": bool(r.continued)}
                     for r in results],
         "query": {"phase": float(q["phase"]), "frequency": float(q["frequency"]),
                   "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"])},
