@@ -4,10 +4,11 @@ The first two cost terms are one squared L2 distance between x = [Q, sqrt(l1) J]
 vectors (``index_rows``).  When the database's biases b_k differ, x ends with
 sqrt(b_k - b_min) and a query's with 0: the squared distance then carries b_k - b_min
 exactly, and every bound below adds the constant b_min (``ModeIndex.bias_min``) as it adds
-lambda2; nothing else about the bounds changes (x is just one coordinate longer).  The IVF stores each x as y (``index_vectors``): its
-coordinates on the d leading principal axes of the database (d = 32 scaled, 96 fixed),
-the norms of its coordinates in bands of further axes (1.5d-2d, 2d-3d, 3d-4d) and the
-norm of the rest; in the scaled modes also c log f, with c (``frequency_weight``) chosen so
+lambda2; nothing else about the bounds changes (x is just one coordinate longer).
+
+The IVF stores each x as y (``index_vectors``): its coordinates on the d leading principal
+axes of the database (d = 32 scaled, 96 fixed), the norms of its coordinates in bands of
+further axes (1.5d-2d, 2d-3d, 3d-4d) and the norm of the rest; in the scaled modes also c log f, with c (``frequency_weight``) chosen so
 that (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every eligible
 pair.  Per band ||a| - |b|| <= |a - b|, so an index distance plus lambda2 (scaled modes) is
 a lower bound of the exact cost.  The IVF holds y as fp16 codes, padded with zeros to a
@@ -26,7 +27,8 @@ import numpy as np
 from .cost import MatchConfig, MatchDatabase
 from .windows import Windows
 
-__all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "index_rows", "index_vectors",
+__all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "index_rows",
+           "index_vectors",
            "list_means", "padded", "segments_reduce"]
 
 

@@ -35,21 +35,20 @@ _HEAD, _RANK = 16, 32
 class IdSubset:
     """Ids of one mode that may start a segment (every id, or a tag filter's): how many of
     them each list holds (``sizes``) and below any id (``count_below``: scaled modes, whose
-    frequency range is an id range), and faiss's selector bitmap of them."""
+    frequency range is an id range), and faiss's selector bitmap of them.  A filter's costs
+    about 1.9 MB per scaled mode of the dog's 169,000 ids (its table), 0.9 MB per fixed one."""
 
     def __init__(self, list_of: np.ndarray, nlist: int, member: np.ndarray | None,
                  scaled: bool):
-        """list_of (n,): each id's list; member (n,) bool, None for every id."""
-        self.member = member
-        self.nlist = nlist
+        """list_of (n,): each id's list (shared, not copied); member (n,) bool, None for
+        every id."""
+        self.member, self.nlist, self._list_of = member, nlist, list_of
         self.total = int(list_of.size if member is None else member.sum())
-        ids_list = list_of if member is None else list_of[member]
-        self.sizes = np.bincount(ids_list, minlength=nlist)
+        self.sizes = np.bincount(list_of if member is None else list_of[member],
+                                 minlength=nlist)
         self.bitmap = None if member is None else np.packbits(member, bitorder="little")
         self._cum = None if member is None else np.concatenate(
-            [[0], np.cumsum(member, dtype=np.int64)])
-        # each id's list, a non-member's past the last (nlist)
-        self._list_of = list_of if member is None else np.where(member, list_of, nlist)
+            [[0], np.cumsum(member, dtype=np.int32)])
         self.cell = self._prefix = None
         if scaled:
             n = max(list_of.size, 1)
@@ -64,15 +63,18 @@ class IdSubset:
 
     def in_range(self, lo: int, hi: int) -> int:
         """How many member ids lie in [lo, hi)."""
-        return max(0, hi - lo) if self._cum is None else max(0, int(self._cum[hi] - self._cum[lo]))
+        if self._cum is None:
+            return max(0, hi - lo)
+        return max(0, int(self._cum[hi]) - int(self._cum[lo]))
 
     def count_below(self, x: int, lists: np.ndarray) -> np.ndarray:
         """How many member ids below x each of lists holds: the table's count at x's cell,
-        plus the ids from the cell's start to x (fewer than cell) counted directly
-        (non-members count in a list past the last, nlist)."""
+        plus the members from the cell's start to x (fewer than cell) counted directly."""
         g = x // self.cell
-        rest = np.bincount(self._list_of[g * self.cell : x], minlength=self.nlist + 1)
-        return self._prefix[g, lists] + rest[lists]
+        rest = self._list_of[g * self.cell : x]
+        if self.member is not None:
+            rest = rest[self.member[g * self.cell : x]]
+        return self._prefix[g, lists] + np.bincount(rest, minlength=self.nlist)[lists]
 
 
 @dataclass(eq=False)

@@ -65,7 +65,7 @@ def search(index: MatchIndex, queries: list[Query], poses: list | np.ndarray | N
         if tag_filter is not None and tag_filter.is_empty():
             filters[i] = None
         elif tag_filter is not None:
-            db.starts(query.scaled, tag_filter)  # (unknown tags: ValueError; none left: NoCandidate)
+            db.starts(query.scaled, tag_filter)  # (unknown tags: ValueError; none: NoCandidate)
     found = _search_bounded(index, queries, poses, filters, policy, traces)
     if any(c is not None for c in continuing):
         for i, frame in enumerate(continuing):
