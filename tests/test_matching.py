@@ -63,7 +63,7 @@ def synth():
 @pytest.mark.parametrize(("exact", "seed"), [(True, 3), (False, 13)], ids=["exact", "server"])
 def test_index_answers_the_oracles_optimum_in_every_mode(synth, scaled, posed, exact, seed):
     """exact=True is verify's proven path; exact=False the server's fast one."""
-    s, db, index = synth
+    s, _db, index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 120, fps=30.0,
                                        scaled=scaled, seed=seed)
     report = agreement(index, queries, poses if posed else None, EXACT if exact else None)
@@ -289,13 +289,14 @@ def test_windows_with_a_speed_coordinate_refuse_a_query_without_a_speed(synth):
 
 
 def test_cost_terms_add_up_and_follow_the_weights(synth):
-    s, db, index = synth
+    s, db, _index = synth
     q, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 1, fps=30.0, seed=9)
     base = oracle_search(db, q[0], poses[0])
     heavy = oracle_search(db, q[0], poses[0], MatchConfig(lambda_pose=50.0))
     assert base.cost == pytest.approx(base.phase_cost + base.pose_cost + base.frequency_cost)
     assert 1.0 <= base.frequency_cost <= 1.5
-    assert heavy.pose_cost / 50.0 <= base.pose_cost / 0.5 + 1e-9  # a heavier pose weight never matches a worse pose
+    # a heavier pose weight never matches a worse pose
+    assert heavy.pose_cost / 50.0 <= base.pose_cost / 0.5 + 1e-9
     no_pose = oracle_search(db, q[0], None)
     assert no_pose.pose_cost == 0.0 and no_pose.cost <= base.cost
 
@@ -304,7 +305,8 @@ def test_cycle_length_is_one_over_frequency_for_a_constant_gait():
     fps, f, n = 60.0, 2.0, 600
     phase = (np.arange(n) * f / fps) % 1.0
     amplitude = np.tile(np.random.default_rng(0).normal(size=(1, 10, 2)), (n, 1, 1))
-    manifold = amplitude[..., 0] * np.cos(2 * np.pi * phase)[:, None] + amplitude[..., 1] * np.sin(2 * np.pi * phase)[:, None]
+    manifold = (amplitude[..., 0] * np.cos(2 * np.pi * phase)[:, None]
+                + amplitude[..., 1] * np.sin(2 * np.pi * phase)[:, None])
     db = build_database(manifold, np.full(n, f), np.zeros((n, 3)), np.array([0]), np.array([n]), fps)
     inner = db.cycle.valid
     np.testing.assert_allclose(db.cycle.frames[inner], fps / f, rtol=1e-6)
@@ -380,7 +382,7 @@ def test_grouped_costs_equal_each_querys_own_to_the_bit(synth, counts):
 
 @pytest.mark.parametrize("scaled", [True, False])
 def test_the_screened_oracle_equals_plain_brute_force(synth, scaled):
-    s, db, index = synth
+    s, db, _index = synth
     queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 25, fps=30.0,
                                        scaled=scaled, seed=19)
     for q, pose in zip(queries, poses):
@@ -435,7 +437,7 @@ def test_nothing_within_the_ratio_answers_the_least_cost_window_of_all_flagged(s
 
 
 def test_fixed_windows_span_t0_and_stop_at_the_clip_end(synth):
-    s, db, index = synth
+    s, db, _index = synth
     config = WindowConfig()
     assert db.fixed.vectors.shape[1] == config.fixed_samples * 10
     np.testing.assert_allclose(db.fixed.frames, config.fixed_seconds * s.fps)
@@ -452,7 +454,7 @@ def test_fixed_windows_span_t0_and_stop_at_the_clip_end(synth):
 def test_cycle_frames_are_fps_over_f_for_any_constant_gait(f, fps):
     n = int(3 * fps / f) + 10
     manifold = np.zeros((n, 2))
-    cycle, fixed = build_windows(manifold, np.full(n, f), [0], [n], fps)
+    cycle, _fixed = build_windows(manifold, np.full(n, f), [0], [n], fps)
     np.testing.assert_allclose(cycle.frames, fps / f, rtol=1e-9)
     assert cycle.valid[0] and not cycle.valid[-1]
     end = np.arange(n) + fps / f
@@ -499,7 +501,7 @@ def test_query_shapes_are_checked(synth):
 
 
 def test_saved_files_load_without_pickle(synth, tmp_path):
-    s, db, index = synth
+    s, _db, index = synth
     files = index_save(index, tmp_path / "idx")
     assert {f.rsplit(".", 1)[1] for f in files} <= {"npy", "faiss", "json"}
     for f in files:
@@ -689,7 +691,7 @@ def test_calibration_reads_more_of_the_index_until_it_agrees_with_the_oracle(syn
     mode's numbers until at least 99% of the server path's answers are the oracle's and
     none costs 1% more, on queries of two sources (the database's own character and
     another at another frame rate)."""
-    s, db, index = synth
+    s, _db, index = synth
     other = synthetic_database(3000, fps=30.0, seed=4)
     sources = {"same": QuerySource(s.phase, s.frequency, s.amplitude, np.zeros(s.phase.size),
                                    s.fps),
@@ -720,7 +722,7 @@ def test_the_calibrated_policy_is_saved_and_an_index_without_one_loads_the_defau
         synth, tmp_path):
     import json
 
-    s, db, index = synth
+    s, _db, index = synth
     grown = replace(DEFAULT_POLICY, cycle=DEFAULT_POLICY.cycle.grown(index.modes["cycle"].ivf.nlist))
     calibrated = replace(index, policy=grown, calibration={"modes": {"cycle": {"met": True}}})
     index_save(calibrated, tmp_path / "new")

@@ -35,10 +35,10 @@ __all__ = [
     "MatchConfig",
     "MatchDatabase",
     "build_database",
-    "cost_rows",
-    "cost_terms",
     "check_continuing",
     "check_query",
+    "cost_rows",
+    "cost_terms",
     "make_match",
     "match_playback",
 ]
