@@ -17,13 +17,15 @@ from phasematch.database_builder.annotations import (
     BUNDLE_FILE,
     AnnotationError,
     Annotations,
+    database_annotations,
+    parse_annotations,
+    resolve_annotations,
+)
+from phasematch.database_builder.frame_controls import (
     ClipTable,
     clip_tags,
     controls_for,
-    database_annotations,
     frame_controls,
-    parse_annotations,
-    resolve_annotations,
 )
 from phasematch.database_builder.gait_tags import GAITS, propose_gaits
 from phasematch.matching.controls import MAX_TAGS, TagFilter

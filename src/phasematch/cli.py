@@ -29,7 +29,7 @@ COMMAND_MODULES = [
 def _inspect_bundle(path: Path, as_json: bool) -> int:
     """A bundle's databases and their annotations: tags with frame counts, blocked and
     excluded frames, cost biases (docs/annotations.md)."""
-    from phasematch.database_builder.annotations import bundle_annotations
+    from phasematch.database_builder.frame_controls import bundle_annotations
 
     report = bundle_annotations(path)
     if as_json:

@@ -38,6 +38,7 @@ from phasematch.bundle import (
 )
 from phasematch.checkpoint import load_checkpoint
 from phasematch.database_builder import annotations as notes
+from phasematch.database_builder import frame_controls as per_frame
 from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
 from phasematch.database_builder.verify import verify_bundle
 from phasematch.exporter.export import export_checkpoint, raw_windows
@@ -141,8 +142,8 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
     started = time.perf_counter()
     # -- annotations (issue 27, database_builder/annotations.py): per-frame controls, the file
     # stored as databases/<name>/annotations.toml, each clip's tags in clips.json
-    controls = notes.controls_for(arr, annotations)
-    table = notes.ClipTable.of(arr)
+    controls = per_frame.controls_for(arr, annotations)
+    table = per_frame.ClipTable.of(arr)
     if annotations is not None and annotations.text is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / notes.BUNDLE_FILE).write_text(annotations.text, encoding="utf-8")
@@ -171,7 +172,7 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
               "labels": lab, "tags": tags}
              for n, s, l, m, lab, tags in zip(arr.clip_names, arr.clip_starts, arr.clip_lengths,
                                               arr.mirrored, arr.labels,
-                                              notes.clip_tags(controls, table))]
+                                              per_frame.clip_tags(controls, table))]
     (out / "clips.json").write_text(json.dumps(clips, indent=1))
     elapsed = time.perf_counter() - started
     codes = np.bincount(emb["code"])
@@ -246,7 +247,7 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     datas = {name: load_for_model(char_meta, name, folder, on_error=on_error)
              for name, folder in characters.items()}
     for name, data in datas.items():  # a range outside its clip stops the build before embedding
-        notes.controls_for(data, annotations[name])
+        per_frame.controls_for(data, annotations[name])
     tmp = temporary_dir(out)
     try:
         if checkpoint is not None:

@@ -9,9 +9,10 @@ lambda2; nothing else about the bounds changes (x is just one coordinate longer)
 The IVF stores each x as y (``index_vectors``): its coordinates on the d leading principal
 axes of the database (d = 32 scaled, 96 fixed), the norms of its coordinates in bands of
 further axes (1.5d-2d, 2d-3d, 3d-4d) and the norm of the rest; in the scaled modes also
-c log f, with c (``frequency_weight``) chosen so that (c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every eligible
-pair.  Per band ||a| - |b|| <= |a - b|, so an index distance plus lambda2 (scaled modes) is
-a lower bound of the exact cost.  The IVF holds y as fp16 codes, padded with zeros to a
+c log f, with c (``frequency_weight``) chosen so that
+(c log f_i - c log f_k)^2 <= lambda2 (max(f_i/f_k, f_k/f_i) - 1) for every eligible pair.
+Per band ||a| - |b|| <= |a - b|, so an index distance plus lambda2 (scaled modes) is a lower
+bound of the exact cost.  The IVF holds y as fp16 codes, padded with zeros to a
 multiple of 8 (faiss's 8-lane scan), so the root of an index distance, less the codes'
 largest rounding error, bounds |y_q - y|.
 
