@@ -125,3 +125,88 @@ def test_a_bundle_from_before_calibration_loads_with_the_default_policy(engine, 
     assert engine.database("quad").index.calibration is not None
     answer = loaded.match("biped", "quad", biped[40:73], 30.0)
     assert answer.results and answer.results[0].cost["total"] > 0
+
+
+# ------------------------------------------------------------------ database controls
+
+
+ANNOTATIONS = """
+continuing_pose_bias = 0.5
+
+[[clips]]
+match = "synth-quadruped_walk-*"
+tags = ["starts_walking"]
+
+[[clips]]
+match = "synth-quadruped_idle-*"
+tags = ["starts_idle"]
+"""
+
+
+@pytest.fixture(scope="module")
+def annotated(tiny_bundle, synth_dirs, tmp_path_factory) -> Engine:
+    """The tiny bundle reindexed with an annotation file on the quadruped's clips."""
+    from phasematch.database_builder.build import assemble_bundle
+
+    root = tmp_path_factory.mktemp("annotated")
+    (root / "quad.toml").write_text(ANNOTATIONS)
+    from phasematch.database_builder.annotations import read_annotations
+
+    out = root / "bundle"
+    assemble_bundle(out, {"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
+                    source_bundle=tiny_bundle, log=lambda m: None, calibration_queries=20,
+                    annotations={"quad": read_annotations(root / "quad.toml")})
+    return Engine(out)
+
+
+def test_a_required_tag_is_respected_and_an_excluded_one_kept_out(annotated, biped):
+    window = biped[40:73]
+    walking = annotated.match("biped", "quad", window, 30.0, k=5, tags=["starts_walking"])
+    assert walking.results and all("starts_walking" in r.tags for r in walking.results)
+    assert all(r.clip.startswith("synth-quadruped_walk-") for r in walking.results)
+    others = annotated.match("biped", "quad", window, 30.0, k=5,
+                             exclude_tags=["starts_walking", "starts_idle"])
+    assert all(not {"starts_walking", "starts_idle"} & set(r.tags) for r in others.results)
+    free = annotated.match("biped", "quad", window, 30.0)
+    assert free.results[0].cost["total"] <= walking.results[0].cost["total"] + 1e-9
+
+
+def test_a_tag_the_database_lacks_or_a_filter_with_no_candidate_is_refused(annotated, biped):
+    with pytest.raises(MatchRequestError) as refused:
+        annotated.match("biped", "quad", biped[40:73], 30.0, tags=["sit"])
+    assert refused.value.code == "unknown_tag"
+    assert "'sit'" in refused.value.detail and "starts_walking" in refused.value.detail
+    with pytest.raises(MatchRequestError) as refused:
+        annotated.match("biped", "quad", biped[40:73], 30.0, tags=["starts_walking", "starts_idle"])
+    assert refused.value.code == "no_candidate"
+    assert refused.value.detail.startswith("database 'quad': the tag filter (required "
+                                           "starts_idle, starts_walking) leaves no frame")
+
+
+def test_the_continuing_bias_keeps_a_stream_on_its_segment(annotated, biped):
+    """From a start, every answer but the segment's continuation pays 0.5: the answer
+    continues unless another window is more than 0.5 cheaper, and says which."""
+    window = biped[40:73]
+    first = annotated.match("biped", "quad", window, 30.0).results[0]
+    start = (first.clip_index, first.next_frame)
+    nxt = annotated.match("biped", "quad", biped[70:103], 30.0, start=start, k=3)
+    best = nxt.results[0]
+    if best.continued:
+        assert best.cost["bias"] == 0.0
+    for r in nxt.results:
+        assert r.cost["bias"] == pytest.approx(0.0 if r.continued else 0.5)
+    assert sum(r.continued for r in nxt.results) <= 1
+
+
+def test_several_databases_answer_the_best_of_them(engine, biped):
+    window = biped[40:73]
+    quad = engine.match("biped", "quad", window, 30.0).results[0]
+    own = engine.match("biped", "biped", window, 30.0).results[0]
+    both = engine.match("biped", "quad", window, 30.0, databases=["biped"], k=2)
+    assert {r.database for r in both.results} <= {"quad", "biped"}
+    best = min((quad, own), key=lambda r: r.cost["total"])
+    assert (both.results[0].database, both.results[0].clip, both.results[0].frame) == (
+        best.database, best.clip, best.frame)
+    with pytest.raises(MatchRequestError) as refused:
+        engine.match("biped", "quad", window, 30.0, databases=["cat"])
+    assert refused.value.code == "unknown_database"

@@ -871,3 +871,29 @@ def test_a_window_out_of_every_ratio_is_answered_widened_by_engine_and_server(
         assert answer["widened_ratio"] == pytest.approx(best.widened_ratio, rel=1e-5)
         assert answer["clip_index"] == best.clip_index
         assert answer["frame"] == pytest.approx(best.frame)
+
+
+def test_match_takes_tags_and_several_databases(api, good):
+    """Database controls on the wire: a tag the database lacks is a 422 naming it; several
+    databases answer the best of them, each result naming its database, and the token
+    continues in that database."""
+    assert_error(api.post("/v1/match", json=match_body(good, tags=["sit"])), 422, "unknown_tag",
+                 "database 'quad': unknown tag 'sit' (this database's tags: none)")
+    r = api.post("/v1/match", json=match_body(good, databases=["biped"], k=3))
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert {x["database"] for x in results} <= {"quad", "biped"}
+    assert all(set(x) >= {"database", "tags", "mirrored", "continued"} for x in results)
+    costs = [x["cost"]["total"] for x in results]
+    assert costs == sorted(costs)
+    one = api.post("/v1/match", json=match_body(good, databases=["biped"])).json()
+    here = one["results"][0]["database"]
+    again = api.post("/v1/match", json=match_body(good, database=here,
+                                                  continuation=one["continuation"]))
+    assert again.status_code == 200, again.text
+    # this bundle has the paper's unbounded pose term: a start cannot be weighed elsewhere
+    assert_error(api.post("/v1/match", json=match_body(
+        good, database=here, databases=["quad", "biped"], continuation=one["continuation"])),
+        422, "unbounded_pose")
+    assert_error(api.post("/v1/match", json=match_body(good, databases=["cat"])), 422,
+                 "unknown_database")
