@@ -38,6 +38,9 @@ from phasematch.phase import circular_difference
 
 NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5
+# A played target frame stands still (idle, sitting, lying) below 0.3 leg lengths per second
+# over its 1 s window, as `phasematch tag` reads idle: Database.body_speed is log(1 + that).
+STILL_BODY_SPEED = float(np.log1p(0.3))
 
 
 def circular_mean(x) -> float:
@@ -145,11 +148,13 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
                           "reason": "no window where both input and output are periodic"}
 
     # speed ordering and gait semantics
-    units = []
+    units, still = [], {}
     for q, p in items:
         for label, mask in _units(q).items():
             units.append((label, float(np.median(q.root_speed[mask])),
                           float(np.median(db.root_speed[p.global_frame[mask]]))))
+            played = db.body_speed[p.global_frame[mask]] < STILL_BODY_SPEED
+            still.setdefault(label, []).append(played)
     rho, pval = spearman([u[1] for u in units], [u[2] for u in units])
     out["speed"] = {"spearman": rounded(rho), "p_value": rounded(pval, 6), "units": len(units),
                     "unit": "labelled stretch of a clip" if any(u[0] is not None for u in units) else "clip"}
@@ -160,7 +165,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
         gaits[label] = {"units": len(sel),
                         "median_query_speed": rounded(np.median([u[1] for u in sel]), 2),
                         "median_target_speed": rounded(np.median([u[2] for u in sel]), 2),
-                        "spearman": rounded(r)}
+                        "spearman": rounded(r),
+                        "still_share": rounded(np.concatenate(still[label]).mean())}
     counts = Counter()
     names = [c.name.removesuffix("_mirror") for c in db.clips]
     for _, p in items:
@@ -172,6 +178,7 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
                    "run_target_speed": gaits.get("run", {}).get("median_target_speed"),
                    "walk_spearman": gaits.get("walk", {}).get("spearman"),
                    "run_spearman": gaits.get("run", {}).get("spearman"),
+                   "walk_still_share": gaits.get("walk", {}).get("still_share"),
                    "top_clip": top, "top_clip_share": rounded(top_n / total) if total else None,
                    "source_clips_used": len(counts)}
 

@@ -72,6 +72,8 @@ def markdown(report: dict) -> str:
     row("speed Spearman", lambda m, s, mode: f"{_f(m['speed']['spearman'])} (n={m['speed']['units']})")
     row("walk: target speed / Spearman", lambda m, s, mode:
         f"{_f(m['gait']['walk_target_speed'], '{:.1f}')} / {_f(m['gait']['walk_spearman'])}")
+    row("walk: played as a still target (idle, sit, lie)", lambda m, s, mode:
+        _f(m["gait"].get("walk_still_share"), "{:.1%}"))
     row("run: target speed / Spearman", lambda m, s, mode:
         f"{_f(m['gait']['run_target_speed'], '{:.1f}')} / {_f(m['gait']['run_spearman'])}")
     row("top source clip share", lambda m, s, mode: _f(m["gait"]["top_clip_share"]))
