@@ -176,7 +176,7 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
     (out / "clips.json").write_text(json.dumps(clips, indent=1))
     elapsed = time.perf_counter() - started
     codes = np.bincount(emb["code"])
-    valid = int(db.cycle.valid.sum())
+    valid = int(db.starts(True).sum())  # windows that may start a segment (not blocked)
     log(f"database {name}: {arr.n_frames} frames, {len(clips)} clips, {valid} candidate windows, "
         f"{int((codes > 0).sum())} codes; embed {embed_seconds:.1f} s, index {elapsed:.1f} s"
         f"{calibrated}")
