@@ -66,3 +66,32 @@ def tiny_bundle(synth_dirs, tiny_model, tmp_path_factory) -> Path:
     assemble_bundle(out, {"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
                     checkpoint=tiny_model, log=lambda m: None)
     return out
+
+
+QUAD_ANNOTATIONS = """
+continuing_pose_bias = 0.5
+
+[[clips]]
+match = "synth-quadruped_walk-*"
+tags = ["starts_walking"]
+
+[[clips]]
+match = "synth-quadruped_idle-*"
+tags = ["starts_idle"]
+"""
+
+
+@pytest.fixture(scope="session")
+def annotated_bundle(tiny_bundle, synth_dirs, tmp_path_factory) -> Path:
+    """The tiny bundle reindexed with an annotation file on the quadruped's clips."""
+    from phasematch.database_builder.annotations import read_annotations
+    from phasematch.database_builder.build import assemble_bundle
+
+    root = tmp_path_factory.mktemp("annotated")
+    (root / "quad.toml").write_text(QUAD_ANNOTATIONS)
+
+    out = root / "bundle"
+    assemble_bundle(out, {"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
+                    source_bundle=tiny_bundle, log=lambda m: None, calibration_queries=20,
+                    annotations={"quad": read_annotations(root / "quad.toml")})
+    return out

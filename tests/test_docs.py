@@ -65,14 +65,17 @@ def test_every_route_is_in_api_md(live_openapi):
 
 
 def test_committed_openapi_matches_the_app(live_openapi):
-    # Paths, methods and schema names only: the rest of the document varies with the
-    # FastAPI/pydantic versions installed. Stale? Run: python scripts/export_openapi.py
+    # Paths, methods, schema names and their fields only: the rest of the document varies
+    # with the FastAPI/pydantic versions installed. Stale? Run: python scripts/export_openapi.py
     committed = json.loads(_read("openapi.json"))
     assert set(committed["paths"]) == set(live_openapi["paths"])
     for path, ops in live_openapi["paths"].items():
         assert set(committed["paths"][path]) == set(ops), path
     assert (set(committed["components"]["schemas"])
             == set(live_openapi["components"]["schemas"]))
+    for name, schema in live_openapi["components"]["schemas"].items():
+        fields = set(committed["components"]["schemas"][name].get("properties", {}))
+        assert fields == set(schema.get("properties", {})), name
 
 
 # `phasematch CMD ...` as the docs write it: in a code block line (continued over lines

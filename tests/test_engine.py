@@ -130,33 +130,9 @@ def test_a_bundle_from_before_calibration_loads_with_the_default_policy(engine, 
 # ------------------------------------------------------------------ database controls
 
 
-ANNOTATIONS = """
-continuing_pose_bias = 0.5
-
-[[clips]]
-match = "synth-quadruped_walk-*"
-tags = ["starts_walking"]
-
-[[clips]]
-match = "synth-quadruped_idle-*"
-tags = ["starts_idle"]
-"""
-
-
 @pytest.fixture(scope="module")
-def annotated(tiny_bundle, synth_dirs, tmp_path_factory) -> Engine:
-    """The tiny bundle reindexed with an annotation file on the quadruped's clips."""
-    from phasematch.database_builder.build import assemble_bundle
-
-    root = tmp_path_factory.mktemp("annotated")
-    (root / "quad.toml").write_text(ANNOTATIONS)
-    from phasematch.database_builder.annotations import read_annotations
-
-    out = root / "bundle"
-    assemble_bundle(out, {"biped": str(synth_dirs["biped"]), "quad": str(synth_dirs["quadruped"])},
-                    source_bundle=tiny_bundle, log=lambda m: None, calibration_queries=20,
-                    annotations={"quad": read_annotations(root / "quad.toml")})
-    return Engine(out)
+def annotated(annotated_bundle) -> Engine:
+    return Engine(annotated_bundle)
 
 
 def test_a_required_tag_is_respected_and_an_excluded_one_kept_out(annotated, biped):

@@ -31,6 +31,17 @@ def test_the_live_schema_names_the_bundle_characters_databases_and_limits(server
         joints = branches[name]["positions"]["items"]
         assert joints["minItems"] == joints["maxItems"] == len(ch["joints"])
         assert branches[name]["fps"] == {"minimum": ch["fps"] / 2, "maximum": ch["fps"] * 4}
+    # the tags a request may name: per database its own, with `databases` any database's
+    assert match["properties"]["databases"]["items"] == {"enum": list(info["databases"])}
+    tag_branches = match["allOf"][2]["anyOf"]
+    assert len(tag_branches) == 2 * len(info["databases"])
+    for branch in tag_branches:
+        props = branch["properties"]
+        own = info["databases"][props["database"]["const"]]["tags"]
+        if props["databases"].get("maxItems") == 0:
+            want = ({"type": "array", "items": {"enum": sorted(own)}} if own
+                    else {"type": "array", "maxItems": 0})
+            assert props["tags"] == props["exclude_tags"] == want
     # every error is the {error, detail} shape; FastAPI's own error schema is gone
     assert "HTTPValidationError" not in components and "Error" in components
     for item in schema["paths"].values():
@@ -57,3 +68,22 @@ def test_schemathesis_with_every_check_passes_against_a_live_server(server, tmp_
     assert run.returncode == 0, report[-6000:]
     assert " passed" in report and "failure" not in report.split("SUMMARY")[-1].lower(), \
         report[-3000:]
+
+
+def test_the_live_schema_names_each_databases_tags(annotated_bundle):
+    """With tags in a database, `tags` and `exclude_tags` may name its own alone; with
+    `databases`, any searched database's (here the biped's are none)."""
+    from phasematch.server.openapi import declare_bundle, declare_errors
+    from phasematch.server.state import load
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    from export_openapi import openapi_schema
+
+    schema = declare_bundle(declare_errors(openapi_schema()), load(annotated_bundle), max_k=10)
+    branches = schema["components"]["schemas"]["MatchRequest"]["allOf"][2]["anyOf"]
+    by = {(b["properties"]["database"]["const"], b["properties"]["databases"].get("maxItems") == 0):
+          b["properties"] for b in branches}
+    quad = {"type": "array", "items": {"enum": ["starts_idle", "starts_walking"]}}
+    assert by["quad", True]["tags"] == by["quad", True]["exclude_tags"] == quad
+    assert by["biped", True]["tags"] == {"type": "array", "maxItems": 0}
+    assert by["biped", False]["tags"] == by["quad", False]["tags"] == quad

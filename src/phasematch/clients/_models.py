@@ -148,11 +148,13 @@ class DatabaseInfo:
     frames: int
     fps: float
     clip_names: tuple[str, ...]
+    tags: tuple[str, ...] = ()  # what match(tags=..., exclude_tags=...) may name
 
     @classmethod
     def from_json(cls, d: dict) -> DatabaseInfo:
         return _parse(cls, d, lambda d: cls(int(d["clips"]), int(d["frames"]), float(d["fps"]),
-                                            tuple(str(n) for n in d["clip_names"])))
+                                            tuple(str(n) for n in d["clip_names"]),
+                                            tuple(str(t) for t in d.get("tags", ()))))
 
 
 @dataclass(frozen=True)

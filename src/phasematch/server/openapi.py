@@ -12,12 +12,16 @@ added later get them too):
   against it becomes schema: characters and databases as enums; per character its fps
   range, its joint count and names (any number of frames: a short window is padded);
   per database its clip names and
-  indices and each clip's frame range for `start`; `k` up to PHASEMATCH_MAX_K; the
-  coordinate bound. docs/openapi.json, exported without a bundle, has none of these.
+  indices and each clip's frame range for `start`, and the tags `tags` and `exclude_tags`
+  may name (its own; with `databases`, any searched database's); `databases` as an enum;
+  `k` up to PHASEMATCH_MAX_K; the coordinate bound. docs/openapi.json, exported without a
+  bundle, has none of these.
 
 What no schema can state stays a 400: whether a continuation token's signature is right,
-whether a binary body's bytes are well formed, which session ids are live (404). Everything
-else a schema-valid request can be refused for is declared here.
+whether a binary body's bytes are well formed, which session ids are live (404). Two 422s
+depend on the frames, not on the names: tags that no frame carries together (no_candidate),
+and, with `databases`, a tag that only a database the request does not search has
+(unknown_tag). Everything else a schema-valid request can be refused for is declared here.
 """
 
 from __future__ import annotations
@@ -103,6 +107,30 @@ def _start_branches(loaded) -> list[dict]:
     return branches
 
 
+def _tag_list(names) -> dict:
+    """`tags` / `exclude_tags` naming only these tags (none: an empty list)."""
+    if not names:
+        return {"type": "array", "maxItems": 0}
+    return {"type": "array", "items": {"enum": sorted(names)}}
+
+
+def _tag_branches(loaded) -> list[dict]:
+    """Per database, the tags a request may name: its own alone; any database's tag with
+    `databases` (the answer may come from any searched database)."""
+    tags = {name: db.index.database.controls.tag_names for name, db in loaded.engine.databases.items()}
+    every = sorted({t for names in tags.values() for t in names})
+    branches = []
+    for name, own in tags.items():
+        alone = {"properties": {"database": {"const": name}, "tags": _tag_list(own),
+                                "exclude_tags": _tag_list(own),
+                                "databases": {"type": "array", "maxItems": 0}}}
+        several = {"properties": {"database": {"const": name}, "tags": _tag_list(every),
+                                  "exclude_tags": _tag_list(every),
+                                  "databases": {"type": "array", "minItems": 1}}}
+        branches += [alone, several]
+    return branches
+
+
 def _one_stream_source() -> dict:
     """At most one of continuation, start and session."""
     pairs = [("continuation", "start"), ("continuation", "session"), ("start", "session")]
@@ -126,8 +154,11 @@ def declare_bundle(base: dict, loaded, max_k: int) -> dict:
     if "MatchRequest" in components:
         match = components["MatchRequest"]
         match["properties"]["k"] = {**match["properties"]["k"], "maximum": max_k}
+        props = match["properties"]
+        props["databases"] = {**props["databases"], "items": {"enum": databases}}
         match["allOf"] = [{"anyOf": _character_branches(engine, fps)},
-                          {"anyOf": _start_branches(loaded)}, _one_stream_source()]
+                          {"anyOf": _start_branches(loaded)}, {"anyOf": _tag_branches(loaded)},
+                          _one_stream_source()]
     if "EmbedRequest" in components:
         components["EmbedRequest"]["allOf"] = [{"anyOf": _character_branches(engine, fps)}]
     return schema

@@ -156,6 +156,8 @@ class DatabasePublic(BaseModel):
     frames: int
     fps: float
     clip_names: list[str]
+    tags: list[str] = Field(description="the tags a match request's tags and exclude_tags "
+                                        "may name (docs/annotations.md)")
 
 
 class DatabasesPublic(BaseModel):

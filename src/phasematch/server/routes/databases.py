@@ -40,7 +40,8 @@ def get_databases(loaded: LoadedDep) -> DatabasesPublic:
         characters={n: CharacterPublic(fps=c.fps, window=c.window, joints=list(c.skeleton.names))
                     for n, c in e.characters.items()},
         databases={n: DatabasePublic(clips=len(d.clips), frames=int(sum(c.frames for c in d.clips)),
-                                     fps=d.fps, clip_names=[c.name for c in d.clips])
+                                     fps=d.fps, clip_names=[c.name for c in d.clips],
+                                     tags=list(d.index.database.controls.tag_names))
                    for n, d in e.databases.items()},
         format=str(e.manifest.get("format")), bundle=e.version,
         phasematch_version=e.manifest.get("versions", {}).get("phasematch"))
