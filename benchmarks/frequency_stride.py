@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from phasematch.engine import Engine
-from phasematch.evaluation.footfalls import stepping_feet, strike_times
 from phasematch.motion import Motion, compute_features
+from phasematch.motion.footfalls import stepping_feet, strike_times
 from phasematch.motion.skeleton import leg_length
 
 BANDS = [("0-20", 0, 20), ("20-60", 20, 60), ("60-150", 60, 150), ("150-250", 150, 250),

@@ -163,6 +163,24 @@ def test_match_json_and_binary_give_the_same_answer(client, positions):
     assert isinstance(as_json.continuation, str) and as_json.bundle == info.bundle
 
 
+def test_match_warps_into_step_unless_told_not_to(client, positions):
+    """Over a walk the footfall sync warps some answers (footfalls_synced > 0, frames no
+    longer at one rate, the first frame kept); footfall_sync=False plays every one at its
+    playback_rate."""
+    warped = 0
+    for end in range(60, len(positions), 25):
+        w = window(positions, end)
+        synced = client.match(w, character="biped", database="quad", fps=30).best
+        plain = client.match(w, character="biped", database="quad", fps=30, footfall_sync=False).best
+        assert plain.footfalls_synced == 0
+        np.testing.assert_allclose(np.diff(plain.frames), plain.playback_rate, atol=2e-4)  # (4 decimals)
+        assert (synced.clip, synced.frames[0]) == (plain.clip, plain.frames[0])
+        if synced.footfalls_synced:
+            warped += 1
+            assert not np.allclose(np.diff(synced.frames), synced.playback_rate, atol=2e-4)
+    assert warped > 0
+
+
 def test_match_returns_k_results_and_takes_a_start(client, positions):
     answer = client.match(window(positions, 60), character="biped", database="quad", fps=30, k=3,
                           start=(0, 5.0))

@@ -23,9 +23,10 @@ def _source(synth_dirs):
     return sorted(synth_dirs["biped"].glob("*.bvh"))[1]
 
 
-def _replay(engine, path, halflife=0.1, online=False):
+def _replay(engine, path, halflife=0.1, online=False, footfall_sync=True):
     motion = load_source(path, engine.character("biped").fps)
-    matcher = EngineMatcher(engine, "biped", "quad", motion.global_positions(), motion.fps, online=online)
+    matcher = EngineMatcher(engine, "biped", "quad", motion.global_positions(), motion.fps, online=online,
+                            footfall_sync=footfall_sync)
     target, clip_frames = target_from_engine(engine, "quad")
     return motion, *run_replay(matcher, target, clip_frames, motion.n_frames, motion.fps, halflife=halflife)
 
@@ -49,13 +50,25 @@ def test_replay_cli_writes_a_target_bvh_and_a_log(tiny_bundle, synth_dirs, tmp_p
 
 
 def test_segments_play_their_frames_at_the_reported_rate(engine, synth_dirs):
-    _, _, segments = _replay(engine, _source(synth_dirs))
-    for seg in segments:
+    """Without the footfall sync at one rate; with it warped, but from the same first frame
+    to the same end, never more than MAX_WARP off the rate, and some segments warped."""
+    from phasematch.engine.footfall_sync import MAX_WARP
+
+    _, _, uniform = _replay(engine, _source(synth_dirs), footfall_sync=False)
+    _, _, synced = _replay(engine, _source(synth_dirs))
+    for seg in uniform:
         steps = np.diff(seg.frames)
         if len(steps):
             np.testing.assert_allclose(steps, seg.playback_rate, rtol=1e-9)
         clip = engine.database("quad").clips[seg.clip_index]
         assert seg.clip == clip.name and 0 <= seg.frames[0] < clip.frames
+    warped = 0
+    for seg in synced:
+        steps = np.diff(seg.frames)
+        assert (steps >= seg.playback_rate / MAX_WARP - 1e-9).all()
+        assert (steps <= seg.playback_rate * MAX_WARP + 1e-9).all()
+        warped += not np.allclose(steps, seg.playback_rate, rtol=1e-9)
+    assert warped >= len(synced) // 4
 
 
 def test_inertialization_smooths_transitions(engine, synth_dirs):

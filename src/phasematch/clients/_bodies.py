@@ -46,7 +46,7 @@ def as_positions(positions) -> np.ndarray:
 def match_options(*, character: str, database: str, fps: float, joints=None,
                   continuation: str | None = None, start: tuple[int | str, float] | None = None,
                   frequency_scaling: bool = True, k: int = 1, tags=(), exclude_tags=(),
-                  databases=()) -> dict:
+                  databases=(), footfall_sync: bool = True) -> dict:
     """The fields of a match request but the positions (None-valued and empty ones left
     out)."""
     opts = {"character": character, "database": database, "fps": float(fps),
@@ -57,6 +57,8 @@ def match_options(*, character: str, database: str, fps: float, joints=None,
             if isinstance(values, str):
                 raise TypeError(f"{name} is a list of names, got the string {values!r}")
             opts[name] = [str(v) for v in values]
+    if not footfall_sync:
+        opts["footfall_sync"] = False
     if joints is not None:
         opts["joints"] = list(joints)
     if continuation is not None:

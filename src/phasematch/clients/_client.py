@@ -110,11 +110,12 @@ class _Base:
     def _match_call(self, positions, *, character: str, database: str, fps: float, joints=None,
                     continuation: str | None = None, start=None, frequency_scaling: bool = True,
                     k: int = 1, payload: Payload | None = None, tags=(), exclude_tags=(),
-                    databases=()) -> _Call:
+                    databases=(), footfall_sync: bool = True) -> _Call:
         options = _bodies.match_options(character=character, database=database, fps=fps,
                                         joints=joints, continuation=continuation, start=start,
                                         frequency_scaling=frequency_scaling, k=k, tags=tags,
-                                        exclude_tags=exclude_tags, databases=databases)
+                                        exclude_tags=exclude_tags, databases=databases,
+                                        footfall_sync=footfall_sync)
         body, kind = _bodies.match_body(options, _bodies.as_positions(positions),
                                         payload or self.payload)
         return _Call("POST", "/v1/match", MatchResult.from_json, body, kind)
@@ -232,16 +233,18 @@ class Client(_Base):
     def match(self, positions, *, character: str, database: str, fps: float, joints=None,
               continuation: str | None = None, start: tuple[int | str, float] | None = None,
               frequency_scaling: bool = True, k: int = 1, payload: Payload | None = None,
-              tags=(), exclude_tags=(), databases=()) -> MatchResult:
+              tags=(), exclude_tags=(), databases=(), footfall_sync: bool = True) -> MatchResult:
         """A window of the source character (F, J, 3; the last frame is now; at least one
         second) -> what the target database plays next. `start` = (clip, frame) playing now,
         or the previous answer's `continuation`.  `tags`: the segment starts on a frame
         carrying all of them, `exclude_tags`: none of them; `databases`: more target
-        databases searched (the answer's `database` says which one it came from)."""
+        databases searched (the answer's `database` says which one it came from);
+        `footfall_sync=False`: frames at one uniform rate, not warped into step."""
         return self._send(self._match_call(
             positions, character=character, database=database, fps=fps, joints=joints,
             continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
-            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases))
+            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases,
+            footfall_sync=footfall_sync))
 
     def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
         """A window of a character -> its phase, frequency, code and manifold point."""
@@ -271,14 +274,15 @@ class Client(_Base):
 
     def stream(self, *, character: str, database: str, fps: float, joints=None,
                frequency_scaling: bool = True, payload: Payload | None = None,
-               window: int | None = None, tags=(), exclude_tags=(), databases=()) -> Stream:
+               window: int | None = None, tags=(), exclude_tags=(), databases=(),
+               footfall_sync: bool = True) -> Stream:
         """A stream of source frames that asks for the next segment when one is due (tags,
-        exclude_tags and databases: as `match`'s, for every segment)."""
+        exclude_tags, databases and footfall_sync: as `match`'s, for every segment)."""
         return Stream(self, StreamState(character=character, database=database, fps=fps,
                                         joints=joints, frequency_scaling=frequency_scaling,
                                         payload=payload, window=window, tags=tuple(tags),
                                         exclude_tags=tuple(exclude_tags),
-                                        databases=tuple(databases)))
+                                        databases=tuple(databases), footfall_sync=footfall_sync))
 
     def close(self) -> None:
         self._http.close()
@@ -328,12 +332,14 @@ class AsyncClient(_Base):
     async def match(self, positions, *, character: str, database: str, fps: float, joints=None,
                     continuation: str | None = None, start: tuple[int | str, float] | None = None,
                     frequency_scaling: bool = True, k: int = 1, payload: Payload | None = None,
-                    tags=(), exclude_tags=(), databases=()) -> MatchResult:
+                    tags=(), exclude_tags=(), databases=(), footfall_sync: bool = True
+                    ) -> MatchResult:
         """See `Client.match`."""
         return await self._send(self._match_call(
             positions, character=character, database=database, fps=fps, joints=joints,
             continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,
-            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases))
+            payload=payload, tags=tags, exclude_tags=exclude_tags, databases=databases,
+            footfall_sync=footfall_sync))
 
     async def embed(self, positions, *, character: str, fps: float, joints=None) -> Embedding:
         return await self._send(self._embed_call(positions, character=character, fps=fps,
@@ -351,12 +357,13 @@ class AsyncClient(_Base):
     def stream(self, *, character: str, database: str, fps: float, joints=None,
                frequency_scaling: bool = True, payload: Payload | None = None,
                window: int | None = None, tags=(), exclude_tags=(),
-               databases=()) -> AsyncStream:
+               databases=(), footfall_sync: bool = True) -> AsyncStream:
         return AsyncStream(self, StreamState(character=character, database=database, fps=fps,
                                              joints=joints, frequency_scaling=frequency_scaling,
                                              payload=payload, window=window, tags=tuple(tags),
                                              exclude_tags=tuple(exclude_tags),
-                                             databases=tuple(databases)))
+                                             databases=tuple(databases),
+                                             footfall_sync=footfall_sync))
 
     async def aclose(self) -> None:
         await self._http.aclose()

@@ -59,6 +59,7 @@ class MatchSegment:
     tags: tuple[str, ...] = ()  # its clip's tags
     mirrored: bool = False  # its clip is a mirrored copy
     continued: bool = False  # it continues the segment playing
+    footfalls_synced: int = 0  # target footfalls `frames` was warped to put in step
 
     @classmethod
     def from_json(cls, d: dict) -> MatchSegment:
@@ -72,7 +73,8 @@ class MatchSegment:
                 widened_ratio=None if ratio is None else float(ratio),
                 database=str(d.get("database", "")),  # (older servers send none of these)
                 tags=tuple(str(x) for x in d.get("tags", ())),
-                mirrored=bool(d.get("mirrored", False)), continued=bool(d.get("continued", False)))
+                mirrored=bool(d.get("mirrored", False)), continued=bool(d.get("continued", False)),
+                footfalls_synced=int(d.get("footfalls_synced", 0)))
         return _parse(cls, d, build)
 
 

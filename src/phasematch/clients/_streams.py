@@ -28,6 +28,7 @@ class StreamState:
     tags: tuple[str, ...] = ()
     exclude_tags: tuple[str, ...] = ()
     databases: tuple[str, ...] = ()  # more target databases searched (beside `database`)
+    footfall_sync: bool = True
     window: int | None = None  # the character's window (frames at its own fps)
     character_fps: float | None = None
     continuation: str | None = None
@@ -86,7 +87,8 @@ class StreamState:
         return dict(character=self.character, database=self.database, fps=self.fps,
                     joints=self.joints, continuation=continuation,
                     frequency_scaling=self.frequency_scaling, payload=self.payload,
-                    tags=self.tags, exclude_tags=self.exclude_tags, databases=self.databases)
+                    tags=self.tags, exclude_tags=self.exclude_tags, databases=self.databases,
+                    footfall_sync=self.footfall_sync)
 
     def accept(self, result: MatchResult) -> MatchSegment:
         self.result, self.continuation = result, result.continuation

@@ -51,7 +51,8 @@ def _replay(args: argparse.Namespace) -> int:
         positions = motion.global_positions()
         matcher = EngineMatcher(engine, source, args.target, positions, fps, online=args.online,
                                 frequency_scaling=not args.no_frequency_scaling,
-                                tags=args.tag, exclude_tags=args.exclude_tag)
+                                tags=args.tag, exclude_tags=args.exclude_tag,
+                                footfall_sync=not args.no_footfall_sync)
         target, clip_frames = target_from_engine(engine, args.target)
     else:
         from phasematch.clients.remote import remote_setup
@@ -110,6 +111,9 @@ def register(sub) -> None:
     p.add_argument("--log", metavar="OUT.json", help="write every segment (frames, rate, costs)")
     p.add_argument("--source-character", help="the source's character (default: by skeleton)")
     p.add_argument("--no-frequency-scaling", action="store_true")
+    p.add_argument("--no-footfall-sync", action="store_true",
+                   help="play each segment at one uniform rate (default: warped so that the "
+                   "target's footfalls land on the source's)")
     p.add_argument("--tag", action="append", default=[], metavar="TAG",
                    help="segments start only on frames carrying this tag (repeat: all of them; "
                    "docs/annotations.md)")

@@ -44,8 +44,10 @@ class ServerMatcher:
 
     def __init__(self, client: Client, source: str, target: str, positions: np.ndarray, fps: float,
                  frequency_scaling: bool = True, *, window: int | None = None,
-                 payload: Payload | None = None, tags=(), exclude_tags=()):
+                 payload: Payload | None = None, tags=(), exclude_tags=(),
+                 footfall_sync: bool = True):
         self.client, self.source, self.target = client, source, target
+        self.footfall_sync = footfall_sync
         self.tags, self.exclude_tags = tuple(tags), tuple(exclude_tags)
         self.positions, self.fps = np.asarray(positions, dtype=np.float64), float(fps)
         self.scaled, self.payload = frequency_scaling, payload
@@ -63,7 +65,8 @@ class ServerMatcher:
         answer = self.client.match(window, character=self.source, database=self.target,
                                    fps=self.fps, continuation=self.continuation,
                                    frequency_scaling=self.scaled, payload=self.payload,
-                                   tags=self.tags, exclude_tags=self.exclude_tags)
+                                   tags=self.tags, exclude_tags=self.exclude_tags,
+                                   footfall_sync=self.footfall_sync)
         self.continuation = answer.continuation
         r = answer.best
         return Segment(frame, r.clip, r.clip_index, list(r.frames), r.playback_rate,
@@ -167,7 +170,8 @@ def remote_setup(args):
         matcher = ServerMatcher(client, source, args.target, motion.global_positions(), ch.fps,
                                 frequency_scaling=not args.no_frequency_scaling, window=ch.window,
                                 tags=getattr(args, "tag", ()),
-                                exclude_tags=getattr(args, "exclude_tag", ()))
+                                exclude_tags=getattr(args, "exclude_tag", ()),
+                                footfall_sync=not getattr(args, "no_footfall_sync", False))
     except BaseException:
         client.close()
         raise

@@ -82,13 +82,14 @@ class EngineMatcher:
 
     def __init__(self, engine, source: str, target: str, positions: np.ndarray, fps: float, *,
                  online: bool = False, frequency_scaling: bool = True, embedding: dict | None = None,
-                 tags=(), exclude_tags=()):
+                 tags=(), exclude_tags=(), footfall_sync: bool = True):
         if online and embedding is not None:
             raise ValueError("the online matcher embeds each query: no clip embedding")
         self.engine, self.source, self.target = engine, source, target
         self.positions, self.fps = positions, fps
         self.online, self.scaled = online, frequency_scaling
         self.tags, self.exclude_tags = tuple(tags), tuple(exclude_tags)
+        self.footfall_sync = footfall_sync
         self.db = engine.database(target)
         self.start: tuple[int, float] | None = None
         if not online and embedding is None:
@@ -96,18 +97,21 @@ class EngineMatcher:
         self.embedding = embedding
 
     def next_segment(self, frame: int) -> Segment:
+        window = online_window(self.positions, frame, self.engine.character(self.source).window)
         if self.online:
-            window = online_window(self.positions, frame, self.engine.character(self.source).window)
             answer = self.engine.match(self.source, self.target, window, self.fps, start=self.start,
                                        frequency_scaling=self.scaled, tags=self.tags,
-                                       exclude_tags=self.exclude_tags)
+                                       exclude_tags=self.exclude_tags,
+                                       footfall_sync=self.footfall_sync)
             results = answer.results
         else:
             query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
                                               scaled=self.scaled)
+            steps = self.engine.source_steps(self.source, window) if self.footfall_sync else None
             results = self.engine.match_many(
                 self.db, [query], [self.start], [1],
-                filters=[self.engine.tag_filter(self.tags, self.exclude_tags)])[0]
+                filters=[self.engine.tag_filter(self.tags, self.exclude_tags)],
+                source_steps=[steps])[0]
         r = results[0]  # never empty: with none within the ratio, the widened answer
         self.start = (r.clip_index, min(r.next_frame, self.db.clips[r.clip_index].frames - 1))
         return Segment(frame, r.clip, r.clip_index, [float(x) for x in r.frames], r.playback_rate,

@@ -39,7 +39,12 @@ from phasematch.bundle import (
 from phasematch.checkpoint import load_checkpoint
 from phasematch.database_builder import annotations as notes
 from phasematch.database_builder import frame_controls as per_frame
-from phasematch.database_builder.data import CharacterArrays, character_arrays, load_character
+from phasematch.database_builder.data import (
+    CharacterArrays,
+    character_arrays,
+    database_footfalls,
+    load_character,
+)
 from phasematch.database_builder.verify import verify_bundle
 from phasematch.exporter.export import export_checkpoint, raw_windows
 from phasematch.matching import (
@@ -119,6 +124,7 @@ def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
     save_array(out / "motion" / "translations.npy",
                np.concatenate([c.motion.translations for c in data.clips]).astype(np.float32))
     save_array(out / "motion" / "root_speed.npy", arr.root_speed.astype(np.float32))
+    save_array(out / "motion" / "footfalls.npy", database_footfalls(data, arr.clip_starts))
     return arr, emb, time.perf_counter() - started
 
 

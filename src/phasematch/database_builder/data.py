@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from phasematch.evaluation.footfalls import stepping_feet, strike_times
 from phasematch.motion import BVHError, CharacterData, Normalizer, Skeleton, SkeletonInfo
 from phasematch.motion.features import body_speed
+from phasematch.motion.footfalls import footfall_times, stepping_feet, strike_times
 from phasematch.motion.skeleton import leg_length
 from phasematch.motion.windows import (
     cut_windows,
@@ -134,7 +134,7 @@ def character_arrays(data: CharacterData, *, window_seconds: float = 1.0,
 
 def stride_targets(features, info, skeleton, max_seconds: float = 2.5) -> np.ndarray:
     """(F,) Hz: per frame, 1 / the interval between the counting foot's strikes around it
-    (evaluation.footfalls: a quadruped's hind foot, a biped's foot), NaN before the first,
+    (motion.footfalls: a quadruped's hind foot, a biped's foot), NaN before the first,
     after the last and inside intervals longer than max_seconds (pauses, not strides)."""
     one, _ = stepping_feet(features.local_positions, info)
     times = strike_times(features.foot_heights[:, one], features.foot_speeds[:, one],
@@ -144,6 +144,20 @@ def stride_targets(features, info, skeleton, max_seconds: float = 2.5) -> np.nda
         if b - a <= max_seconds:
             out[int(np.ceil(a * features.fps)):int(np.floor(b * features.fps)) + 1] = 1.0 / (b - a)
     return out
+
+
+def database_footfalls(data: CharacterData, clip_starts: np.ndarray) -> np.ndarray:
+    """(S, 2) float64, by frame: the database frame (fractional, clips laid end to end at
+    clip_starts) and the foot (index into info.feet) of every footfall of the pair that
+    counts (motion.footfalls: a biped's two feet, a quadruped's two hind feet)."""
+    size = leg_length(data.skeleton, data.info)
+    rows = [np.zeros((0, 2))]
+    for clip, start in zip(data.clips, clip_starts):
+        for foot, times in footfall_times(clip.features, data.info, size).items():
+            rows.append(np.column_stack([start + times * clip.features.fps,
+                                         np.full(len(times), float(foot))]))
+    out = np.concatenate(rows)
+    return out[np.argsort(out[:, 0], kind="stable")]
 
 
 def load_character(name: str, folder: str | os.PathLike, *, mirror: bool = True,

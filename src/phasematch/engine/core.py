@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from phasematch.bundle import BundleError, load_array, read_manifest, verify_files
+from phasematch.engine.footfall_sync import SourceSteps, recent_steps, synced_frames
 from phasematch.engine.types import (
     Character,
     Clip,
@@ -107,8 +108,18 @@ class Engine:
         starts = np.array([c.start for c in clips])
         ch = self.characters[name]
         speeds = body_speed(root_speed, ch.leg, ch.window, starts, [c.frames for c in clips])
+        footfalls, joints = None, ()
+        if f"databases/{name}/motion/footfalls.npy" in self.manifest["files"]:
+            steps = load_array(root / "motion" / "footfalls.npy", dtype=np.float64, shape=(None, 2))
+            if len(steps) and not (np.isfinite(steps).all() and (steps[:, 0] >= 0).all()
+                                   and (steps[:, 0] < n).all() and (np.diff(steps[:, 0]) >= 0).all()
+                                   and np.isin(steps[:, 1], np.arange(len(ch.info.feet))).all()):
+                raise BundleError(f"{root / 'motion' / 'footfalls.npy'}: footfalls must be sorted "
+                                  f"database frames (0..{n - 1}) and feet (0..{len(ch.info.feet) - 1})")
+            footfalls = np.ascontiguousarray(steps[:, 0])
+            joints = tuple(int(ch.info.feet[int(f)]) for f in np.unique(steps[:, 1]))
         return Database(name, index, clips, starts, embedding, rotations, translations,
-                        root_speed, speeds)
+                        root_speed, speeds, footfalls, joints)
 
     # ------------------------------------------------------------ embedding
 
@@ -194,19 +205,22 @@ class Engine:
                                                        + db.clips[start[0]].frames - 1))])
 
     def match_many(self, db: Database, queries: list[Query], starts: list, ks: list[int], *,
-                   fallback: bool = True, filters: list[TagFilter | None] | None = None
-                   ) -> list[list[Result]]:
+                   fallback: bool = True, filters: list[TagFilter | None] | None = None,
+                   source_steps: list[SourceSteps | None] | None = None) -> list[list[Result]]:
         """The one match path (the server's rounds, replay, evaluation): each query with the
         start it continues from (None: a new stream; the window starting there is the one
         that continues the segment, spared the continuing bias), how many results it wants
         and its tag filter.  k == 1 through the index with the bundle's calibrated policy,
         all together (search); fallback=False, the server's latency bound, never asks the
         brute-force oracle (its answer may then be a near-optimum: calibration measured how
-        often, in matching.json).  k > 1 by brute force (top_k, for inspection).  Raises
-        MatchRequestError for an unknown tag or a filter that leaves no candidate."""
+        often, in matching.json).  k > 1 by brute force (top_k, for inspection).
+        source_steps: per query, the source's recent footfalls (Engine.source_steps), its
+        results' frames then warped into step (footfall_sync.py); None: played as matched.  Raises MatchRequestError for an unknown tag or a filter that
+        leaves no candidate."""
         poses = [self.start_pose(db, s) for s in starts]
         continuing = [None if s is None else self.start_frame(db, s) for s in starts]
         filters = [None] * len(queries) if filters is None else filters
+        ages = [None] * len(queries) if source_steps is None else source_steps
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
         try:
@@ -218,10 +232,10 @@ class Engine:
                                filters=[filters[i] for i in single],
                                continuing=[continuing[i] for i in single])
                 for i, m in zip(single, found):
-                    out[i] = [self._result(db, m)] if m is not None else []
+                    out[i] = [self._result(db, m, ages[i])] if m is not None else []
             for i, k in enumerate(ks):
                 if k != 1:
-                    out[i] = [self._result(db, m) for m in top_k(
+                    out[i] = [self._result(db, m, ages[i]) for m in top_k(
                         db.index.database, queries[i], poses[i], k, db.index.config,
                         tag_filter=filters[i], continuing=continuing[i])]
         except NoCandidate as exc:
@@ -269,14 +283,27 @@ class Engine:
         cost["total"] += extra_pose + float(own.continuing_bias)
         return replace(result, cost=cost)
 
-    def _result(self, db: Database, m: Match) -> Result:
+    @staticmethod
+    def _reach(db: Database, clip: int, frame: int) -> float:
+        """The last database frame a segment starting at `frame` may play: its clip's last,
+        or the one before the next excluded frame (the window's next frame, too, is read)."""
+        end = int(db.clip_starts[clip] + db.clips[clip].frames - 1)
+        excluded = np.flatnonzero(db.index.database.controls.excluded[frame:end + 1])
+        return float(frame + excluded[0] - 2 if len(excluded) else end - 1)
+
+    def _result(self, db: Database, m: Match, steps: SourceSteps | None = None) -> Result:
         clip, local = db.locate(m.frame)
         start = db.clip_starts[clip]
+        frames, synced = np.asarray(m.frames), 0
+        next_frame = float(m.frame + len(m.frames) * m.rate)
+        if steps is not None and db.footfalls is not None and len(frames):
+            frames, next_frame, synced = synced_frames(frames, m.rate, m.query_frames, db.footfalls,
+                                                       steps, self._reach(db, clip, m.frame))
         return Result(
             clip=db.clips[clip].name, clip_index=clip, frame=local,
-            frames=np.asarray(m.frames) - start, playback_rate=float(m.rate),
+            frames=frames - start, playback_rate=float(m.rate), footfalls_synced=synced,
             cost=db.index.database.layout(True, db.index.config).breakdown(m),
-            next_frame=float(m.frame + len(m.frames) * m.rate - start),
+            next_frame=float(next_frame - start),
             widened=bool(m.widened),
             widened_ratio=None if m.widened_ratio is None else float(m.widened_ratio),
             database=db.name, tags=db.clips[clip].tags, mirrored=db.clips[clip].mirrored,
@@ -285,13 +312,14 @@ class Engine:
     def match(self, character: str, database: str, positions: np.ndarray, fps: float, *,
               start: tuple[int, float] | None = None, frequency_scaling: bool = True,
               k: int = 1, fallback: bool = True, tags=(), exclude_tags=(),
-              databases=()) -> MatchAnswer:
+              databases=(), footfall_sync: bool = True) -> MatchAnswer:
         """A window of the source character (last frame = now) -> what the target plays next
-        (tags, exclude_tags, databases: MatchRequest's)."""
+        (tags, exclude_tags, databases, footfall_sync: MatchRequest's)."""
         self.database(database)
         request = MatchRequest(character, database, self.window_tail(character, positions, fps),
                                start, k, frequency_scaling, tags=tuple(tags),
-                               exclude_tags=tuple(exclude_tags), databases=tuple(databases))
+                               exclude_tags=tuple(exclude_tags), databases=tuple(databases),
+                               footfall_sync=footfall_sync)
         answer = self.answer_many([request], fallback=fallback)[0]
         if isinstance(answer, MatchRequestError):
             raise answer
@@ -337,6 +365,8 @@ class Engine:
             except MatchRequestError as exc:
                 out[i] = exc
                 del queries[i]
+        ages = {i: self.source_steps(requests[i].character, requests[i].tail)
+                for i in queries if requests[i].footfall_sync}
         found: dict[int, list[Result]] = {i: [] for i in queries}
         errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
         for name, members in jobs.items():
@@ -351,7 +381,8 @@ class Engine:
                     db, [queries[i] for i in members],
                     [requests[i].start if o else None for i, o in zip(members, own)],
                     [requests[i].k for i in members], fallback=fallback,
-                    filters=[_tag_filter(requests[i]) for i in members])
+                    filters=[_tag_filter(requests[i]) for i in members],
+                    source_steps=[ages.get(i) for i in members])
             except MatchRequestError:  # some of the round have no candidate here: one by one
                 results = []
                 for i, o in zip(members, own):
@@ -359,7 +390,8 @@ class Engine:
                         results += self.match_many(db, [queries[i]],
                                                    [requests[i].start if o else None],
                                                    [requests[i].k], fallback=fallback,
-                                                   filters=[_tag_filter(requests[i])])
+                                                   filters=[_tag_filter(requests[i])],
+                                                   source_steps=[ages.get(i)])
                     except MatchRequestError as exc:  # the request's others may answer
                         results.append([])
                         errors[i] = exc
@@ -404,6 +436,17 @@ class Engine:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         out["speed"] = body_speed(feats.root_speed, ch.leg, ch.window)
         return out
+
+    def source_steps(self, character: str, tail: np.ndarray) -> SourceSteps | None:
+        """The footfalls of a window (window_tail's, or any positions at the character's
+        fps ending now), in frames of the character's fps; None where no foot struck in it,
+        or the bundle has no footfalls of the character."""
+        own = self.databases.get(character)
+        if own is None or not own.footfall_joints:
+            return None
+        ch = self.character(character)
+        steps = recent_steps(tail, ch.fps, list(own.footfall_joints), ch.info.up_axis, ch.leg)
+        return None if steps is None else steps.scaled(ch.fps)
 
     def offline_query(self, character: str, database: str, emb: dict, frame: int,
                       scaled: bool = True) -> Query:

@@ -83,6 +83,10 @@ class Database:
     translations: np.ndarray  # (F, J, 3) float32, memory-mapped
     root_speed: np.ndarray  # (F,)
     body_speed: np.ndarray  # (F,) motion.features.body_speed of every frame
+    # the database frames (sorted, fractional) of the footfalls of its stepping feet, and
+    # those feet (joint indices): None in bundles built before they were stored
+    footfalls: np.ndarray | None = None
+    footfall_joints: tuple[int, ...] = ()
 
     @property
     def fps(self) -> float:
@@ -119,6 +123,7 @@ class Result:
     tags: tuple[str, ...] = ()  # the clip's tags
     mirrored: bool = False  # the clip is a mirrored copy of a source clip
     continued: bool = False  # it continues the segment playing (continuing_pose_bias spared)
+    footfalls_synced: int = 0  # target footfalls warped onto the source's (footfall_sync.py)
 
 
 @dataclass
@@ -143,6 +148,7 @@ class MatchRequest:
     tags: tuple[str, ...] = ()  # the segment must start on a frame carrying all of them
     exclude_tags: tuple[str, ...] = ()  # and none of them
     databases: tuple[str, ...] = ()  # more target databases to search beside ``database``
+    footfall_sync: bool = True  # warp each segment so the footfalls fall in step (footfall_sync.py)
 
 
 def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:

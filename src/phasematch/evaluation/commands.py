@@ -20,7 +20,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                       max_clips=args.max_clips, database_truth=args.database_truth,
                       halflife=args.halflife, compare_unscaled=not args.no_unscaled,
                       online=args.online or args.online_only, offline=not args.online_only,
-                      tables=not args.no_tables, progress=not args.no_progress)
+                      tables=not args.no_tables, progress=not args.no_progress,
+                      footfall_sync=not args.no_footfall_sync)
     checks = check_thresholds(report, min_label_accuracy=args.min_label_accuracy,
                               min_speed_spearman=args.min_speed_spearman,
                               max_cadence_error=args.max_cadence_error,
@@ -78,6 +79,9 @@ def register(sub) -> None:
                         "source frames, as a client posts it): the \"online\" column")
     p.add_argument("--online-only", action="store_true",
                    help="only the server's path (no offline replays)")
+    p.add_argument("--no-footfall-sync", action="store_true",
+                   help="replay each segment at one uniform rate, not warped into step with "
+                        "the source's footfalls (the server's default)")
     p.add_argument("--no-tables", action="store_true",
                    help="skip the paper's Table 1 (average-pose error) and Table 2 (overlap)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

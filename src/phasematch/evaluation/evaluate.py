@@ -31,9 +31,10 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
              max_clips: int | None = None, database_truth: list | None = None,
              halflife: float = 0.1, compare_unscaled: bool = True, online: bool = False,
              offline: bool = True, tables: bool = True, progress: bool = False,
-             log=lambda m: print(m, file=sys.stderr)) -> dict:
+             footfall_sync: bool = True, log=lambda m: print(m, file=sys.stderr)) -> dict:
     """online: also the server's path ("online" mode); offline=False leaves out the offline
-    modes (then online is implied); tables: the paper's Table 1 and Table 2."""
+    modes (then online is implied); tables: the paper's Table 1 and Table 2; footfall_sync:
+    the segments warped into step (engine.footfall_sync), as the server plays them."""
     started = time.perf_counter()
     engine = Engine(bundle)
     folder = Path(queries)
@@ -89,7 +90,8 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         for name in engine.databases:
             for mode, (scaled, on) in modes.items():
                 played = replay(engine, q, name, emb, scaled=scaled, halflife=halflife,
-                                smoothness=mode == "scaled", online=on)
+                                smoothness=mode == "scaled", online=on,
+                                footfall_sync=footfall_sync)
                 results[(name, mode)].append((q, played))
 
     report: dict = {
@@ -97,7 +99,7 @@ def evaluate(bundle: str | Path, queries: str | Path, *, source_character: str |
         "source_characters": sources, "clips": len(clips), "files": len(files),
         "clips_with_truth": sum(q.truth_phase is not None for q in clips),
         "query_seconds": rounded(sum(q.n_frames / q.fps for q in clips), 1),
-        "halflife": halflife, "database_truth": [str(d) for d in truth_dirs],
+        "halflife": halflife, "footfall_sync": footfall_sync, "database_truth": [str(d) for d in truth_dirs],
         "overlap": overlap, "warnings": warnings, "databases": {}}
     for name in engine.databases:
         relation = "same" if name in sources else "cross"

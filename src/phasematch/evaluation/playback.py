@@ -57,14 +57,15 @@ def play_segments(target_db, clip_frames: dict, segments: list, n_frames: int, f
 
 
 def replay(engine, query: QueryClip, target: str, embedding: dict, *, scaled: bool,
-           halflife: float, smoothness: bool, online: bool = False) -> Played:
+           halflife: float, smoothness: bool, online: bool = False,
+           footfall_sync: bool = True) -> Played:
     """online: the server's path (the last second of source frames per query) instead of
     the offline Algorithm 1 over the clip's centred embeddings (`embedding`, the clip's
     `engine.embed_clip_frames`, shared by every database)."""
     db = engine.database(target)
     tdb, clip_frames = target_from_engine(engine, target)
     matcher = EngineMatcher(engine, query.character, target, query.positions, query.fps,
-                            online=online, frequency_scaling=scaled,
+                            online=online, frequency_scaling=scaled, footfall_sync=footfall_sync,
                             embedding=None if online else embedding)
     motion, segments = run_replay(matcher, tdb, clip_frames, query.n_frames, query.fps, halflife=halflife)
     clips, frames = [], []

@@ -67,6 +67,9 @@ class MatchOptions(BaseModel):
         description="more target databases searched beside `database`: the best answer of "
                     "all; a start or continuation stays in `database` (an answer elsewhere "
                     "pays the bounded pose term's most)")
+    footfall_sync: bool = Field(True, description="warp each segment's frames so that the "
+                                "target's footfalls land on the source's predicted ones (from "
+                                "the window's last footfall); false: one uniform rate")
     k: JsonInt = Field(1, ge=1, le=MAX_K,
                        description="number of results, best first (at most the server's "
                                    "PHASEMATCH_MAX_K, default 10)")
@@ -111,6 +114,8 @@ class ResultPublic(BaseModel):
     mirrored: bool = Field(description="the clip is a mirrored copy of a source clip")
     continued: bool = Field(False, description="the segment continues the one playing (the "
                             "database's continuing_pose_bias was not added)")
+    footfalls_synced: int = Field(0, description="how many of the target's footfalls `frames` "
+                                  "was time-warped to put on the source's predicted footfalls")
 
 
 class QueryPublic(BaseModel):

@@ -109,7 +109,7 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
     return Pending(loaded, opts, MatchRequest(
         opts.character, opts.database, tail, start, opts.k, opts.frequency_scaling,
         tags=tuple(opts.tags), exclude_tags=tuple(opts.exclude_tags),
-        databases=tuple(opts.databases)), session)
+        databases=tuple(opts.databases), footfall_sync=opts.footfall_sync), session)
 
 
 def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
@@ -166,7 +166,7 @@ def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> di
                      "cost": {k: float(v) for k, v in r.cost.items()},
                      "widened": bool(r.widened), "widened_ratio": r.widened_ratio,
                      "database": r.database, "tags": list(r.tags), "mirrored": bool(r.mirrored),
-                     "continued": bool(r.continued)}
+                     "continued": bool(r.continued), "footfalls_synced": int(r.footfalls_synced)}
                     for r in results],
         "query": {"phase": float(q["phase"]), "frequency": float(q["frequency"]),
                   "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"])},

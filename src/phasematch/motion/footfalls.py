@@ -1,0 +1,95 @@
+"""Footfalls from the motion itself: when a foot strikes the ground, and which feet count.
+
+A strike is a foot's height coming down into the lowest fifth of its range (the lowest to
+the highest height within a second either side); the foot must rise above the middle of
+that range again before its next strike counts, so a foot resting on the ground is one
+strike, not many.  Used by the training's stride targets (database_builder.data), the
+playback's footfall sync (engine.footfall_sync) and the evaluation's cadence and timing
+(evaluation.footfalls).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from phasematch.motion.features import horizontal_axes
+
+__all__ = ["MAX_STEP_SECONDS", "footfall_times", "stepping_feet", "strike_times"]
+
+STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
+SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
+REARM_FRACTION = 0.5  # the foot must rise above the middle of its range between strikes
+RANGE_SECONDS = 1.0  # either side: holds a full stride down to 0.5 Hz
+MIN_LIFT = 0.04  # leg lengths: a foot whose height range is smaller does not step
+MAX_STEP_SECONDS = 1.5  # longer gaps between footfalls are pauses, not steps
+
+
+def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
+                 size: float | None = None) -> np.ndarray:
+    """Times (s) of one foot's strikes from its height and speed per frame.  The range is
+    local (the lowest and highest value within RANGE_SECONDS either side), so a clip that
+    stands most of the time still shows the steps it takes; no strike where the local
+    height range is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly
+    lifts.  The foot must also be slow (SPEED_FRACTION of its local top speed): a running
+    foot swings forward low, in the lowest fifth of its height, well before it lands."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    h = np.asarray(height, dtype=np.float64)
+    v = np.asarray(speed, dtype=np.float64)
+    if len(h) < 3:
+        return np.zeros(0)
+    width = 2 * max(1, round(RANGE_SECONDS * fps)) + 1
+    lo, hi = minimum_filter1d(h, width, mode="nearest"), maximum_filter1d(h, width, mode="nearest")
+    slow = v <= SPEED_FRACTION * maximum_filter1d(v, width, mode="nearest")
+    lift = hi - lo
+    steps = lift > (1e-9 if size is None else MIN_LIFT * size)
+    low, rearm = lo + STRIKE_FRACTION * lift, lo + REARM_FRACTION * lift
+    # The state machine (armed above the rearm line, a strike at the first slow frame in
+    # the lowest fifth after it, disarmed where the foot does not step) walked from event to
+    # event, not frame to frame: the training's stride targets run it over every frame.
+    arms = np.flatnonzero(steps & (h > rearm))
+    cands = np.flatnonzero(steps & (h <= low) & slow)
+    cands = cands[cands >= 1]
+    gaps = np.flatnonzero(~steps)
+    times, pos = [], -1
+    while True:
+        k = arms.searchsorted(pos, "right")
+        if k == len(arms):
+            break
+        a = arms[k]
+        j = cands.searchsorted(a, "right")
+        if j == len(cands):
+            break
+        i = cands[j]
+        g = gaps.searchsorted(a, "right")
+        if g < len(gaps) and gaps[g] < i:  # disarmed on the way down
+            pos = gaps[g]
+            continue
+        # where the height crossed in this frame, linearly between the two frames
+        # (sub-frame timing matters at 0.1 step); else the frame the foot slowed down
+        frac = (h[i - 1] - low[i]) / (h[i - 1] - h[i]) if h[i - 1] > low[i] else 1.0
+        times.append((i - 1 + frac) / fps)
+        pos = i
+    return np.asarray(times)
+
+
+def stepping_feet(local_positions: np.ndarray, info) -> tuple[int, list[int]]:
+    """(the foot whose strike rate counts, the pair whose footfalls count) as indices into
+    info.feet: a biped's left foot and both feet; a quadruped's left hind foot and both hind
+    feet, the pair furthest back on the facing axis (local_positions: ClipFeatures'
+    root-relative positions in the character frame, facing on the second horizontal axis)."""
+    feet = list(range(len(info.feet)))
+    if len(feet) <= 2:
+        return 0, feet
+    half = len(feet) // 2  # info.feet lists the left feet first, then their right partners
+    forward = np.asarray(local_positions)[:, info.feet, horizontal_axes(info.up_axis)[1]]
+    hind = int(np.argmin(forward.mean(axis=0)[:half]))
+    return hind, [hind, hind + half]
+
+
+def footfall_times(features, info, size: float) -> dict[int, np.ndarray]:
+    """{foot (index into info.feet): its strike times (s)} for the pair whose footfalls
+    count (stepping_feet) of one clip's features."""
+    _, pair = stepping_feet(features.local_positions, info)
+    return {f: strike_times(features.foot_heights[:, f], features.foot_speeds[:, f],
+                            features.fps, size=size) for f in pair}
