@@ -215,8 +215,8 @@ class Engine:
         brute-force oracle (its answer may then be a near-optimum: calibration measured how
         often, in matching.json).  k > 1 by brute force (top_k, for inspection).
         source_steps: per query, the source's recent footfalls (Engine.source_steps), its
-        results' frames then warped into step (footfall_sync.py); None: played as matched.  Raises MatchRequestError for an unknown tag or a filter that
-        leaves no candidate."""
+        results' frames then warped into step (footfall_sync.py); None: played as matched.
+        Raises MatchRequestError for an unknown tag or a filter that leaves no candidate."""
         poses = [self.start_pose(db, s) for s in starts]
         continuing = [None if s is None else self.start_frame(db, s) for s in starts]
         filters = [None] * len(queries) if filters is None else filters
