@@ -117,7 +117,9 @@ class Engine:
                 raise BundleError(f"{root / 'motion' / 'footfalls.npy'}: footfalls must be sorted "
                                   f"database frames (0..{n - 1}) and feet (0..{len(ch.info.feet) - 1})")
             footfalls = np.ascontiguousarray(steps[:, 0])
-            joints = tuple(int(ch.info.feet[int(f)]) for f in np.unique(steps[:, 1]))
+            feet, counts = np.unique(steps[:, 1].astype(int), return_counts=True)
+            pair = sorted(feet[np.argsort(-counts, kind="stable")[:2]])  # (a clip may pick others)
+            joints = tuple(int(ch.info.feet[f]) for f in pair)
         return Database(name, index, clips, starts, embedding, rotations, translations,
                         root_speed, speeds, footfalls, joints)
 

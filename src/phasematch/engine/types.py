@@ -84,7 +84,8 @@ class Database:
     root_speed: np.ndarray  # (F,)
     body_speed: np.ndarray  # (F,) motion.features.body_speed of every frame
     # the database frames (sorted, fractional) of the footfalls of its stepping feet, and
-    # those feet (joint indices): None in bundles built before they were stored
+    # the two feet with the most of them (joint indices; the character's own footfalls when
+    # it is the source): None and () in bundles built before footfalls were stored
     footfalls: np.ndarray | None = None
     footfall_joints: tuple[int, ...] = ()
 
