@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from phasematch.bundle import read_manifest, write_manifest
+from phasematch.bundle import BundleError, read_manifest, write_manifest
 from phasematch.engine import Engine, MatchRequest, MatchRequestError, resample_positions
 from phasematch.matching import DEFAULT_POLICY
 from phasematch.motion import read_bvh
@@ -125,6 +126,43 @@ def test_a_bundle_from_before_calibration_loads_with_the_default_policy(engine, 
     assert engine.database("quad").index.calibration is not None
     answer = loaded.match("biped", "quad", biped[40:73], 30.0)
     assert answer.results and answer.results[0].cost["total"] > 0
+
+
+def _rewritten(tiny_bundle, root, change) -> Path:
+    shutil.copytree(tiny_bundle, root)
+    change(root)
+    manifest = read_manifest(root)
+    write_manifest(root, {k: v for k, v in manifest.items() if k not in ("files", "bundle_hash")})
+    return root
+
+
+def test_a_bundle_without_footfalls_plays_at_one_rate_and_bad_footfalls_are_refused(
+        engine, tiny_bundle, tmp_path, biped):
+    def drop(root):
+        for name in ("biped", "quad"):
+            (root / "databases" / name / "motion" / "footfalls.npy").unlink()
+
+    old = Engine(_rewritten(tiny_bundle, tmp_path / "old", drop))
+    assert old.database("quad").footfalls is None and engine.database("quad").footfalls is not None
+    synced = warped = 0
+    for end in range(60, len(biped), 20):
+        window = biped[end - 33:end]
+        r = old.match("biped", "quad", window, 30.0).results[0]
+        new = engine.match("biped", "quad", window, 30.0).results[0]
+        assert r.footfalls_synced == 0
+        np.testing.assert_allclose(np.diff(r.frames), r.playback_rate, rtol=1e-9)
+        assert (r.clip, r.frame) == (new.clip, new.frame)  # the match itself is the same
+        synced += new.footfalls_synced
+        warped += not np.allclose(np.diff(new.frames), new.playback_rate, rtol=1e-9)
+    assert synced > 0 and warped > 0
+
+    def unsort(root):
+        path = root / "databases" / "quad" / "motion" / "footfalls.npy"
+        steps = np.load(path)
+        np.save(path, steps[::-1].copy())
+
+    with pytest.raises(BundleError, match=r"footfalls\.npy: footfalls must be sorted"):
+        Engine(_rewritten(tiny_bundle, tmp_path / "bad", unsort))
 
 
 # ------------------------------------------------------------------ database controls
