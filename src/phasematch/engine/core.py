@@ -43,9 +43,19 @@ from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
 
 
+# A segment plays at most this long before the next query, however slow the query's cycle:
+# a source standing still reads a cycle of 2 s or more, and a stream that starts idle must
+# not keep playing a still target for that long after the source starts to move.
+MAX_SEGMENT_SECONDS = 1.0
+
+
 class Engine:
-    def __init__(self, path: str | Path, *, threads: int = 1, verify_hashes: bool = True):
+    def __init__(self, path: str | Path, *, threads: int = 1, verify_hashes: bool = True,
+                 max_segment_seconds: float | None = MAX_SEGMENT_SECONDS):
+        """max_segment_seconds: the longest segment an answer plays (None: one query cycle,
+        the paper's)."""
         self.path = Path(path)
+        self.max_segment_seconds = max_segment_seconds
         self.manifest = read_manifest(self.path)
         verify_files(self.path, self.manifest, hashes=verify_hashes)
         self.version = self.manifest["bundle_hash"]
@@ -223,6 +233,7 @@ class Engine:
         continuing = [None if s is None else self.start_frame(db, s) for s in starts]
         filters = [None] * len(queries) if filters is None else filters
         ages = [None] * len(queries) if source_steps is None else source_steps
+        caps = [self._segment_frames(db, q) for q in queries]
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
         try:
@@ -234,10 +245,10 @@ class Engine:
                                filters=[filters[i] for i in single],
                                continuing=[continuing[i] for i in single])
                 for i, m in zip(single, found):
-                    out[i] = [self._result(db, m, ages[i])] if m is not None else []
+                    out[i] = [self._result(db, m, ages[i], caps[i])] if m is not None else []
             for i, k in enumerate(ks):
                 if k != 1:
-                    out[i] = [self._result(db, m, ages[i]) for m in top_k(
+                    out[i] = [self._result(db, m, ages[i], caps[i]) for m in top_k(
                         db.index.database, queries[i], poses[i], k, db.index.config,
                         tag_filter=filters[i], continuing=continuing[i])]
         except NoCandidate as exc:
@@ -293,11 +304,21 @@ class Engine:
         excluded = np.flatnonzero(db.index.database.controls.excluded[frame:end + 1])
         return float(frame + excluded[0] - 2 if len(excluded) else end - 1)
 
-    def _result(self, db: Database, m: Match, steps: SourceSteps | None = None) -> Result:
+    def _segment_frames(self, db: Database, query: Query) -> int | None:
+        """The most output frames a segment of this query plays (max_segment_seconds at the
+        query's rate: L_i = fps / f scaled, fixed_seconds * fps fixed); None: no cap."""
+        if self.max_segment_seconds is None:
+            return None
+        per_second = (query.frames * query.frequency if query.scaled
+                      else query.frames / db.index.database.window_config.fixed_seconds)
+        return max(1, round(self.max_segment_seconds * per_second))
+
+    def _result(self, db: Database, m: Match, steps: SourceSteps | None = None,
+                max_frames: int | None = None) -> Result:
         clip, local = db.locate(m.frame)
         start = db.clip_starts[clip]
-        frames, synced = np.asarray(m.frames), 0
-        next_frame = float(m.frame + len(m.frames) * m.rate)
+        frames, synced = np.asarray(m.frames)[:max_frames], 0
+        next_frame = float(m.frame + len(frames) * m.rate)
         if steps is not None and db.footfalls is not None and len(frames):
             frames, next_frame, synced = synced_frames(frames, m.rate, m.query_frames, db.footfalls,
                                                        steps, self._reach(db, clip, m.frame))
