@@ -42,7 +42,6 @@ from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
 
-
 # A segment plays at most this long before the next query, however slow the query's cycle:
 # a source standing still reads a cycle of 2 s or more, and a stream that starts idle must
 # not keep playing a still target for that long after the source starts to move.

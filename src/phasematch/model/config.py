@@ -74,12 +74,13 @@ class VQPAEConfig:
     # data at 30 the human's f moves to its step rate (median 1.9 Hz) and human -> dog
     # cadence spreads (median 1.25, IQR 0.99-1.98; off: 0.99, 0.97-1.01).
     advance_weight: float = 0.0
-    # Not in the paper, off (0): weight of the stride anchor, the squared log ratio of f to
-    # the stride rate the feet show around the window's pivot (one hind foot of a
-    # quadruped, one foot of a biped; windows whose feet do not step are left out). The
-    # reconstruction alone lets f settle on the step rate, twice the stride, where most of
-    # the body moves at that rate (human runs); this names the stride as the cycle.
-    stride_weight: float = 0.0
+    # Not in the paper (0 is the paper's loss): weight of the stride anchor, the squared log
+    # ratio of f to the stride rate the feet show around the window's pivot (one hind foot
+    # of a quadruped, one foot of a biped; windows whose feet do not step are left out).
+    # The reconstruction alone lets f settle on the step rate, twice the stride, where most
+    # of the body moves at that rate (human runs); this names the stride as the cycle, and
+    # the footfalls then follow (docs/benchmarks.md, 2026-12-22).
+    stride_weight: float = 1.0
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
