@@ -18,8 +18,11 @@ from phasematch.model import VQPAEConfig
 def main() -> None:
     out, steps, batch, share, reinit = sys.argv[1:6]
     characters = dict(arg.split("=", 1) for arg in sys.argv[6:])
+    # share 0 turns off both terms that are statistics of each rank's own batch, not linear
+    # in its windows: the usage divergence and the stride anchor (a mean over the windows
+    # that step)
     model = VQPAEConfig(batch_size=int(batch), share_weight=float(share),
-                        reinit_every=int(reinit))
+                        stride_weight=1.0 if float(share) else 0.0, reinit_every=int(reinit))
     payload = train(TrainConfig(characters=characters, out=str(Path(out) / "model.pt"), epochs=1,
                                 steps_per_epoch=int(steps), eval_windows=32, progress=False,
                                 model=model), log=print)

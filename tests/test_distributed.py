@@ -84,14 +84,15 @@ def test_the_command_line_resumes_a_two_rank_run(two_rank_run, synth_dirs, tmp_p
 
 def test_two_ranks_of_batch_b_take_the_step_of_one_rank_of_batch_2b(synth_dirs, tmp_path):
     """One step: the ranks' averaged gradient is the gradient of the 2B batch (same windows:
-    both draw the same global batch from one seed). The usage-divergence term is off: it is a
-    statistic of each rank's batch, not linear in the windows."""
+    both draw the same global batch from one seed). The usage-divergence term and the stride
+    anchor are off: each is a statistic of each rank's batch, not linear in the windows."""
     pairs = [f"{k}={v}" for k, v in characters(synth_dirs).items()]
     torchrun([str(WORKER), str(tmp_path), "1", "6", "0", "1000", *pairs], 2, tmp_path / "run.log")
     two = torch.load(tmp_path / "rank0.pt", weights_only=True)
     one = train(TrainConfig(characters=characters(synth_dirs), out=str(tmp_path / "one.pt"),
                             epochs=1, steps_per_epoch=1, eval_windows=32, progress=False,
-                            model=VQPAEConfig(batch_size=12, share_weight=0.0, reinit_every=1000)),
+                            model=VQPAEConfig(batch_size=12, share_weight=0.0, stride_weight=0.0,
+                                              reinit_every=1000)),
                 log=lambda m: None)
     # exp_avg after one Adam step is 0.1 x the gradient: the gradients themselves compared
     names = list(one["model"])
