@@ -73,13 +73,18 @@ def test_schemathesis_with_every_check_passes_against_a_live_server(server, tmp_
 def test_the_live_schema_names_each_databases_tags(annotated_bundle):
     """With tags in a database, `tags` and `exclude_tags` may name its own alone; with
     `databases`, any searched database's (here the biped's are none)."""
+    from phasematch.engine import Engine
     from phasematch.server.openapi import declare_bundle, declare_errors
-    from phasematch.server.state import load
+    from phasematch.server.state import Loaded
 
     sys.path.insert(0, str(REPO / "scripts"))
     from export_openapi import openapi_schema
 
-    schema = declare_bundle(declare_errors(openapi_schema()), load(annotated_bundle), max_k=10)
+    engine = Engine(annotated_bundle)  # (not state.load: it sets this process's thread counts)
+    clip_ids = {name: {c.name: i for i, c in reversed(list(enumerate(db.clips)))}
+                for name, db in engine.databases.items()}
+    loaded = Loaded(engine=engine, path=annotated_bundle, clip_ids=clip_ids, probes={})
+    schema = declare_bundle(declare_errors(openapi_schema()), loaded, max_k=10)
     branches = schema["components"]["schemas"]["MatchRequest"]["allOf"][2]["anyOf"]
     by = {(b["properties"]["database"]["const"], b["properties"]["databases"].get("maxItems") == 0):
           b["properties"] for b in branches}

@@ -152,7 +152,8 @@ def test_concurrent_requests_get_the_answers_each_gets_alone(server, biped_posit
     assert_error(together[5], 422, "bad_shape")
     assert_error(together[7], 422, "bad_frame")
     assert len(together[9].json()["results"]) == 3
-    assert together[11].json()["results"][0]["cost"]["pose"] > 0
+    started = together[11].json()["results"][0]  # the start is used: continued, or a pose paid
+    assert started["continued"] or started["cost"]["pose"] > 0
     with httpx.Client(base_url=server.url) as c:
         assert "phasematch_match_batch_size_count" in c.get("/metrics").text
 

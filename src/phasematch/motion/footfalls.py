@@ -32,15 +32,13 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
     height range is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly
     lifts.  The foot must also be slow (SPEED_FRACTION of its local top speed): a running
     foot swings forward low, in the lowest fifth of its height, well before it lands."""
-    from scipy.ndimage import maximum_filter1d, minimum_filter1d
-
     h = np.asarray(height, dtype=np.float64)
     v = np.asarray(speed, dtype=np.float64)
     if len(h) < 3:
         return np.zeros(0)
     width = 2 * max(1, round(RANGE_SECONDS * fps)) + 1
-    lo, hi = minimum_filter1d(h, width, mode="nearest"), maximum_filter1d(h, width, mode="nearest")
-    slow = v <= SPEED_FRACTION * maximum_filter1d(v, width, mode="nearest")
+    lo, hi = _running(h, width, np.min), _running(h, width, np.max)
+    slow = v <= SPEED_FRACTION * _running(v, width, np.max)
     lift = hi - lo
     steps = lift > (1e-9 if size is None else MIN_LIFT * size)
     low, rearm = lo + STRIKE_FRACTION * lift, lo + REARM_FRACTION * lift
@@ -71,6 +69,14 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
         times.append((i - 1 + frac) / fps)
         pos = i
     return np.asarray(times)
+
+
+def _running(x: np.ndarray, width: int, reduce) -> np.ndarray:
+    """reduce (np.min, np.max) over the `width` values centred on each one, the ends repeated
+    (numpy only: the server's footfall sync runs this, and the serving install has no scipy)."""
+    half = width // 2
+    return reduce(np.lib.stride_tricks.sliding_window_view(np.pad(x, half, mode="edge"), width),
+                  axis=-1)
 
 
 def stepping_feet(local_positions: np.ndarray, info) -> tuple[int, list[int]]:

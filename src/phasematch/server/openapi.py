@@ -13,7 +13,8 @@ added later get them too):
   range, its joint count and names (any number of frames: a short window is padded);
   per database its clip names and
   indices and each clip's frame range for `start`, and the tags `tags` and `exclude_tags`
-  may name (its own; with `databases`, any searched database's); `databases` as an enum;
+  may name (its own; with `databases`, any searched database's); `databases` as an enum,
+  never with a session, nor with a start or continuation where the pose term is unbounded;
   `k` up to PHASEMATCH_MAX_K; the coordinate bound. docs/openapi.json, exported without a
   bundle, has none of these.
 
@@ -131,6 +132,15 @@ def _tag_branches(loaded) -> list[dict]:
     return branches
 
 
+def _several_databases(unbounded_pose: bool) -> dict:
+    """`databases` never with a session (a session streams in one database); with the
+    paper's unbounded pose term not with a start or a continuation either (unbounded_pose:
+    a start pose cannot be weighed against another database's)."""
+    with_ = ["session", "start", "continuation"] if unbounded_pose else ["session"]
+    return {"not": {"anyOf": [{"required": ["databases", name], "properties": {
+        "databases": {"minItems": 1}, name: {"not": {"type": "null"}}}} for name in with_]}}
+
+
 def _one_stream_source() -> dict:
     """At most one of continuation, start and session."""
     pairs = [("continuation", "start"), ("continuation", "session"), ("start", "session")]
@@ -158,7 +168,8 @@ def declare_bundle(base: dict, loaded, max_k: int) -> dict:
         props["databases"] = {**props["databases"], "items": {"enum": databases}}
         match["allOf"] = [{"anyOf": _character_branches(engine, fps)},
                           {"anyOf": _start_branches(loaded)}, {"anyOf": _tag_branches(loaded)},
-                          _one_stream_source()]
+                          _one_stream_source(),
+                          _several_databases(engine.match_config.max_pose_cost is None)]
     if "EmbedRequest" in components:
         components["EmbedRequest"]["allOf"] = [{"anyOf": _character_branches(engine, fps)}]
     return schema
