@@ -103,3 +103,16 @@ def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_skips_windows_wit
     loss.backward()
     assert f.grad[0] > 0 and f.grad[1] == 0 and f.grad[2] == 0  # down towards 1 Hz; no target
     assert _stride_loss(f, np.full(3, np.nan)).item() == 0.0
+
+
+@pytest.mark.parametrize(("n", "width"), [(1, 3), (5, 61), (33, 61), (1000, 121), (5000, 121)])
+def test_the_running_extremes_are_scipys_nearest_mode_filters(n, width):
+    """motion.footfalls runs without scipy (the serving install has none): its running
+    min and max are scipy.ndimage's min/max filters in "nearest" mode, to the bit."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    from phasematch.motion.footfalls import _running
+
+    x = np.random.default_rng(n).normal(size=n)
+    assert np.array_equal(_running(x, width, np.min), minimum_filter1d(x, width, mode="nearest"))
+    assert np.array_equal(_running(x, width, np.max), maximum_filter1d(x, width, mode="nearest"))

@@ -74,7 +74,10 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
 def _running(x: np.ndarray, width: int, reduce) -> np.ndarray:
     """reduce (np.min, np.max) over the `width` values centred on each one, the ends repeated
     (numpy only: the server's footfall sync runs this, and the serving install has no scipy)."""
-    half = width // 2
+    half, n = width // 2, len(x)
+    if n * width <= 65536:  # a posted window: one gather (np.pad's overhead is most of the time)
+        idx = np.clip(np.arange(n)[:, None] + np.arange(-half, half + 1), 0, n - 1)
+        return reduce(x[idx], axis=1)
     return reduce(np.lib.stride_tricks.sliding_window_view(np.pad(x, half, mode="edge"), width),
                   axis=-1)
 
