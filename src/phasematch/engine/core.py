@@ -231,7 +231,7 @@ class Engine:
         poses = [self.start_pose(db, s) for s in starts]
         continuing = [None if s is None else self.start_frame(db, s) for s in starts]
         filters = [None] * len(queries) if filters is None else filters
-        ages = [None] * len(queries) if source_steps is None else source_steps
+        steps = [None] * len(queries) if source_steps is None else source_steps
         caps = [self._segment_frames(db, q) for q in queries]
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
@@ -244,10 +244,10 @@ class Engine:
                                filters=[filters[i] for i in single],
                                continuing=[continuing[i] for i in single])
                 for i, m in zip(single, found):
-                    out[i] = [self._result(db, m, ages[i], caps[i])] if m is not None else []
+                    out[i] = [self._result(db, m, steps[i], caps[i])] if m is not None else []
             for i, k in enumerate(ks):
                 if k != 1:
-                    out[i] = [self._result(db, m, ages[i], caps[i]) for m in top_k(
+                    out[i] = [self._result(db, m, steps[i], caps[i]) for m in top_k(
                         db.index.database, queries[i], poses[i], k, db.index.config,
                         tag_filter=filters[i], continuing=continuing[i])]
         except NoCandidate as exc:
@@ -387,7 +387,7 @@ class Engine:
             except MatchRequestError as exc:
                 out[i] = exc
                 del queries[i]
-        ages = {i: self.source_steps(requests[i].character, requests[i].tail)
+        footfalls = {i: self.source_steps(requests[i].character, requests[i].tail)
                 for i in queries if requests[i].footfall_sync}
         found: dict[int, list[Result]] = {i: [] for i in queries}
         errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
@@ -404,7 +404,7 @@ class Engine:
                     [requests[i].start if o else None for i, o in zip(members, own)],
                     [requests[i].k for i in members], fallback=fallback,
                     filters=[_tag_filter(requests[i]) for i in members],
-                    source_steps=[ages.get(i) for i in members])
+                    source_steps=[footfalls.get(i) for i in members])
             except MatchRequestError:  # some of the round have no candidate here: one by one
                 results = []
                 for i, o in zip(members, own):
@@ -413,7 +413,7 @@ class Engine:
                                                    [requests[i].start if o else None],
                                                    [requests[i].k], fallback=fallback,
                                                    filters=[_tag_filter(requests[i])],
-                                                   source_steps=[ages.get(i)])
+                                                   source_steps=[footfalls.get(i)])
                     except MatchRequestError as exc:  # the request's others may answer
                         results.append([])
                         errors[i] = exc
