@@ -120,9 +120,11 @@ def test_a_rolling_change_of_bundle_fails_no_request(replicas, walk, server_bund
 
             c.match = counting
             stream = c.stream(character="biped", database="quad", fps=30)
-            for n in range(20_000):  # bounded; stops long before, once told
-                if stop.is_set():
-                    break
+            # bounded in time, not in pushes: a count ran out while a replica restarted on a
+            # slow machine, and the waits below then saw no answers
+            deadline, n = time.monotonic() + 4 * WAIT_S, 0
+            while not stop.is_set() and time.monotonic() < deadline:
+                n += 1
                 try:
                     if stream.push(walk[(n * 3) % len(walk)]) is not None:
                         answers[i].append(stream.result.bundle)
