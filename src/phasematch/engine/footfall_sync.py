@@ -8,10 +8,9 @@ footfall of either foot, then one a step later, and so on: the step is the media
 between the window's footfalls, half the query cycle where it holds fewer than two) and
 time-warps the segment, piecewise linearly, so that each target footfall of the segment
 (the database's, found at build from its motion) lands on the nearest predicted source
-footfall.  The segment's
-first frame stays (the match); no stretch plays faster or slower than MAX_WARP times the
-segment's rate, so a footfall half a step off moves part of the way in one segment and
-the rest in the next, as a phase-locked loop would.
+footfall.  The segment's first frame stays (the match); no stretch plays faster or slower
+than MAX_WARP times the segment's rate, so a footfall half a step off moves part of the
+way in one segment and the rest in the next, as a phase-locked loop would.
 """
 
 from __future__ import annotations
