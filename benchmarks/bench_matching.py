@@ -12,7 +12,10 @@ amplitude, a uniform phase, that frame's frequency times 0.8..1.25) at the
 query's fps, and in the pose modes a start pose J of another random frame.
 Everything runs on one thread (faiss and BLAS).  Timed: search() as the
 server calls it (exact=False; --exact for the proven path) and oracle_search.
-"fallback" counts searches the index handed to the oracle (far queries).
+"fallback" counts searches the index handed to the oracle (far queries).  The policy is
+calibrated first, as build calibrates a bundle's (--calibration-queries per source, the
+database's own frames and the query source's, on other queries than the timed ones;
+with --filter half of them filtered); 0 keeps the default policy.
 
 --filter tags half the frames "walk" (runs of --tag-seconds, every other run, as an
 annotation marks stretches of clips) and times, per query and interleaved (alternating
@@ -42,12 +45,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from phasematch.matching import (
     FrameControls,
+    QuerySource,
     TagFilter,
     WindowConfig,
     build_database,
     build_index,
+    calibrate,
     manifold_point,
     oracle_search,
+    sample_queries,
     search,
 )
 from phasematch.matching.synthetic import synthetic_database, synthetic_queries
@@ -92,6 +98,8 @@ def main() -> None:
     ap.add_argument("--exact", action="store_true",
                     help="time the exact policy (verify's) instead of the server's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibration-queries", type=int, default=100, metavar="N",
+                    help="calibrate the policy on N queries per source first (0: the defaults)")
     ap.add_argument("--filter", action="store_true",
                     help="time a tag filter keeping half the frames against no filter")
     ap.add_argument("--tag-seconds", type=float, default=2.0,
@@ -128,6 +136,12 @@ def main() -> None:
         z = np.load(args.query_npz, allow_pickle=False)
         source, query_fps = (z["amplitude"], z["frequency"]), float(z["fps"])
         print(f"queries: embeddings of {args.query_npz} at {query_fps:g} fps")
+    if args.calibration_queries > 0:
+        t = time.perf_counter()
+        calibrate_policy(index, data, source, query_fps, args)
+        print(f"calibration: {time.perf_counter() - t:.1f} s; " + ", ".join(
+            f"{m} {r['agreement']:.1%} (+{r['worst_excess']:.2%} worst, {r['steps']} steps)"
+            for m, r in index.calibration["modes"].items()))
     policy = replace(index.policy, exact=args.exact)
     if args.filter:
         filtered_times(index, db, source, data["pose"], query_fps, config, policy, args)
@@ -163,6 +177,19 @@ def main() -> None:
                   f"{mo_med / mi_med:5.0f}x {same / len(queries):7.1%} {len(excess):8d} "
                   f"{max(excess, default=0.0):12.2%} {fallbacks:8d}")
     print(f"\npeak RSS {peak_mib():.0f} MiB")
+
+
+def calibrate_policy(index, data, source, query_fps, args) -> None:
+    """index.policy calibrated as build does: queries from the database's frames and the
+    query source's (phase uniform, no speed term), seeded apart from the timed queries."""
+    rng = np.random.default_rng(args.seed + 7)
+    amplitude, frequency = source
+    sources = {"database": QuerySource(data["phase"], data["frequency"], data["amplitude"],
+                                       np.zeros(data["phase"].size), data["fps"]),
+               "queries": QuerySource(rng.random(frequency.size), frequency, amplitude,
+                                      np.zeros(frequency.size), query_fps)}
+    samples = sample_queries(index, sources, args.calibration_queries, seed=args.seed + 7)
+    index.policy, index.calibration = calibrate(index, samples)
 
 
 def tag_controls(frames: int, fps: float, args) -> FrameControls:

@@ -26,6 +26,7 @@ from phasematch.matching import (
     build_index,
     build_windows,
     calibrate,
+    calibration_filters,
     cost_terms,
     index_load,
     index_save,
@@ -686,36 +687,66 @@ def test_a_stream_that_starts_idle_reaches_a_walking_clip_within_one_cycle_of_th
 # ----------------------------------------------------------------------------- the policy
 
 
-def test_calibration_reads_more_of_the_index_until_it_agrees_with_the_oracle(synth):
-    """From a policy that reads an eighth of the lists (it misses often), calibrate grows each
-    mode's numbers until at least 99% of the server path's answers are the oracle's and
-    none costs 1% more, on queries of two sources (the database's own character and
-    another at another frame rate)."""
-    s, _db, index = synth
-    other = synthetic_database(3000, fps=30.0, seed=4)
-    sources = {"same": QuerySource(s.phase, s.frequency, s.amplitude, np.zeros(s.phase.size),
-                                   s.fps),
-               "other": QuerySource(other.phase, other.frequency, other.amplitude,
-                                    np.zeros(other.phase.size), other.fps)}
-    samples = sample_queries(index, sources, 60, seed=3)
-    assert {name: len(q) for name, (q, _) in samples.items()} == dict.fromkeys(MODES, 120)
+def _weak_policy():
+    """A policy that reads an eighth of the lists, k 2 and no walk: it misses often."""
     weak = DEFAULT_POLICY
-    for scaled, posed in MODES.values():  # an eighth of the lists, k 2 and no walk
+    for scaled, posed in MODES.values():
         m = DEFAULT_POLICY.mode(scaled, posed)
         weak = weak.with_mode(scaled, posed, replace(
             m, near=m.near // 8, nprobe=max(1, m.nprobe // 8), max_probe=m.max_probe // 8,
             by_bound=m.by_bound // 8, k=2, walk=0))
-    before = [agreement(index, q, p, replace(weak, oracle_fallback=False))["agreement"]
-              for q, p in samples.values()]
-    assert min(before) < 0.99  # the weak policy misses: calibration has work to do
+    return weak
+
+
+def _sources(s):
+    other = synthetic_database(3000, fps=30.0, seed=4)
+    return {"same": QuerySource(s.phase, s.frequency, s.amplitude, np.zeros(s.phase.size),
+                                s.fps),
+            "other": QuerySource(other.phase, other.frequency, other.amplitude,
+                                 np.zeros(other.phase.size), other.fps)}
+
+
+def _calibrates(index, samples):
+    weak = _weak_policy()
+    before = [agreement(index, q, p, replace(weak, oracle_fallback=False), filters=f)
+              for q, p, f in samples.values()]
+    assert min(b["agreement"] for b in before) < 0.99  # calibration has work to do
     policy, report = calibrate(index, samples, start=weak)
-    for name, (queries, poses) in samples.items():
+    for name, (queries, poses, filters) in samples.items():
         r = report["modes"][name]
         assert r["met"] and r["steps"] > 0, (name, r)
-        again = agreement(index, queries, poses, replace(policy, oracle_fallback=False))
+        again = agreement(index, queries, poses, replace(policy, oracle_fallback=False),
+                          filters=filters)
         assert again["agreement"] >= 0.99 and again["worst_excess"] <= 0.01, name
         assert policy.mode(*MODES[name]).nprobe > 1
     assert policy.oracle_fallback and not policy.exact  # how callers search is theirs
+    return report
+
+
+def test_calibration_reads_more_of_the_index_until_it_agrees_with_the_oracle(synth):
+    """From a policy that misses often, calibrate grows each mode's numbers until at least
+    99% of the server path's answers are the oracle's and none costs 1% more, on queries of
+    two sources (the database's own character and another at another frame rate)."""
+    s, _db, index = synth
+    samples = sample_queries(index, _sources(s), 60, seed=3)
+    assert {name: len(q) for name, (q, _, _) in samples.items()} == dict.fromkeys(MODES, 120)
+    assert all(f is None for _, _, filters in samples.values() for f in filters)  # no tags
+    report = _calibrates(index, samples)
+    assert all(r["filtered"] == 0 for r in report["modes"].values())
+
+
+def test_calibration_on_a_tagged_database_checks_filtered_queries_too(synth_controls):
+    """With tags, every other calibration query carries a filter (a tag required or
+    excluded), and the calibrated policy agrees with the filtered oracle as well."""
+    s, db, index = synth_controls
+    assert calibration_filters(db) == [WALK, NOT_WALK, TagFilter(frozenset({"left"})),
+                                       TagFilter(excluded=frozenset({"left"}))]
+    samples = sample_queries(index, _sources(s), 60, seed=5)
+    for _, _, filters in samples.values():
+        assert all(f is None for f in filters[::2]) and all(filters[1::2])
+        assert set(filters[1::2]) <= set(calibration_filters(db))
+    report = _calibrates(index, samples)
+    assert all(r["filtered"] == 60 for r in report["modes"].values())
 
 
 def test_the_calibrated_policy_is_saved_and_an_index_without_one_loads_the_defaults(

@@ -15,7 +15,7 @@ order they build on each other:
 """
 
 from .build import build_index
-from .calibrate import QuerySource, agreement, calibrate, sample_queries
+from .calibrate import QuerySource, agreement, calibrate, calibration_filters, sample_queries
 from .controls import MAX_TAGS, FrameControls, NoCandidate, TagFilter, UnknownTag
 from .cost import (
     Match,
@@ -68,6 +68,7 @@ __all__ = [
     "build_index",
     "build_windows",
     "calibrate",
+    "calibration_filters",
     "continue_or",
     "cost_terms",
     "frequency_clamp",

@@ -4,7 +4,10 @@ A policy's numbers (policy.py) were measured on one model's databases; another m
 can need other numbers.  ``calibrate`` measures, per mode, how often the server's path
 (no oracle fallback: the least exact) answers the oracle's optimum on queries of the
 bundle's own characters, and reads more of the index until at least ``target`` of the
-answers are optimal and none costs more than ``max_excess`` above the optimum.
+answers are optimal and none costs more than ``max_excess`` above the optimum.  Where
+the database has tags, half of each mode's queries carry a tag filter (one tag required
+or excluded, as a game sends them): a filter narrows the eligible windows, which the
+search widens its reads for, and the calibration checks that widening too.
 """
 
 from __future__ import annotations
@@ -13,17 +16,21 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .controls import NoCandidate, TagFilter
+from .cost import MatchDatabase
 from .mode_index import MODES, MatchIndex
 from .oracle import oracle_search
 from .policy import SearchPolicy
 from .search import search
 from .windows import Query, query_from_embedding
 
-__all__ = ["QuerySource", "agreement", "calibrate", "sample_queries"]
+__all__ = ["QuerySource", "agreement", "calibrate", "calibration_filters", "sample_queries"]
 
 # Each mode's queries may draw a start pose; calibrate the pose-free modes first: the
 # bounded pose term runs their search inside the posed one.
 _ORDER = ("cycle", "fixed", "cycle_pose", "fixed_pose")
+# Filters calibrated on, at most: each one's id subsets are built and cached by the search.
+MAX_FILTERS = 8
 
 
 @dataclass(frozen=True)
@@ -37,16 +44,37 @@ class QuerySource:
     fps: float
 
 
+def calibration_filters(db: MatchDatabase, seed: int = 0) -> list[TagFilter]:
+    """Tag filters to calibrate on: each of the database's tags required, and each
+    excluded, where that keeps some but not all of the frames that may start a segment in
+    both modes; at most MAX_FILTERS of them, drawn at random (none without tags)."""
+    found = []
+    for name in db.controls.tag_names:
+        for tag_filter in (TagFilter(required={name}), TagFilter(excluded={name})):
+            try:
+                kept = [(db.starts(scaled, tag_filter).sum(), db.starts(scaled).sum())
+                        for scaled in (True, False)]
+            except NoCandidate:
+                continue
+            if all(0 < n < total for n, total in kept):
+                found.append(tag_filter)
+    if len(found) > MAX_FILTERS:
+        rng = np.random.default_rng(seed)
+        found = [found[i] for i in sorted(rng.choice(len(found), MAX_FILTERS, replace=False))]
+    return found
+
+
 def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_source: int,
-                   seed: int = 0) -> dict[str, tuple[list[Query], list]]:
+                   seed: int = 0) -> dict[str, tuple[list[Query], list, list]]:
     """Per mode name: per_source queries from random frames of each source (same character
     and others), with start poses from random frames of the index's database in the posed
-    modes."""
+    modes, and every other query a random one of calibration_filters (else None)."""
     rng = np.random.default_rng(seed)
     db = index.database
+    choices = calibration_filters(db, seed)
     out = {}
     for name, (scaled, posed) in MODES.items():
-        queries, poses = [], []
+        queries, poses, filters = [], [], []
         for source in sources.values():
             frames = rng.choice(source.phase.size, min(per_source, source.phase.size),
                                 replace=False)
@@ -55,7 +83,9 @@ def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_sourc
                     float(source.phase[f]), float(source.frequency[f]), source.amplitude[f],
                     source.fps, db.window_config, scaled=scaled, speed=float(source.speed[f])))
                 poses.append(db.pose[rng.integers(db.pose.shape[0])] if posed else None)
-        out[name] = (queries, poses)
+                filtered = choices and len(filters) % 2 == 1
+                filters.append(choices[rng.integers(len(choices))] if filtered else None)
+        out[name] = (queries, poses, filters)
     return out
 
 
@@ -92,7 +122,7 @@ def agreement(index: MatchIndex, queries: list[Query], poses: list | None = None
             "fallbacks": sum(bool(t.get("fallback")) for t in traces), "no_eligible": widened}
 
 
-def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *,
+def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list, list]], *,
               target: float = 0.99, max_excess: float = 0.01, max_steps: int = 6,
               start: SearchPolicy | None = None) -> tuple[SearchPolicy, dict]:
     """The policy, from ``start`` (the index's), whose every mode meets the target on its
@@ -108,15 +138,16 @@ def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *
     bounded = index.config.max_pose_cost is not None
     optima, steps = {}, {}
     for name in _ORDER:
-        queries, poses = samples.get(name, ([], []))
+        queries, poses, filters = samples.get(name, ([], [], []))
         if not queries:
             continue
         scaled, posed = MODES[name]
-        optima[name] = [oracle_search(index.database, q, p, index.config)
-                        for q, p in zip(queries, poses)]
+        optima[name] = [oracle_search(index.database, q, p, index.config, tag_filter=f)
+                        for q, p, f in zip(queries, poses, filters)]
         steps[name] = 0
         while steps[name] < max_steps:
-            result = agreement(index, queries, poses, policy, optima=optima[name])
+            result = agreement(index, queries, poses, policy, optima=optima[name],
+                               filters=filters)
             if result["agreement"] >= target and result["worst_excess"] <= max_excess:
                 break
             grown = policy
@@ -130,9 +161,10 @@ def calibrate(index: MatchIndex, samples: dict[str, tuple[list[Query], list]], *
             steps[name] += 1
     report = {}
     for name, want in optima.items():
-        queries, poses = samples[name]
-        result = agreement(index, queries, poses, policy, optima=want)
+        queries, poses, filters = samples[name]
+        result = agreement(index, queries, poses, policy, optima=want, filters=filters)
         report[name] = {"queries": result["queries"],
+                        "filtered": sum(f is not None for f in filters),
                         "agreement": round(float(result["agreement"]), 4),
                         "worst_excess": round(float(result["worst_excess"]), 6),
                         "steps": steps[name],
