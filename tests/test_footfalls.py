@@ -80,29 +80,83 @@ def test_a_target_that_does_not_step_is_a_miss_at_half_a_step():
     assert cadence_hit(None, source["rate"]) is None  # a source that does not step: not counted
 
 
+def _standing(motion, start: int, stop: int):
+    """The motion with frames start..stop frozen at frame start: the body stands still."""
+    from phasematch.motion import Motion
+
+    rotations, translations = motion.rotations.copy(), motion.translations.copy()
+    rotations[start:stop] = rotations[start]
+    translations[start:stop] = translations[start]
+    return Motion(motion.skeleton, motion.fps, rotations, translations, motion.name)
+
+
 @pytest.mark.parametrize(("character", "gait"), [("biped", "run"), ("quadruped", "trot")])
-def test_the_training_stride_target_is_the_gait_frequency(character, gait):
+def test_the_training_stride_target_is_the_gait_frequency_and_zero_standing_still(
+        character, gait):
     from phasematch.database_builder.data import stride_targets
 
     _, frequency, motion, info, feats = footfalls(character, gait)
-    target = stride_targets(feats, info, motion.skeleton)
+    window = round(motion.fps) + 1
+    target = stride_targets(feats, info, motion.skeleton, window)
     assert np.isfinite(target).mean() > 0.7  # all but before the first and after the last strike
     assert np.nanmedian(target) == pytest.approx(frequency, rel=0.03)
-    idle = footfalls(character, "idle")
-    assert not np.isfinite(stride_targets(idle[4], idle[3], idle[2].skeleton)).any()
+    assert not (target == 0).any()  # a gait never stands still
+    # a standing stretch of 4 s in the middle: 0 on the windows inside it, strides outside
+    n, fps = motion.n_frames, motion.fps
+    a, b = n // 2 - round(2 * fps), n // 2 + round(2 * fps)
+    standing = _standing(motion, a, b)
+    feats = compute_features(standing.global_positions(), info, motion.skeleton.parents, fps)
+    target = stride_targets(feats, info, motion.skeleton, window)
+    inside = np.arange(a + window, b - window)
+    assert (target[inside] == 0).all()
+    assert not (target[:a - window // 2 - 1] == 0).any()
+    assert not (target[b + window // 2 + 1:] == 0).any()
+    assert np.nanmedian(target[target > 0]) == pytest.approx(frequency, rel=0.03)
 
 
-def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_skips_windows_without():
+def test_a_wagging_tail_is_not_standing_still():
+    """A dog standing still but wagging its tail (30 degrees at 2 Hz) moves periodically:
+    no stride and no stillness, so neither half of the anchor pulls its windows."""
+    from phasematch.database_builder.data import stride_targets
+    from phasematch.motion import Motion
+    from phasematch.motion.rotations import quat_from_euler
+
+    _, _, motion, info, _ = footfalls("quadruped", "trot")
+    n, fps = motion.n_frames, motion.fps
+    a, b = n // 2 - round(2 * fps), n // 2 + round(2 * fps)
+    standing = _standing(motion, a, b)
+    rotations = standing.rotations.copy()
+    wag = np.zeros((b - a, 3))  # (Z, X, Y) degrees: side to side is about Y
+    wag[:, 2] = 30 * np.sin(2 * np.pi * 2.0 * np.arange(b - a) / fps)
+    rotations[a:b, motion.skeleton.index("Tail")] = quat_from_euler(wag, "ZXY")
+    wagging = Motion(motion.skeleton, fps, rotations, standing.translations, motion.name)
+    window = round(fps) + 1
+    for moved, still in ((standing, True), (wagging, False)):
+        feats = compute_features(moved.global_positions(), info, motion.skeleton.parents, fps)
+        target = stride_targets(feats, info, motion.skeleton, window)
+        inside = target[a + window:b - window]
+        assert (inside == 0).all() if still else np.isnan(inside).all()
+
+
+def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_a_still_amplitude_to_zero():
+    from types import SimpleNamespace
+
     import torch
 
     from phasematch.database_builder.train import _stride_loss
 
-    f = torch.tensor([2.0, 1.0, 3.0], requires_grad=True)
-    loss = _stride_loss(f, np.array([1.0, np.nan, 3.0]))
-    assert loss.item() == pytest.approx(np.log(2.0) ** 2 / 2)
+    f = torch.tensor([2.0, 1.0, 3.0, 1.0], requires_grad=True)
+    amp = torch.tensor([[3.0, 4.0], [0.0, 5.0], [1.0, 0.0], [6.0, 8.0]])  # |A| 5, 5, 1, 10
+    amp = amp.repeat(1, 2).requires_grad_(True)  # two channels alike: (B, 2L), L = 2
+    out = SimpleNamespace(frequency=f, raw_amplitude=amp)
+    stride = np.array([1.0, np.nan, 3.0, 0.0])  # the last window stands still
+    loss = _stride_loss(out, stride, 0.5)
+    assert loss.item() == pytest.approx(np.log(2.0) ** 2 / 2 + 0.5 * 10 / 5.25, rel=1e-6)
     loss.backward()
-    assert f.grad[0] > 0 and f.grad[1] == 0 and f.grad[2] == 0  # down towards 1 Hz; no target
-    assert _stride_loss(f, np.full(3, np.nan)).item() == 0.0
+    assert f.grad[0] > 0 and f.grad[1] == 0 and f.grad[2] == 0 and f.grad[3] == 0
+    assert (amp.grad[3] > 0).all() and (amp.grad[:3] == 0).all()  # only the still window's
+    assert _stride_loss(out, np.full(4, np.nan), 0.5).item() == 0.0
+    assert _stride_loss(out, stride, 0.0).item() == pytest.approx(np.log(2.0) ** 2 / 2)
 
 
 @pytest.mark.parametrize(("n", "width"), [(1, 3), (5, 61), (33, 61), (1000, 121), (5000, 121)])

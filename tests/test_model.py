@@ -388,3 +388,47 @@ def test_phase_advance_loss_is_the_circular_error_and_trains_the_frequency(synth
     out = model(x, "quad")
     _advance_loss(model, "quad", arr, pivots, clip, last, out, "cpu").backward()
     assert model.encoders["quad"].freq_mlp[0].weight.grad.abs().sum() > 0
+
+
+@pytest.fixture(scope="module")
+def standing_dirs(tmp_path_factory):
+    """Synthetic quadruped walks and trots, each clip standing still for its middle 4 s:
+    every joint frozen but for capture noise (the root jitters by 0.05 cm a frame)."""
+    from phasematch.motion import Motion, write_bvh
+    from phasematch.motion.synthetic import generate_clip
+
+    root = tmp_path_factory.mktemp("standing")
+    for c, gait in enumerate(("walk", "trot", "walk", "trot")):
+        motion, _ = generate_clip("quadruped", [gait], seed=20 + c, segment_seconds=12)
+        n, fps = motion.n_frames, motion.fps
+        a, b = n // 2 - round(2 * fps), n // 2 + round(2 * fps)
+        rotations, translations = motion.rotations.copy(), motion.translations.copy()
+        rotations[a:b], translations[a:b] = rotations[a], translations[a]
+        translations[a:b, 0] += np.random.default_rng(c).normal(0.0, 0.05, (b - a, 3))
+        write_bvh(Motion(motion.skeleton, fps, rotations, translations, f"stand{c}"),
+                  root / f"stand{c}.bvh")
+    return root
+
+
+@pytest.mark.parametrize("still_weight", [0.1, 0.0])
+def test_the_stillness_anchor_takes_the_amplitude_of_a_standing_body(standing_dirs,
+                                                                     still_weight, tmp_path):
+    """Trained on gaits with standing stretches, the windows where the body stands still
+    carry a near-zero amplitude (under a fifth of the moving windows') with the anchor's
+    stillness half; without it, they keep much more."""
+    from phasematch.database_builder.embed import embed_frames
+    from phasematch.database_builder.train import TrainConfig, prepare, train
+
+    cfg = TrainConfig(characters={"quad": str(standing_dirs)}, out=str(tmp_path / "m.pt"),
+                      epochs=1, steps_per_epoch=300, progress=False, eval_windows=64,
+                      mirror=False, model=VQPAEConfig(still_weight=still_weight,
+                                                      learning_rate=1e-3))
+    torch.manual_seed(0)
+    prep = prepare(cfg, log=lambda m: None)
+    model = VQPAE.from_checkpoint_dict(train(cfg, prepared=prep, log=lambda m: None))
+    arr = prep.arrays["quad"]
+    amplitude = np.linalg.norm(embed_frames(model, arr)["amplitude"], axis=-1).mean(1)
+    still, stepping = arr.stride == 0, arr.stride > 0
+    assert still.sum() > 300 and stepping.sum() > 1000
+    ratio = np.median(amplitude[still]) / np.median(amplitude[stepping])
+    assert ratio < 0.2 if still_weight else ratio > 0.3, ratio

@@ -43,8 +43,9 @@ class CharacterArrays:
     pose_norm: Normalizer
     window: int  # T
     root_speed: np.ndarray = field(repr=False, default=None)  # (N,) units/s, for evaluation
-    # (N,) Hz: the stride rate the feet show around each frame (NaN where they do not step),
-    # the target of the training's stride anchor (stride_targets)
+    # (N,) Hz: the stride rate the feet show around each frame (0 where the body stands still
+    # over the window, NaN where it neither steps nor stands still), the target of the
+    # training's stride anchor (stride_targets)
     stride: np.ndarray = field(repr=False, default=None)
 
     @property
@@ -127,23 +128,52 @@ def character_arrays(data: CharacterData, *, window_seconds: float = 1.0,
         pose_norm=pose_norm,
         window=T,
         root_speed=np.concatenate([c.features.root_speed for c in data.clips]),
-        stride=np.concatenate([stride_targets(c.features, data.info, data.skeleton)
+        stride=np.concatenate([stride_targets(c.features, data.info, data.skeleton, T)
                                for c in data.clips]),
     )
 
 
-def stride_targets(features, info, skeleton, max_seconds: float = 2.5) -> np.ndarray:
+# A body stands still where no joint (the root included) moves faster than this, in leg
+# lengths per second: the dog's frames whose root moves under 5 cm/s have a fastest joint
+# at a median of 0.10 (breathing, capture noise), three in four under 0.25; a wagging tail
+# or a turning head moves faster, and keeps its cycle.
+STILL_SPEED = 0.25
+
+
+def stride_targets(features, info, skeleton, window: int, max_seconds: float = 2.5
+                   ) -> np.ndarray:
     """(F,) Hz: per frame, 1 / the interval between the counting foot's strikes around it
-    (motion.footfalls: a quadruped's hind foot, a biped's foot), NaN before the first,
-    after the last and inside intervals longer than max_seconds (pauses, not strides)."""
+    (motion.footfalls: a quadruped's hind foot, a biped's foot); 0 where the body stands
+    still over the whole window centred on the frame (window frames; still_frames), and NaN
+    elsewhere: before the first strike, after the last and inside intervals longer than
+    max_seconds (pauses, not strides)."""
+    size = leg_length(skeleton, info)
     one, _ = stepping_feet(features.local_positions, info)
     times = strike_times(features.foot_heights[:, one], features.foot_speeds[:, one],
-                         features.fps, size=leg_length(skeleton, info))
+                         features.fps, size=size)
     out = np.full(features.n_frames, np.nan)
     for a, b in itertools.pairwise(times):
         if b - a <= max_seconds:
             out[int(np.ceil(a * features.fps)):int(np.floor(b * features.fps)) + 1] = 1.0 / (b - a)
+    out[still_windows(still_frames(features, size), window)] = 0.0
     return out
+
+
+def still_frames(features, size: float) -> np.ndarray:
+    """(F,) bool: frames where neither the root nor any joint moves faster than STILL_SPEED
+    leg lengths (size) per second."""
+    fastest = np.maximum(features.root_speed, np.linalg.norm(features.velocities, axis=-1).max(1))
+    return fastest < STILL_SPEED * size
+
+
+def still_windows(still: np.ndarray, window: int) -> np.ndarray:
+    """(F,) bool: frames whose window (window frames centred on it, cut at the clip's ends)
+    is still throughout."""
+    half = window // 2
+    moving = np.concatenate([[0], np.cumsum(~still)])
+    k = np.arange(still.size)
+    lo, hi = np.maximum(k - half, 0), np.minimum(k + half + 1, still.size)
+    return moving[hi] - moving[lo] == 0
 
 
 def database_footfalls(data: CharacterData, clip_starts: np.ndarray) -> np.ndarray:

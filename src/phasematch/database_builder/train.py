@@ -113,15 +113,25 @@ def _advance_term(model: VQPAE, name: str, x2: torch.Tensor, dt: torch.Tensor, o
     return (1 - torch.cos(2 * math.pi * d)).mean() / (2 * math.pi ** 2)
 
 
-def _stride_loss(frequency: torch.Tensor, stride: np.ndarray) -> torch.Tensor:
-    """Mean squared log ratio of f to the feet's stride rate over the windows that have one
-    (0 when none has)."""
-    keep = np.isfinite(stride)
-    if not keep.any():
-        return frequency.sum() * 0.0
-    target = torch.from_numpy(stride[keep]).float().to(frequency.device)
-    idx = torch.from_numpy(np.flatnonzero(keep)).to(frequency.device)
-    return torch.square(torch.log(frequency[idx] / target)).mean()
+def _stride_loss(out, stride: np.ndarray, still_weight: float) -> torch.Tensor:
+    """The stride anchor: the mean squared log ratio of f to the feet's stride rate over the
+    windows that have one, plus still_weight times the mean amplitude |A| (before
+    quantisation) of the windows where the body stands still (stride 0) over the batch's
+    mean (not differentiated): a body that stands still has no cycle, so no amplitude.
+    0 when no window has a target."""
+    frequency = out.frequency
+    stepping, still = np.isfinite(stride) & (stride > 0), stride == 0
+    loss = frequency.sum() * 0.0
+    if stepping.any():
+        target = torch.from_numpy(stride[stepping]).float().to(frequency.device)
+        idx = torch.from_numpy(np.flatnonzero(stepping)).to(frequency.device)
+        loss = loss + torch.square(torch.log(frequency[idx] / target)).mean()
+    if still_weight and still.any():
+        amplitude = torch.linalg.vector_norm(
+            out.raw_amplitude.reshape(len(stride), -1, 2), dim=-1).mean(1)  # (B,)
+        idx = torch.from_numpy(np.flatnonzero(still)).to(frequency.device)
+        loss = loss + still_weight * amplitude[idx].mean() / amplitude.detach().mean().clamp_min(1e-6)
+    return loss
 
 
 def _advance_loss(model: VQPAE, name: str, arr: CharacterArrays, pivots: np.ndarray,
@@ -155,7 +165,8 @@ class StepLoss(torch.nn.Module):
             if advance is not None:
                 loss_n = loss_n + cfg.advance_weight * _advance_term(model, n, *advance, out_n)
             if stride is not None:
-                loss_n = loss_n + cfg.stride_weight * _stride_loss(out_n.frequency, stride)
+                loss_n = loss_n + cfg.stride_weight * _stride_loss(out_n, stride,
+                                                                    cfg.still_weight)
             losses.append(loss_n)
             if self.share_weight:
                 usages.append(model.quantizer.soft_usage(out_n.raw_amplitude, cfg.share_sharpness))

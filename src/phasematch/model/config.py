@@ -81,6 +81,11 @@ class VQPAEConfig:
     # of the body moves at that rate (human runs); this names the stride as the cycle, and
     # the footfalls then follow (docs/benchmarks.md, 2026-12-22).
     stride_weight: float = 1.0
+    # Not in the paper: within the stride anchor, the weight of its stillness half, the mean
+    # amplitude of windows where the whole body stands still over the batch's mean: the
+    # reconstruction alone leaves a standing body its amplitude (and f at its floor), so a
+    # standing dog lies on the manifold where walks do (0: off).
+    still_weight: float = 0.1
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
