@@ -151,7 +151,7 @@ def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_a_still_amplitude
     out = SimpleNamespace(frequency=f, raw_amplitude=amp)
     stride = np.array([1.0, np.nan, 3.0, 0.0])  # the last window stands still
     loss = _stride_loss(out, stride, 0.5)
-    assert loss.item() == pytest.approx(np.log(2.0) ** 2 / 2 + 0.5 * 10 / 5.25, rel=1e-6)
+    assert loss.item() == pytest.approx(np.log(2.0) ** 2 / 2 + 0.5 * 100, rel=1e-6)
     loss.backward()
     assert f.grad[0] > 0 and f.grad[1] == 0 and f.grad[2] == 0 and f.grad[3] == 0
     assert (amp.grad[3] > 0).all() and (amp.grad[:3] == 0).all()  # only the still window's

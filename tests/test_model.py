@@ -410,7 +410,7 @@ def standing_dirs(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("still_weight", [0.1, 0.0])
+@pytest.mark.parametrize("still_weight", [1.0, 0.0])
 def test_the_stillness_anchor_takes_the_amplitude_of_a_standing_body(standing_dirs,
                                                                      still_weight, tmp_path):
     """Trained on gaits with standing stretches, the windows where the body stands still

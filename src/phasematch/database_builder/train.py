@@ -115,9 +115,10 @@ def _advance_term(model: VQPAE, name: str, x2: torch.Tensor, dt: torch.Tensor, o
 
 def _stride_loss(out, stride: np.ndarray, still_weight: float) -> torch.Tensor:
     """The stride anchor: the mean squared log ratio of f to the feet's stride rate over the
-    windows that have one, plus still_weight times the mean amplitude |A| (before
-    quantisation) of the windows where the body stands still (stride 0) over the batch's
-    mean (not differentiated): a body that stands still has no cycle, so no amplitude.
+    windows that have one, plus still_weight times the mean squared amplitude |A|^2 (before
+    quantisation, mean over the latent channels) of the windows where the body stands still
+    (stride 0): a body that stands still has no cycle, so no amplitude.  Squared, its pull
+    fades as |A| nears 0 and never outweighs the reconstruction of the moving windows.
     0 when no window has a target."""
     frequency = out.frequency
     stepping, still = np.isfinite(stride) & (stride > 0), stride == 0
@@ -127,10 +128,9 @@ def _stride_loss(out, stride: np.ndarray, still_weight: float) -> torch.Tensor:
         idx = torch.from_numpy(np.flatnonzero(stepping)).to(frequency.device)
         loss = loss + torch.square(torch.log(frequency[idx] / target)).mean()
     if still_weight and still.any():
-        amplitude = torch.linalg.vector_norm(
-            out.raw_amplitude.reshape(len(stride), -1, 2), dim=-1).mean(1)  # (B,)
+        squared = torch.square(out.raw_amplitude).reshape(len(stride), -1, 2).sum(-1).mean(1)
         idx = torch.from_numpy(np.flatnonzero(still)).to(frequency.device)
-        loss = loss + still_weight * amplitude[idx].mean() / amplitude.detach().mean().clamp_min(1e-6)
+        loss = loss + still_weight * squared[idx].mean()
     return loss
 
 

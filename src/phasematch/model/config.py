@@ -82,10 +82,10 @@ class VQPAEConfig:
     # the footfalls then follow (docs/benchmarks.md, 2026-12-22).
     stride_weight: float = 1.0
     # Not in the paper: within the stride anchor, the weight of its stillness half, the mean
-    # amplitude of windows where the whole body stands still over the batch's mean: the
-    # reconstruction alone leaves a standing body its amplitude (and f at its floor), so a
+    # squared amplitude of windows where the whole body stands still: the reconstruction
+    # alone leaves a standing body the amplitude of a walk (and f at its floor), so a
     # standing dog lies on the manifold where walks do (0: off).
-    still_weight: float = 0.1
+    still_weight: float = 1.0
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
