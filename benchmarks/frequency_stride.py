@@ -7,10 +7,13 @@ the bundle holds it), 2 s windows with a 1 s hop.  Per window: the mean root spe
 stride rate of the counting foot (evaluation.footfalls: one hind foot of a quadruped, one foot
 of a biped; strike to strike, at least two strikes in the window); the predicted frequency
 (median over the window's frames); the rate the phase advances (its unwrapped advance over
-the window).  Bands: still (root under 5 cm/s and no foot strike), 0-20, 20-60, 60-150,
-150-250, over 250 cm/s.  Printed per band: windows, median predicted f, median stride, the
-median of predicted / stride, the share within 15%, the median of phase advance / predicted f,
-and for still windows the amplitude (mean |A| over the latent channels).
+the window).  Bands: still (root under 5 cm/s and no foot strike), body still (no joint
+faster than the training's stillness threshold anywhere in the window: data.still_frames),
+0-20, 20-60, 60-150, 150-250, over 250 cm/s.  Printed per band: windows, median predicted
+f, median stride, the median of predicted / stride, the share within 15%, the median of
+phase advance / predicted f, the median amplitude (mean |A| over the latent channels) over
+that of the windows moving faster than 20 cm/s, and the share of windows whose amplitude
+is under a fifth of it (near zero).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from phasematch.database_builder.data import still_frames
 from phasematch.engine import Engine
 from phasematch.motion import Motion, compute_features
 from phasematch.motion.footfalls import stepping_feet, strike_times
@@ -42,6 +46,7 @@ def windows_of(engine: Engine, name: str, seconds: float) -> list[dict]:
                         np.asarray(db.translations[start:start + n], np.float64))
         feats = compute_features(motion.global_positions(), ch.info, ch.skeleton.parents, fps)
         one, _ = stepping_feet(feats.local_positions, ch.info)
+        still = still_frames(feats, size)
         strikes = strike_times(feats.foot_heights[:, one], feats.foot_speeds[:, one], fps,
                                size=size)
         any_strike = np.sort(np.concatenate([
@@ -64,6 +69,7 @@ def windows_of(engine: Engine, name: str, seconds: float) -> list[dict]:
                 "f": float(np.median(freq[a:b])),
                 "advance": float(advance.sum() / (t1 - t0)),
                 "amplitude": float(amp[a:b].mean()),
+                "body_still": bool(still[a:b].all()),
             })
     return out
 
@@ -71,8 +77,10 @@ def windows_of(engine: Engine, name: str, seconds: float) -> list[dict]:
 def band_table(rows: list[dict]) -> list[dict]:
     table = []
     still = [r for r in rows if r["speed"] < 5 and not r["stepping"]]
-    groups = [("still", still)] + [(label, [r for r in rows if lo <= r["speed"] < hi])
-                                  for label, lo, hi in BANDS]
+    body_still = [r for r in rows if r["body_still"]]
+    groups = [("still", still), ("body still", body_still)] + [
+        (label, [r for r in rows if lo <= r["speed"] < hi]) for label, lo, hi in BANDS]
+    moving = np.median([r["amplitude"] for r in rows if r["speed"] >= 20] or [np.nan])
     for label, sel in groups:
         strided = [r for r in sel if r["stride"] is not None and r["f"] > 0]
         ratio = np.array([r["f"] / r["stride"] for r in strided])
@@ -85,7 +93,10 @@ def band_table(rows: list[dict]) -> list[dict]:
             "within_15pct": round(float(np.mean(np.abs(ratio - 1) <= 0.15)), 3) if len(ratio) else None,
             "advance_over_f": _med(adv),
             "advance_within_15pct": round(float(np.mean(np.abs(adv - 1) <= 0.15)), 3) if len(adv) else None,
-            "amplitude_median": _med([r["amplitude"] for r in sel])})
+            "amplitude_median": _med([r["amplitude"] for r in sel]),
+            "amplitude_over_moving": _med([r["amplitude"] / moving for r in sel]),
+            "near_zero_amplitude": round(float(np.mean(
+                [r["amplitude"] < 0.2 * moving for r in sel])), 3) if sel else None})
     return table
 
 
@@ -107,12 +118,14 @@ def main() -> None:
         report[name] = band_table(rows)
         print(f"\n{name}: {len(rows)} windows of {args.seconds:g} s\n")
         print("| band cm/s | windows (with stride) | predicted f | foot stride | f / stride | "
-              "within 15% | phase advance / f | advance within 15% | amplitude |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "within 15% | phase advance / f | advance within 15% | amplitude | "
+              "/ moving | near zero |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in report[name]:
             print(f"| {r['band']} | {r['windows']} ({r['with_stride']}) | {r['f_median']} | "
                   f"{r['stride_median']} | {r['f_over_stride']} | {r['within_15pct']} | "
-                  f"{r['advance_over_f']} | {r['advance_within_15pct']} | {r['amplitude_median']} |")
+                  f"{r['advance_over_f']} | {r['advance_within_15pct']} | {r['amplitude_median']} | "
+                  f"{r['amplitude_over_moving']} | {r['near_zero_amplitude']} |")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
 
