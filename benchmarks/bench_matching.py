@@ -20,8 +20,9 @@ with --filter half of them filtered); 0 keeps the default policy.
 --filter tags half the frames "walk" (runs of --tag-seconds, every other run, as an
 annotation marks stretches of clips) and times, per query and interleaved (alternating
 which goes first), search() without a filter and with TagFilter(required={"walk"}) on the
-same index; it prints both medians, their ratio, the filtered search's agreement with the
-filtered oracle, and the first filtered search's time (it builds the filter's id subsets).
+same index, on the server's path (no oracle fallback); it prints both medians, their
+ratio, each search's agreement with its oracle (unfiltered, filtered), and the first
+filtered search's time (it builds the filter's id subsets).
 """
 
 from __future__ import annotations
@@ -205,11 +206,13 @@ def tag_controls(frames: int, fps: float, args) -> FrameControls:
 
 def filtered_times(index, db, source, pose, query_fps, config, policy, args) -> None:
     walk = TagFilter(required={"walk"})
+    policy = replace(policy, oracle_fallback=False)  # the server's path
     print(f"\n{args.queries} queries per mode, one thread; times in ms (search, exact="
           f"{args.exact}); half the frames tagged walk "
           f"({f'runs of {args.tag_seconds:g} s' if args.tag_seconds > 0 else 'at random'})")
     print(f"{'mode':12s} {'plain med':>9s} {'p99':>7s} {'walk med':>9s} {'p99':>7s} "
-          f"{'ratio':>6s} {'agree':>7s} {'worst excess':>12s} {'first walk':>10s}")
+          f"{'ratio':>6s} {'agree':>7s} {'worst':>7s} {'walk agree':>10s} {'worst':>7s} "
+          f"{'first walk':>10s}")
     for scaled in (True, False):
         queries, poses = synthetic_queries(*source, pose, args.queries, fps=query_fps,
                                            config=config, scaled=scaled, seed=args.seed + 1)
@@ -218,25 +221,30 @@ def filtered_times(index, db, source, pose, query_fps, config, policy, args) -> 
             t = time.perf_counter()
             search(index, queries[:1], starts[:1], policy, filters=[walk])  # builds the subset
             first = (time.perf_counter() - t) * 1e3
-            plain, walked, got = [], [], []
+            plain, walked, got, got_plain = [], [], [], []
             for n, (q, p) in enumerate(zip(queries, starts)):
                 for use in ((None, walk) if n % 2 else (walk, None)):
                     t = time.perf_counter()
                     m = search(index, [q], [p], policy, filters=[use])[0]
                     (walked if use else plain).append((time.perf_counter() - t) * 1e3)
-                    if use:
-                        got.append(m)
-            want = [oracle_search(db, q, p, index.config, tag_filter=walk)
-                    for q, p in zip(queries, starts)]
-            same = sum(a.frame == b.frame for a, b in zip(got, want))
-            excess = [(a.cost - b.cost) / b.cost for a, b in zip(got, want) if a.frame != b.frame]
+                    (got if use else got_plain).append(m)
+            agree = [_agreement(found, [oracle_search(db, q, p, index.config, tag_filter=f)
+                                        for q, p in zip(queries, starts)])
+                     for found, f in ((got_plain, None), (got, walk))]
             assert all(db.controls.tags[m.frame] & 1 for m in got)
             p_med, p_p99 = percentiles(plain)
             w_med, w_p99 = percentiles(walked)
             name = ("scaled" if scaled else "fixed") + ("+pose" if posed else "")
             print(f"{name:12s} {p_med:9.3f} {p_p99:7.3f} {w_med:9.3f} {w_p99:7.3f} "
-                  f"{w_med / p_med:5.2f}x {same / len(queries):7.1%} "
-                  f"{max(excess, default=0.0):12.2%} {first:10.2f}")
+                  f"{w_med / p_med:5.2f}x {agree[0][0]:7.1%} {agree[0][1]:7.2%} "
+                  f"{agree[1][0]:10.1%} {agree[1][1]:7.2%} {first:10.2f}")
+
+
+def _agreement(found, optima) -> tuple[float, float]:
+    """The share of answers at the optimum's cost (its frame or a tie) and the worst
+    relative excess."""
+    excess = [(a.cost - b.cost) / b.cost for a, b in zip(found, optima)]
+    return float(np.mean([e <= 1e-9 for e in excess])), max(max(excess), 0.0)
 
 
 if __name__ == "__main__":

@@ -174,7 +174,8 @@ def test_two_block_bounds_are_below_every_member_and_pick_the_least(synth, name)
             assert bound[lst] <= least * (1 + 1e-4) + 1e-4, (lst, bound[lst], least)
             tight += bound[lst] > 0.25 * least
         taken = np.arange(0, mi.ivf.nlist, 3)
-        picked = mi.bound_lists(head, tail, taken, 10)
+        picked, bounds = mi.bound_lists(head, tail, taken, 10)
+        assert np.array_equal(bounds[taken], np.full(taken.size, np.inf))
         rest = np.setdiff1d(np.arange(mi.ivf.nlist), np.concatenate([taken, picked]))
         assert picked.size == 10 and not np.isin(picked, taken).any()
         assert np.all(np.diff(bound[picked]) >= 0) and bound[picked].max() <= bound[rest].min()
@@ -1079,3 +1080,21 @@ def test_controls_are_saved_and_an_index_without_them_loads_with_none(synth, syn
     plain = index_save(synth[2], tmp_path / "plain")
     assert not any(f.startswith("controls") for f in plain)
     assert index_load(tmp_path / "plain").database.controls.is_none()
+
+
+@pytest.mark.parametrize("posed", [True, False])
+def test_a_far_query_reads_the_lists_whose_bound_is_below_its_best(synth, posed):
+    """Fixed-length windows far from the data (three times a database window): the first
+    round of a policy that reads the two nearest lists and the one of least bound misses
+    the optimum, and the lists beyond them whose bound is below the best found are read in
+    later rounds, so the server's path (no oracle) answers the optimum."""
+    s, _db, index = synth
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 40, fps=30.0,
+                                       scaled=False, seed=71)
+    far = [replace(q, window=(3.0 * q.window).astype(np.float32)) for q in queries]
+    nlist = index.modes["fixed_pose" if posed else "fixed"].ivf.nlist
+    narrow = ModePolicy(near=2, nprobe=1, max_probe=nlist, k=4, by_bound=1, walk=0)
+    policy = replace(DEFAULT_POLICY, fixed=narrow, fixed_pose=narrow, oracle_fallback=False)
+    starts = poses if posed else None
+    report = agreement(index, far, starts, policy)
+    assert report["agreement"] == 1.0 and report["fallbacks"] == 0, report

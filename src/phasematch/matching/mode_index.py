@@ -233,18 +233,19 @@ class ModeIndex:
         return bound
 
     def bound_lists(self, head: np.ndarray, tail: np.ndarray, taken: np.ndarray,
-                    count: int) -> np.ndarray:
-        """The count lists not in taken of the least two_block_bound, least first.  Far from
-        the data a list's centroid distance misranks where the optimum is (a human query's
-        optimum in a fixed mode lay in the 2,093rd nearest list, whose bound ranked 93rd):
-        the bound ranks the outlying lists better, the centroid distance the rest."""
+                    count: int) -> tuple[np.ndarray, np.ndarray]:
+        """The count lists not in taken of the least two_block_bound, least first, and every
+        list's bound (inf for those taken).  Far from the data a list's centroid distance
+        misranks where the optimum is (a human query's optimum in a fixed mode lay in the
+        2,093rd nearest list, whose bound ranked 93rd): the bound ranks the outlying lists
+        better, the centroid distance the rest."""
         bound = self.two_block_bound(head, tail)
         bound[taken] = np.inf
         count = min(count, bound.size - taken.size)  # (empty lists among them: inf, last)
         if count <= 0:
-            return np.empty(0, dtype=np.int64)
+            return np.empty(0, dtype=np.int64), bound
         lowest = np.argpartition(bound, count - 1)[:count]
-        return lowest[np.argsort(bound[lowest], kind="stable")]
+        return lowest[np.argsort(bound[lowest], kind="stable")], bound
 
 
 def nearest_lists(dist: np.ndarray, width: int) -> np.ndarray:

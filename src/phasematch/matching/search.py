@@ -109,7 +109,9 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
     bound_lists), with the windows within ``walk`` frames of its window of least index
     distance.  When no other window of those lists can beat the best (queries near the
     data), done; otherwise more rounds: the near lists whose bound is below the best, a
-    larger k, then (oracle_fallback) the oracle."""
+    larger k, then (oracle_fallback) the oracle.  In the fixed modes every other list whose
+    two-block bound is below the best joins the later rounds' candidates: far from the
+    data the optimum can lie outside both the near and the by_bound lists."""
     groups: dict[tuple[bool, bool], list[int]] = {}
     for i, (query, pose) in enumerate(zip(queries, poses)):
         groups.setdefault((query.scaled, pose is not None), []).append(i)
@@ -126,7 +128,7 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
         # 1.4-1.5 times as long, for one more optimal answer in 400); nprobe and max_probe
         # count its windows
         width = min(mi.ivf.nlist, max(near, nprobe))
-        live, lists, firsts = [], [], []
+        live, lists, firsts, outside = [], [], [], []
         for j, s in enumerate(searches):
             if s.count == 0:  # no eligible window: the oracle's widened answer
                 out[members[j]] = widened_search(index.database, s.query, s.start_pose,
@@ -139,9 +141,13 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
                                                 index.config, tag_filter=filters[members[j]])
                 continue
             first = _first_round(s, count, nprobe, s.lists_for(max_probe))
+            bound = None
             if by_bound > 0 and not mi.scaled:
-                extra = s.lists_eligible(mi.bound_lists(*dist, cand[:first], by_bound))[0]
+                picked, bound = mi.bound_lists(*dist, cand[:first], by_bound)
+                bound[picked] = np.inf  # (what is left: the lists outside the first round)
+                extra = s.lists_eligible(picked)[0]
                 cand, first = _probe_next(cand, first, extra, mi.ivf.nlist), first + extra.size
+            outside.append(bound)
             live.append(j)
             lists.append(cand)
             firsts.append(first)
@@ -164,7 +170,13 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
         for n, j in enumerate(live):
             s, i = searches[j], members[j]
             bounded, rounds, k_used = True, 1, k
-            if s.best[0] > rests[n]:  # far from the data: more rounds, from here
+            beyond = np.empty(0, dtype=np.int64)
+            if outside[n] is not None:  # lists beyond the near ones whose bound is below the
+                # best (far from the data): candidates of the later rounds too
+                beyond = np.flatnonzero(outside[n] < s.best[0])
+                beyond = s.lists_eligible(beyond[~np.isin(beyond, lists[n])])[0]
+                lists[n] = np.concatenate([lists[n], beyond])
+            if s.best[0] > rests[n] or beyond.size:  # far from the data: more rounds
                 bounded, rounds, k_used = s.run(lists[n], firsts[n], k, policy.k_max,
                                                 s.lists_for(max_probe), policy.max_rounds,
                                                 first_rest=rests[n])
