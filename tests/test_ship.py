@@ -61,3 +61,45 @@ def test_every_run_step_calls_a_script_of_the_repo():
             assert (REPO / script).is_file(), script
 
 
+
+
+def test_every_library_the_package_imports_is_in_an_extra_that_installs_it():
+    """The build extra installs every command (evaluate's Spearman needs scipy), the server
+    extra the serving path: each third-party module imported anywhere in src/phasematch
+    (inside functions too) belongs to a distribution that the base or the build extra
+    (which includes the server's) lists; the serving subpackages need only the server's."""
+    import ast
+    import tomllib
+    from importlib.metadata import packages_distributions
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+
+    def names(requirements) -> set[str]:
+        return {re.split(r"[\[<>=!~; ]", r, maxsplit=1)[0].lower().replace("_", "-")
+                for r in requirements if not r.startswith("phasematch")}
+
+    extras = project["optional-dependencies"]
+    server = names(project["dependencies"]) | names(extras["server"])
+    build = server | names(extras["build"])
+    dists = {module: {d.lower().replace("_", "-") for d in found}
+             for module, found in packages_distributions().items()}
+    stdlib = sys.stdlib_module_names
+    serving = ("server", "runtime", "engine", "matching", "motion", "clients")
+    missing = []
+    for path in sorted((REPO / "src" / "phasematch").rglob("*.py")):
+        part = path.relative_to(REPO / "src" / "phasematch").parts[0]
+        allowed = server if part in serving else build
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                modules = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules = [node.module]
+            else:
+                continue
+            for module in modules:
+                top = module.split(".")[0]
+                if top in stdlib or top == "phasematch":
+                    continue
+                if not dists.get(top, {top}) & allowed:
+                    missing.append(f"{path.relative_to(REPO)}:{node.lineno} imports {top}")
+    assert not missing, missing
