@@ -182,7 +182,7 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
                                                 first_rest=rests[n])
             fallback = not bounded and policy.oracle_fallback
             if traces is not None:
-                traces[i].update(rounds=rounds, k=k_used, nprobe=s.probed,
+                traces[i].update(rounds=rounds, k=k_used, nprobe=s.probed, beyond=beyond.size,
                                  candidates=s.candidates, certified=False, fallback=fallback)
             out[i] = (oracle_search(index.database, queries[i], poses[i], index.config,
                                     tag_filter=filters[i]) if fallback else s.match())
