@@ -173,8 +173,9 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
             beyond = np.empty(0, dtype=np.int64)
             if outside[n] is not None:  # lists beyond the near ones whose bound is below the
                 # best (far from the data): candidates of the later rounds too
-                beyond = np.flatnonzero(outside[n] < s.best[0])
-                beyond = s.lists_eligible(beyond[~np.isin(beyond, lists[n])])[0]
+                below = outside[n] < s.best[0]
+                below[lists[n]] = False
+                beyond = s.lists_eligible(np.flatnonzero(below))[0]
                 lists[n] = np.concatenate([lists[n], beyond])
             if s.best[0] > rests[n] or beyond.size:  # far from the data: more rounds
                 bounded, rounds, k_used = s.run(lists[n], firsts[n], k, policy.k_max,
