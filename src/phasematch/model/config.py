@@ -82,10 +82,13 @@ class VQPAEConfig:
     # the footfalls then follow (docs/benchmarks.md, 2026-12-22).
     stride_weight: float = 1.0
     # Not in the paper: within the stride anchor, the weight of its stillness half, the mean
-    # squared amplitude of windows where the whole body stands still: the reconstruction
-    # alone leaves a standing body the amplitude of a walk (and f at its floor), so a
-    # standing dog lies on the manifold where walks do (0: off).
-    still_weight: float = 1.0
+    # squared amplitude of windows where the whole body stands still (0: off). The
+    # reconstruction alone leaves a standing dog 0.42 of a moving one's amplitude (f at its
+    # floor); at 1 it is near zero (0.09) and dogs order by speed offline (Spearman 0.87 ->
+    # 0.96), but the human's walks shrink towards the origin with it and more of their
+    # frames play a still dog on the server's path (13% -> 19%): off until that is solved
+    # (docs/benchmarks.md, 2026-12-23).
+    still_weight: float = 0.0
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
