@@ -84,9 +84,9 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a model/training hyperparameter (phasematch.model.VQPAEConfig; "
-                        "defaults are the paper's but stride_weight=1, the stride anchor; 0 is "
-                        "the paper's loss; still_weight=1 adds its stillness half), e.g. "
-                        "--set learning_rate=3e-4 (repeat)")
+                        "defaults are the paper's but the anchors: stride_weight=1 and "
+                        "still_weight=1 (the stride anchor, 0 the paper's loss), speed_weight=0.3, "
+                        "share_weight=0.1), e.g. --set learning_rate=3e-4 (repeat)")
 
 
 COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")

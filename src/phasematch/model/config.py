@@ -66,7 +66,7 @@ class VQPAEConfig:
     # from the per-channel amplitude |A| to log(1 + root speed in leg lengths per second).
     # It orders the amplitude space by speed alike for every body, so a human walk lands
     # near a dog walk rather than near whatever dog motion is most common. 0: off.
-    speed_weight: float = 0.1
+    speed_weight: float = 0.3
     # Not in the paper: weight of the phase-advance consistency loss, the circular error
     # between the phase of the window advance_seconds later and phi + f dt (0: off). The
     # reconstruction alone lets f drift: synthetic quadruped gaits to 2x, biped walks 16%
@@ -84,11 +84,10 @@ class VQPAEConfig:
     # Not in the paper: within the stride anchor, the weight of its stillness half, the mean
     # squared amplitude of windows where the whole body stands still (0: off). The
     # reconstruction alone leaves a standing dog 0.42 of a moving one's amplitude (f at its
-    # floor); at 1 it is near zero (0.09) and dogs order by speed offline (Spearman 0.87 ->
-    # 0.96), but the human's walks shrink towards the origin with it and more of their
-    # frames play a still dog on the server's path (13% -> 19%): off until that is solved
-    # (docs/benchmarks.md, 2026-12-23).
-    still_weight: float = 0.0
+    # floor), so standing dogs lie where walks do; at 1 it is near zero (0.07-0.09). Alone
+    # it also shrinks the human's walks towards the origin, where standing dogs now are;
+    # with the speed anchor at 0.3 it does not (docs/benchmarks.md, 2026-12-23).
+    still_weight: float = 1.0
     advance_seconds: float = 0.1  # dt; f dt must stay under half a cycle (f < 5 Hz)
     reinit_every: int = 200  # steps between model.reinit_unused_codes() calls
     reinit_buffer: int = 1024  # recent raw amplitudes kept for re-initialisation
