@@ -421,8 +421,9 @@ def test_the_stillness_anchor_takes_the_amplitude_of_a_standing_body(standing_di
 
     cfg = TrainConfig(characters={"quad": str(standing_dirs)}, out=str(tmp_path / "m.pt"),
                       epochs=1, steps_per_epoch=300, progress=False, eval_windows=64,
-                      mirror=False, model=VQPAEConfig(still_weight=still_weight,
-                                                      learning_rate=1e-3))
+                      mirror=False, model=VQPAEConfig(  # the speed anchor off: it too
+                          # pulls a standing body's amplitude down (towards log(1 + 0))
+                          still_weight=still_weight, speed_weight=0.0, learning_rate=1e-3))
     torch.manual_seed(0)
     prep = prepare(cfg, log=lambda m: None)
     model = VQPAE.from_checkpoint_dict(train(cfg, prepared=prep, log=lambda m: None))
