@@ -118,9 +118,7 @@ def _stride_loss(out, stride: np.ndarray, still_weight: float) -> torch.Tensor:
     windows that have one, plus still_weight times the mean squared amplitude |A|^2 (before
     quantisation, mean over the latent channels) of the windows where the body stands still
     (stride 0): a body that stands still has no cycle, so no amplitude.  Squared, its pull
-    fades as |A| nears 0 (normalised by the batch's mean |A| instead, it outweighed the
-    reconstruction once the amplitudes shrank).
-    0 when no window has a target."""
+    fades as |A| nears 0.  0 when no window has a target."""
     frequency = out.frequency
     stepping, still = np.isfinite(stride) & (stride > 0), stride == 0
     loss = frequency.sum() * 0.0

@@ -144,7 +144,6 @@ def _search_rounds(index: MatchIndex, queries: list[Query], poses: list, filters
             bound = None
             if by_bound > 0 and not mi.scaled:
                 picked, bound = mi.bound_lists(*dist, cand[:first], by_bound)
-                bound[picked] = np.inf  # (what is left: the lists outside the first round)
                 extra = s.lists_eligible(picked)[0]
                 cand, first = _probe_next(cand, first, extra, mi.ivf.nlist), first + extra.size
             outside.append(bound)
