@@ -224,3 +224,26 @@ def test_several_databases_answer_the_best_of_them(engine, biped):
     with pytest.raises(MatchRequestError) as refused:
         engine.match("biped", "quad", window, 30.0, databases=["cat"])
     assert refused.value.code == "unknown_database"
+
+
+# ------------------------------------------------------------------ reacting to the source
+
+
+def test_a_source_that_stands_or_changes_speed_is_asked_again_within_a_quarter_second(
+        engine, biped):
+    """The biped clip stands (frames 0-93), speeds up into a run (93-123) and runs (123-223).
+    Standing and speeding up are answered with at most REACT_SECONDS of frames and the
+    speed of the last quarter second; the steady run with up to its cycle."""
+    from phasematch.engine.core import REACT_SECONDS
+
+    standing, starting, running = biped[20:53], biped[95:128], biped[160:193]
+    assert engine.reacting("biped", running) is None
+    assert engine.reacting("biped", standing) == pytest.approx(0.0, abs=0.05)
+    now = engine.reacting("biped", starting)
+    assert now is not None and now > engine.embed("biped", starting, 30.0).speed + 0.2
+    cap = round(REACT_SECONDS * 30)
+    for window in (standing, starting):
+        result = engine.match("biped", "quad", window, 30.0, footfall_sync=False).results[0]
+        assert 1 <= len(result.frames) <= cap
+    steady = engine.match("biped", "quad", running, 30.0, footfall_sync=False).results[0]
+    assert len(steady.frames) > cap

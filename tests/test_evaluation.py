@@ -205,3 +205,32 @@ def test_table_1_is_the_mean_joint_distance_and_table_2_the_share_of_shared_code
     t2 = manifold_overlap(engine)
     assert t2["biped"] == {"overlap": 0.5, "codes_used": 3, "codes_shared": 2, "frames": 4}
     assert t2["quad"] == {"overlap": 0.4, "codes_used": 3, "codes_shared": 2, "frames": 5}
+
+
+def test_walk_and_run_accuracy_counts_the_frames_whose_speed_agrees_by_content_and_by_gait():
+    """A walk that starts standing (30 frames) and then walks at 1.2 leg lengths/s, and a
+    run at 3: the standing start is left out (a frame counts once its 1 s mean reaches 0.5,
+    from frame 28 on); a run played from a dash is a miss by content and a hit by gait."""
+    from types import SimpleNamespace
+
+    from phasematch.evaluation.metrics import gait_accuracy
+    from phasematch.evaluation.queries import QueryClip
+
+    def query(content, speed):
+        n = len(speed)
+        return QueryClip(content, Path(content), "human", 30.0, np.zeros((n, 2, 3)),
+                         np.asarray(speed) * 0.9, [], [content] * n, content, None, leg=0.9)
+
+    walk = query("walk", [0.0] * 30 + [1.2] * 60)
+    run = query("run", [3.0] * 60)
+    db_content = ["walk", "walk-left", "run", "dash"]
+    walked = np.zeros(90, int)
+    walked[50:60] = 2  # ten steady walk frames played from a run: a miss either way
+    walked[60:70] = 1  # ten from a sideways walk: a miss by content, a hit by gait
+    out = gait_accuracy([(walk, SimpleNamespace(clip=walked)),
+                         (run, SimpleNamespace(clip=np.full(60, 3)))], db_content)
+    assert out["excluded_frames"] == 28 and out["frames"] == 62 + 60
+    assert out["per_label"]["walk"]["accuracy"] == pytest.approx(round(42 / 62, 4))
+    assert out["per_label"]["walk"]["gait_accuracy"] == pytest.approx(round(52 / 62, 4))
+    assert out["per_label"]["run"] == {"accuracy": 0.0, "gait_accuracy": 1.0, "frames": 60}
+    assert out["gait_accuracy"] == pytest.approx(round(112 / 122, 4))

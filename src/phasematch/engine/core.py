@@ -37,7 +37,7 @@ from phasematch.matching import (
     top_k,
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
-from phasematch.motion.features import body_speed
+from phasematch.motion.features import body_speed, root_speed
 from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
@@ -46,6 +46,17 @@ from phasematch.runtime.loaded import LoadedExport
 # a source standing still reads a cycle of 2 s or more, and a stream that starts idle must
 # not keep playing a still target for that long after the source starts to move.
 MAX_SEGMENT_SECONDS = 1.0
+# While the source stands still or changes speed (starts, stops, speeds up), a segment plays
+# at most REACT_SECONDS, and its query's speed is the mean over the last REACT_SECONDS: the
+# one-second window lags such a change, and re-asking soon with the speed of now lets the
+# answer follow it within a fraction of a cycle (the server's path: the offline replay's
+# centred windows see the coming frames and do not lag).  The source stands still below
+# STILL_LEG_SPEED leg lengths/s over its window; its speed changes where the last
+# REACT_SECONDS' mean and the window's differ by more than SPEED_CHANGE in log(1 + leg
+# lengths/s) (steady walks and runs stay under 0.13 on the real data's 99th percentile).
+REACT_SECONDS = 0.25
+STILL_LEG_SPEED = 0.3
+SPEED_CHANGE = 0.2
 
 
 class Engine:
@@ -217,7 +228,8 @@ class Engine:
 
     def match_many(self, db: Database, queries: list[Query], starts: list, ks: list[int], *,
                    fallback: bool = True, filters: list[TagFilter | None] | None = None,
-                   source_steps: list[SourceSteps | None] | None = None) -> list[list[Result]]:
+                   source_steps: list[SourceSteps | None] | None = None,
+                   reacting: list[bool] | None = None) -> list[list[Result]]:
         """The one match path (the server's rounds, replay, evaluation): each query with the
         start it continues from (None: a new stream; the window starting there is the one
         that continues the segment, spared the continuing bias), how many results it wants
@@ -227,12 +239,15 @@ class Engine:
         often, in matching.json).  k > 1 by brute force (top_k, for inspection).
         source_steps: per query, the source's recent footfalls (Engine.source_steps), its
         results' frames then warped into step (footfall_sync.py); None: played as matched.
+        reacting: per query, Engine.reacting of its source (its segment then at most
+        REACT_SECONDS); None: none is.
         Raises MatchRequestError for an unknown tag or a filter that leaves no candidate."""
         poses = [self.start_pose(db, s) for s in starts]
         continuing = [None if s is None else self.start_frame(db, s) for s in starts]
         filters = [None] * len(queries) if filters is None else filters
         steps = [None] * len(queries) if source_steps is None else source_steps
-        caps = [self._segment_frames(db, q) for q in queries]
+        reacting = [False] * len(queries) if reacting is None else reacting
+        caps = [self._segment_frames(db, q, r) for q, r in zip(queries, reacting)]
         out: list[list[Result]] = [[] for _ in queries]
         single = [i for i, k in enumerate(ks) if k == 1]
         try:
@@ -303,14 +318,17 @@ class Engine:
         excluded = np.flatnonzero(db.index.database.controls.excluded[frame:end + 1])
         return float(frame + excluded[0] - 2 if len(excluded) else end - 1)
 
-    def _segment_frames(self, db: Database, query: Query) -> int | None:
-        """The most output frames a segment of this query plays (max_segment_seconds at the
-        query's rate: L_i = fps / f scaled, fixed_seconds * fps fixed); None: no cap."""
-        if self.max_segment_seconds is None:
+    def _segment_frames(self, db: Database, query: Query, reacting: bool = False) -> int | None:
+        """The most output frames a segment of this query plays (max_segment_seconds, or
+        REACT_SECONDS while the source reacts, at the query's rate: L_i = fps / f scaled,
+        fixed_seconds * fps fixed); None: no cap."""
+        seconds = [x for x in (self.max_segment_seconds, REACT_SECONDS if reacting else None)
+                   if x is not None]
+        if not seconds:
             return None
         per_second = (query.frames * query.frequency if query.scaled
                       else query.frames / db.index.database.window_config.fixed_seconds)
-        return max(1, round(self.max_segment_seconds * per_second))
+        return max(1, round(min(seconds) * per_second))
 
     def _result(self, db: Database, m: Match, steps: SourceSteps | None = None,
                 max_frames: int | None = None) -> Result:
@@ -374,7 +392,10 @@ class Engine:
                 embedded[i] = emb
                 timings[i].update(embed=share, batch=len(members))
         queries: dict[int, Query] = {}
+        reacting = {i: self.reacting(requests[i].character, requests[i].tail) for i in embedded}
         for i, emb in embedded.items():
+            if reacting[i] is not None:  # the window's mean speed lags the change
+                emb = replace(emb, speed=reacting[i])
             try:
                 queries[i] = self.query(requests[i], emb)
             except MatchRequestError as exc:
@@ -404,7 +425,8 @@ class Engine:
                     [requests[i].start if o else None for i, o in zip(members, own)],
                     [requests[i].k for i in members], fallback=fallback,
                     filters=[_tag_filter(requests[i]) for i in members],
-                    source_steps=[footfalls.get(i) for i in members])
+                    source_steps=[footfalls.get(i) for i in members],
+                    reacting=[reacting[i] is not None for i in members])
             except MatchRequestError:  # some of the round have no candidate here: one by one
                 results = []
                 for i, o in zip(members, own):
@@ -413,7 +435,8 @@ class Engine:
                                                    [requests[i].start if o else None],
                                                    [requests[i].k], fallback=fallback,
                                                    filters=[_tag_filter(requests[i])],
-                                                   source_steps=[footfalls.get(i)])
+                                                   source_steps=[footfalls.get(i)],
+                                                   reacting=[reacting[i] is not None])
                     except MatchRequestError as exc:  # the request's others may answer
                         results.append([])
                         errors[i] = exc
@@ -469,6 +492,18 @@ class Engine:
         ch = self.character(character)
         steps = recent_steps(tail, ch.fps, list(own.footfall_joints), ch.info.up_axis, ch.leg)
         return None if steps is None else steps.scaled(ch.fps)
+
+    def reacting(self, character: str, tail: np.ndarray) -> float | None:
+        """The source of a window (window_tail's, at the character's fps, ending now) stands
+        still or changes speed: its speed now (log(1 + leg lengths/s) over the last
+        REACT_SECONDS), its next segment then short; None where it moves steadily."""
+        ch = self.character(character)
+        per_leg = root_speed(tail, ch.info, ch.fps) / ch.leg
+        window = per_leg[-ch.window:].mean()
+        recent = float(np.log1p(per_leg[-max(2, round(REACT_SECONDS * ch.fps)):].mean()))
+        if window < STILL_LEG_SPEED or abs(recent - np.log1p(window)) > SPEED_CHANGE:
+            return recent
+        return None
 
     def offline_query(self, character: str, database: str, emb: dict, frame: int,
                       scaled: bool = True) -> Query:

@@ -3,7 +3,8 @@
 - label retrieval (the source character's own database): the share of played frames
   taken from database clips with the query's content label (file names
   `dataset-N_{content}_{style}_{id}`), or, for synthetic clips with ground truth on
-  both sides, with the query frame's ground-truth gait;
+  both sides, with the query frame's ground-truth gait; and on walk and run frames whose
+  1 s root speed agrees with their label (`gait_accuracy`), by content label and by gait;
 - cadence: per analysis window (4 s, hop 1 s; a shorter clip is one window) the
   ratio of the output's footfall frequency to the input's (`cadence.footfall_frequency`,
   one foot's full cycles on both sides); median and interquartile range over windows;
@@ -41,6 +42,13 @@ MIN_UNIT_SECONDS = 0.5
 # A played target frame stands still (idle, sitting, lying) below 0.3 leg lengths per second
 # over its 1 s window, as `phasematch tag` reads idle: Database.body_speed is log(1 + that).
 STILL_BODY_SPEED = float(np.log1p(0.3))
+# Walk and run frames count in the gait accuracy where their 1 s root speed agrees with their
+# label: a walk between 0.5 and 2 leg lengths per second (0.5-2 m/s for a human, whose walk
+# turns into a run near 2 m/s), a run above 2; standing starts and slowing ends are left out.
+GAIT_SPEEDS = {"walk": (0.5, 2.0), "run": (2.0, np.inf)}
+# Database content labels by gait: a sideways or backward walk is a walk, a dash a run.
+GAIT_OF_CONTENT = {"walk": "walk", "walk-back": "walk", "walk-left": "walk", "walk-right": "walk",
+                   "run": "run", "dash": "run"}
 
 
 def circular_mean(x) -> float:
@@ -77,6 +85,42 @@ def _units(query: QueryClip) -> dict:
         if mask.sum() >= min_frames:
             out[name] = mask
     return out
+
+
+def one_second_speed(query: QueryClip) -> np.ndarray:
+    """(F,) the root's mean ground speed over the second around each frame, leg lengths/s."""
+    from scipy.ndimage import uniform_filter1d
+
+    size = max(1, int(round(query.fps)))
+    return uniform_filter1d(np.asarray(query.root_speed, dtype=np.float64), size, mode="nearest") / query.leg
+
+
+def gait_accuracy(items: list[tuple[QueryClip, object]], db_content: list) -> dict:
+    """Label accuracy on the walk and run frames whose 1 s root speed agrees with their
+    label (GAIT_SPEEDS): the share played from a database clip of the same content label
+    (`accuracy`) and of the same gait (`gait_accuracy`, GAIT_OF_CONTENT)."""
+    per: dict = {}
+    excluded = 0
+    for q, p in items:
+        if q.content not in GAIT_SPEEDS:
+            continue
+        lo, hi = GAIT_SPEEDS[q.content]
+        speed = one_second_speed(q)
+        agrees = (speed >= lo) & (speed < hi)
+        excluded += int((~agrees).sum())
+        got = [db_content[c] for c in np.asarray(p.clip)[agrees]]
+        e = per.setdefault(q.content, [0, 0, 0])
+        e[0] += sum(g == q.content for g in got)
+        e[1] += sum(GAIT_OF_CONTENT.get(g) == q.content for g in got)
+        e[2] += len(got)
+    frames = sum(e[2] for e in per.values())
+    return {"accuracy": rounded(sum(e[0] for e in per.values()) / frames) if frames else None,
+            "gait_accuracy": rounded(sum(e[1] for e in per.values()) / frames) if frames else None,
+            "frames": frames, "excluded_frames": excluded,
+            "speeds_leg_per_s": {k: [lo, None if hi == np.inf else hi] for k, (lo, hi) in GAIT_SPEEDS.items()},
+            "per_label": {k: {"accuracy": rounded(e[0] / e[2]) if e[2] else None,
+                              "gait_accuracy": rounded(e[1] / e[2]) if e[2] else None, "frames": e[2]}
+                          for k, e in sorted(per.items())}}
 
 
 def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip, Played]],
@@ -121,7 +165,8 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
             "per_label": {k: {"accuracy": rounded(h / n), "frames": n}
                           for k, (h, n) in sorted(per_label.items())},
             "reason": None if total else ("every query clip is in the database" if excluded and not used
-                                          else "no query carries a content label or ground truth")}
+                                          else "no query carries a content label or ground truth"),
+            "walk_run": gait_accuracy([(q, p) for q, p in items if q.name not in excluded], db_content)}
 
     # cadence
     ratios, in_only, clips_used = [], 0, 0

@@ -35,6 +35,7 @@ class QueryClip:
     content: str | None  # the file name's content label (dataset-N_... names only)
     truth_phase: np.ndarray | None  # (F,) cycles, ground truth resampled to fps
     steps: dict | None = None  # footfalls.clip_footfalls of the clip's motion
+    leg: float = 1.0  # the character's leg length (its body size), units
 
     @property
     def n_frames(self) -> int:
@@ -79,8 +80,7 @@ def load_query(engine, path: Path, source: str | None) -> QueryClip:
         labels = [None if g == "transition" else g for g in _truth_at(truth["gait"], n, ch.fps, truth["fps"])]
         truth_phase = np.array(_truth_at(truth["phase"], n, ch.fps, truth["fps"]), dtype=np.float64)
     return QueryClip(path.stem, path, source, ch.fps, positions, feats.root_speed, cadence, labels,
-                     content, truth_phase,
-                     clip_footfalls(feats, ch.info, leg_length(ch.skeleton, ch.info)))
+                     content, truth_phase, clip_footfalls(feats, ch.info, ch.leg), ch.leg)
 
 
 class DatabaseTruth:

@@ -66,6 +66,13 @@ def markdown(report: dict) -> str:
         rows.append(f"| {title} | " + " | ".join(fn(m, s, mode) for _, _, mode, m, s in cols) + " |")
 
     row("label accuracy", lambda m, s, mode: _f(m.get("label_retrieval", {}).get("accuracy")))
+
+    def walk_run(m, s, mode):
+        g = m.get("label_retrieval", {}).get("walk_run")
+        return "-" if not g or not g["frames"] else (
+            f"{_f(g['accuracy'])} / {_f(g['gait_accuracy'])} "
+            f"({g['frames']} frames, {g['excluded_frames']} left out)")
+    row("walk/run label accuracy where the speed agrees (content / gait)", walk_run)
     row("cadence ratio, median [IQR]", lambda m, s, mode: "-" if m["cadence"]["median_ratio"] is None else
         f"{m['cadence']['median_ratio']:.3f} [{m['cadence']['p25']:.2f}, {m['cadence']['p75']:.2f}] "
         f"n={m['cadence']['windows']}")
