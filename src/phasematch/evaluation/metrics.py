@@ -91,7 +91,7 @@ def one_second_speed(query: QueryClip) -> np.ndarray:
     """(F,) the root's mean ground speed over the second around each frame, leg lengths/s."""
     from scipy.ndimage import uniform_filter1d
 
-    size = max(1, int(round(query.fps)))
+    size = max(1, round(query.fps))
     return uniform_filter1d(np.asarray(query.root_speed, dtype=np.float64), size, mode="nearest") / query.leg
 
 
@@ -117,7 +117,8 @@ def gait_accuracy(items: list[tuple[QueryClip, object]], db_content: list) -> di
     return {"accuracy": rounded(sum(e[0] for e in per.values()) / frames) if frames else None,
             "gait_accuracy": rounded(sum(e[1] for e in per.values()) / frames) if frames else None,
             "frames": frames, "excluded_frames": excluded,
-            "speeds_leg_per_s": {k: [lo, None if hi == np.inf else hi] for k, (lo, hi) in GAIT_SPEEDS.items()},
+            "speeds_leg_per_s": {k: [lo, None if hi == np.inf else hi]
+                                 for k, (lo, hi) in GAIT_SPEEDS.items()},
             "per_label": {k: {"accuracy": rounded(e[0] / e[2]) if e[2] else None,
                               "gait_accuracy": rounded(e[1] / e[2]) if e[2] else None, "frames": e[2]}
                           for k, e in sorted(per.items())}}
