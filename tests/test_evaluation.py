@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -78,7 +79,7 @@ def test_evaluate_reports_every_metric(evaluated):
     for entry in report["databases"].values():
         for mode in ("scaled", "unscaled"):
             m = entry[mode]
-            assert {"cadence", "speed", "gait", "phase", "cost"} <= set(m)
+            assert {"cadence", "speed", "gait", "phase", "cost", "start"} <= set(m)
             assert {"median_ratio", "p25", "p75", "iqr", "error", "windows"} <= set(m["cadence"])
             assert {"spearman", "units"} <= set(m["speed"])
             assert {"walk_target_speed", "run_target_speed", "walk_spearman", "run_spearman",
@@ -234,3 +235,32 @@ def test_walk_and_run_accuracy_counts_the_frames_whose_speed_agrees_by_content_a
     assert out["per_label"]["walk"]["gait_accuracy"] == pytest.approx(round(52 / 62, 4))
     assert out["per_label"]["run"] == {"accuracy": 0.0, "gait_accuracy": 1.0, "frames": 60}
     assert out["gait_accuracy"] == pytest.approx(round(112 / 122, 4))
+
+
+def test_the_start_is_counted_in_source_cycles_from_the_source_moving_to_the_target_moving():
+    """A source standing 30 frames, then walking at 1.2 leg lengths/s and striking once a
+    second (30 fps): it moves from frame 23 (its 1 s mean reaches 0.3); a target that moves
+    from frame 45 on took 22 frames, 0.73 cycles; one that stops within half a second of
+    starting has not started; one that never moves is counted apart."""
+    from types import SimpleNamespace
+
+    from phasematch.evaluation.metrics import STILL_BODY_SPEED, start_cycles, start_metrics
+    from phasematch.evaluation.queries import QueryClip
+
+    n = 120
+    speed = np.r_[np.zeros(30), np.full(n - 30, 1.2)]
+    walk = QueryClip("walk", Path("walk"), "human", 30.0, np.zeros((n, 2, 3)), speed * 0.9, [],
+                     ["walk"] * n, "walk", None, {"rate": 1.0, "footfalls": np.zeros(0)}, 0.9)
+    still, moves = STILL_BODY_SPEED - 0.1, STILL_BODY_SPEED + 0.1
+    late = np.r_[np.full(45, still), np.full(n - 45, moves)]
+    assert start_cycles(walk, late) == pytest.approx(22 / 30)
+    flicker = late.copy()
+    flicker[30:40] = moves  # ten frames, under the half second it must hold
+    assert start_cycles(walk, flicker) == pytest.approx(22 / 30)
+    assert start_cycles(walk, np.full(n, still)) == float("inf")
+    assert start_cycles(dataclasses.replace(walk, steps=None), late) is None
+    global_speed = np.r_[late, np.full(n, still)]  # database body speed: two "clips"
+    report = start_metrics([(walk, SimpleNamespace(global_frame=np.arange(n))),
+                            (walk, SimpleNamespace(global_frame=np.arange(n, 2 * n)))], global_speed)
+    assert report["walk"] == {"clips": 2, "median_cycles": round(22 / 30, 4),
+                              "within_one_cycle": 0.5, "never": 1}

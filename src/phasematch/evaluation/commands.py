@@ -57,8 +57,10 @@ def register(sub) -> None:
         "evaluate", help="replay held-out clips against a bundle and report quality metrics",
         description="Runs every clip of --queries through the in-process replay (offline, "
         "Algorithm 1, with frequency scaling and without) against each database of BUNDLE and "
-        "reports label retrieval (same character), cadence ratio, speed ordering, gait semantics, "
-        "ground-truth phase error (synthetic clips) and transition smoothness as a Markdown table "
+        "reports label retrieval (same character; on walks and runs whose speed agrees, by content "
+        "and by gait), cadence ratio, speed ordering, gait semantics, strike rate and footfall "
+        "timing, how soon the target moves after the source starts, ground-truth phase error "
+        "(synthetic clips), transition smoothness and the paper's two tables as a Markdown table "
         "(and --json). Exits 3 when a threshold flag fails, so a pipeline can gate a rebuild.")
     p.add_argument("bundle", metavar="BUNDLE")
     p.add_argument("--queries", required=True, metavar="DIR",

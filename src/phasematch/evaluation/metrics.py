@@ -23,7 +23,10 @@
 - footfalls from the motion (`footfalls`), per content label (walks and runs apart):
   the share of clips whose played target's strike rate (one hind foot, strike to strike)
   is within 10% of the source's (one foot), a target that does not step a miss; the
-  footfall timing offset in source steps (median per clip, then over clips).
+  footfall timing offset in source steps (median per clip, then over clips);
+- start: per content label, how many source cycles (1 / its strike rate) pass from the
+  source's first moving frame (1 s root speed of 0.3 leg lengths/s or more) until the
+  played target moves (its frames' 1 s body speed as high) and keeps moving for 0.5 s.
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5
 # A played target frame stands still (idle, sitting, lying) below 0.3 leg lengths per second
 # over its 1 s window, as `phasematch tag` reads idle: Database.body_speed is log(1 + that).
-STILL_BODY_SPEED = float(np.log1p(0.3))
+STILL_LEG_SPEED = 0.3
+STILL_BODY_SPEED = float(np.log1p(STILL_LEG_SPEED))
 # Walk and run frames count in the gait accuracy where their 1 s root speed agrees with their
 # label: a walk between 0.5 and 2 leg lengths per second (0.5-2 m/s for a human, whose walk
 # turns into a run near 2 m/s), a run above 2; standing starts and slowing ends are left out.
@@ -250,6 +254,7 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
                                   "(pass --database-truth DIR)"}
 
     out["footfalls"] = footfall_metrics(items)
+    out["start"] = start_metrics(items, db.body_speed)
 
     # cost terms of the matched segments
     segs = [s for _, p in items for s in p.segments]
@@ -295,6 +300,40 @@ def footfall_metrics(items: list[tuple[QueryClip, Played]]) -> dict:
             "offset_pooled_median": rounded(np.median(pooled)) if len(pooled) else None,
             "offset_clips": len(g["medians"]), "footfalls": len(pooled)}
     return out
+
+
+def start_cycles(query: QueryClip, played_speed: np.ndarray, hold_seconds: float = 0.5
+                 ) -> float | None:
+    """Source cycles from the source's first moving frame until the played target moves
+    (played_speed: its frames' Database.body_speed) for hold_seconds on end; inf where it
+    never does, None where the source never moves or does not step."""
+    rate = None if query.steps is None else query.steps["rate"]
+    moving = np.flatnonzero(one_second_speed(query) >= STILL_LEG_SPEED)
+    if rate is None or not len(moving):
+        return None
+    hold = max(1, round(hold_seconds * query.fps))
+    target = np.asarray(played_speed) >= STILL_BODY_SPEED
+    runs = np.convolve(target[moving[0]:].astype(int), np.ones(hold, int), "valid")
+    first = np.flatnonzero(runs == hold)
+    return float(first[0] * rate / query.fps) if len(first) else float("inf")
+
+
+def start_metrics(items: list[tuple[QueryClip, Played]], body_speed: np.ndarray) -> dict:
+    """Per content label (and "all"): start_cycles' median over the clips whose target
+    moves, the share of all within one source cycle, and how many never move."""
+    groups: dict = {}
+    for q, p in items:
+        cycles = start_cycles(q, body_speed[p.global_frame])
+        if cycles is None:
+            continue
+        for label in {"all", q.content or "all"}:
+            groups.setdefault(label, []).append(cycles)
+    return {label: {"clips": len(v),
+                    "median_cycles": rounded(np.median([x for x in v if np.isfinite(x)]))
+                    if any(np.isfinite(v)) else None,
+                    "within_one_cycle": rounded(np.mean(np.asarray(v) <= 1)),
+                    "never": int(np.isinf(v).sum())}
+            for label, v in sorted(groups.items())}
 
 
 def smoothness_metrics(items: list[tuple[QueryClip, Played]], halflife: float) -> dict:

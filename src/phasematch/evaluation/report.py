@@ -93,6 +93,13 @@ def markdown(report: dict) -> str:
                 f"(x{_f(g['median_rate_ratio'], '{:.2f}')}, {g['target_not_stepping']} still) / "
                 f"{_f(g['offset_median'], '{:.2f}')}")
         row(f"{label}: strike rate within 10% (median ratio) / footfall offset, steps", steps)
+    for label in [*labels, "all"]:
+        def start(m, s, mode, label=label):
+            g = m.get("start", {}).get(label)
+            return "-" if g is None else (
+                f"{_f(g['median_cycles'], '{:.2f}')} ({_f(g['within_one_cycle'], '{:.0%}')} "
+                f"within one, {g['never']} never of {g['clips']})")
+        row(f"{label}: source cycles until the target moves", start)
     row("phase error, cycles (raw / aligned)", lambda m, s, mode:
         f"{_f(m['phase']['median_error'])} / {_f(m['phase']['median_error_aligned'])}")
     row("median cost (phase / pose / freq / speed)", lambda m, s, mode:
