@@ -211,7 +211,7 @@ def test_table_1_is_the_mean_joint_distance_and_table_2_the_share_of_shared_code
 def test_walk_and_run_accuracy_counts_the_frames_whose_speed_agrees_by_content_and_by_gait():
     """A walk that starts standing (30 frames) and then walks at 1.2 leg lengths/s, and a
     run at 3: the standing start is left out (a frame counts once its 1 s mean reaches 0.5,
-    from frame 28 on); a run played from a dash is a miss by content and a hit by gait."""
+    from frame 27 on); a run played from a dash is a miss by content and a hit by gait."""
     from types import SimpleNamespace
 
     from phasematch.evaluation.metrics import gait_accuracy
@@ -230,17 +230,17 @@ def test_walk_and_run_accuracy_counts_the_frames_whose_speed_agrees_by_content_a
     walked[60:70] = 1  # ten from a sideways walk: a miss by content, a hit by gait
     out = gait_accuracy([(walk, SimpleNamespace(clip=walked)),
                          (run, SimpleNamespace(clip=np.full(60, 3)))], db_content)
-    assert out["excluded_frames"] == 28 and out["frames"] == 62 + 60
-    assert out["per_label"]["walk"]["accuracy"] == pytest.approx(round(42 / 62, 4))
-    assert out["per_label"]["walk"]["gait_accuracy"] == pytest.approx(round(52 / 62, 4))
+    assert out["excluded_frames"] == 27 and out["frames"] == 63 + 60
+    assert out["per_label"]["walk"]["accuracy"] == pytest.approx(round(43 / 63, 4))
+    assert out["per_label"]["walk"]["gait_accuracy"] == pytest.approx(round(53 / 63, 4))
     assert out["per_label"]["run"] == {"accuracy": 0.0, "gait_accuracy": 1.0, "frames": 60}
-    assert out["gait_accuracy"] == pytest.approx(round(112 / 122, 4))
+    assert out["gait_accuracy"] == pytest.approx(round(113 / 123, 4))
 
 
 def test_the_start_is_counted_in_source_cycles_from_the_source_moving_to_the_target_moving():
     """A source standing 30 frames, then walking at 1.2 leg lengths/s and striking once a
-    second (30 fps): it moves from frame 23 (its 1 s mean reaches 0.3); a target that moves
-    from frame 45 on took 22 frames, 0.73 cycles; one that stops within half a second of
+    second (30 fps): it moves from frame 22 (its 1 s mean reaches 0.3); a target that moves
+    from frame 45 on took 23 frames, 0.77 cycles; one that stops within half a second of
     starting has not started; one that never moves is counted apart."""
     from types import SimpleNamespace
 
@@ -253,14 +253,14 @@ def test_the_start_is_counted_in_source_cycles_from_the_source_moving_to_the_tar
                      ["walk"] * n, "walk", None, {"rate": 1.0, "footfalls": np.zeros(0)}, 0.9)
     still, moves = STILL_BODY_SPEED - 0.1, STILL_BODY_SPEED + 0.1
     late = np.r_[np.full(45, still), np.full(n - 45, moves)]
-    assert start_cycles(walk, late) == pytest.approx(22 / 30)
+    assert start_cycles(walk, late) == pytest.approx(23 / 30)
     flicker = late.copy()
     flicker[30:40] = moves  # ten frames, under the half second it must hold
-    assert start_cycles(walk, flicker) == pytest.approx(22 / 30)
+    assert start_cycles(walk, flicker) == pytest.approx(23 / 30)
     assert start_cycles(walk, np.full(n, still)) == float("inf")
     assert start_cycles(dataclasses.replace(walk, steps=None), late) is None
     global_speed = np.r_[late, np.full(n, still)]  # database body speed: two "clips"
     report = start_metrics([(walk, SimpleNamespace(global_frame=np.arange(n))),
                             (walk, SimpleNamespace(global_frame=np.arange(n, 2 * n)))], global_speed)
-    assert report["walk"] == {"clips": 2, "median_cycles": round(22 / 30, 4),
+    assert report["walk"] == {"clips": 2, "median_cycles": round(23 / 30, 4),
                               "within_one_cycle": 0.5, "never": 1}

@@ -35,16 +35,18 @@ from collections import Counter
 
 import numpy as np
 
+from phasematch.engine.core import STILL_LEG_SPEED
 from phasematch.evaluation.footfalls import cadence_hit, footfall_offsets
 from phasematch.evaluation.playback import Played
 from phasematch.evaluation.queries import DatabaseTruth, QueryClip
+from phasematch.motion.features import body_speed
 from phasematch.phase import circular_difference
 
 NO_LABEL = None
 MIN_UNIT_SECONDS = 0.5
 # A played target frame stands still (idle, sitting, lying) below 0.3 leg lengths per second
-# over its 1 s window, as `phasematch tag` reads idle: Database.body_speed is log(1 + that).
-STILL_LEG_SPEED = 0.3
+# over its 1 s window (the engine's still source; `phasematch tag` reads idle the same):
+# Database.body_speed is log(1 + that).
 STILL_BODY_SPEED = float(np.log1p(STILL_LEG_SPEED))
 # Walk and run frames count in the gait accuracy where their 1 s root speed agrees with their
 # label: a walk between 0.5 and 2 leg lengths per second (0.5-2 m/s for a human, whose walk
@@ -92,11 +94,9 @@ def _units(query: QueryClip) -> dict:
 
 
 def one_second_speed(query: QueryClip) -> np.ndarray:
-    """(F,) the root's mean ground speed over the second around each frame, leg lengths/s."""
-    from scipy.ndimage import uniform_filter1d
-
-    size = max(1, round(query.fps))
-    return uniform_filter1d(np.asarray(query.root_speed, dtype=np.float64), size, mode="nearest") / query.leg
+    """(F,) the root's mean ground speed over the second around each frame, leg lengths/s
+    (Database.body_speed's measure, of the query)."""
+    return np.expm1(body_speed(query.root_speed, query.leg, round(query.fps)))
 
 
 def gait_accuracy(items: list[tuple[QueryClip, object]], db_content: list) -> dict:
