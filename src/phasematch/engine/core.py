@@ -322,13 +322,14 @@ class Engine:
         """The most output frames a segment of this query plays (max_segment_seconds, or
         REACT_SECONDS while the source reacts, at the query's rate: L_i = fps / f scaled,
         fixed_seconds * fps fixed); None: no cap."""
-        seconds = [x for x in (self.max_segment_seconds, REACT_SECONDS if reacting else None)
-                   if x is not None]
-        if not seconds:
+        seconds = self.max_segment_seconds
+        if reacting:
+            seconds = REACT_SECONDS if seconds is None else min(seconds, REACT_SECONDS)
+        if seconds is None:
             return None
         per_second = (query.frames * query.frequency if query.scaled
                       else query.frames / db.index.database.window_config.fixed_seconds)
-        return max(1, round(min(seconds) * per_second))
+        return max(1, round(seconds * per_second))
 
     def _result(self, db: Database, m: Match, steps: SourceSteps | None = None,
                 max_frames: int | None = None) -> Result:

@@ -18,7 +18,6 @@ from phasematch.clients.replay import guess_source, load_source
 from phasematch.evaluation.cadence import cadence_track
 from phasematch.evaluation.footfalls import clip_footfalls
 from phasematch.motion import compute_features, parse_labels, read_bvh
-from phasematch.motion.skeleton import leg_length
 from phasematch.motion.synthetic import GAITS, read_truth
 
 
@@ -69,7 +68,7 @@ def load_query(engine, path: Path, source: str | None) -> QueryClip:
         raise ValueError(f"{path.name}: fewer than two frames")
     feats = compute_features(positions, ch.info, ch.skeleton.parents, ch.fps)
     cadence = cadence_track(feats.foot_heights, feats.foot_speeds, ch.fps,
-                            size=leg_length(ch.skeleton, ch.info))
+                            size=ch.leg)
     parsed = parse_labels(path.stem)
     content = parsed["content"] if "dataset" in parsed else None
     n = len(positions)
