@@ -161,10 +161,23 @@ def test_straight_through_gradient_reaches_encoder(model):
     assert enc.freq_mlp[0].weight.grad.abs().sum() > 0
     assert model.codebook.grad is None or model.codebook.grad.abs().sum() == 0
     assert model.encoders["dog"].conv1.weight.grad is None
-    # the average-pose network reads P detached: its loss moves only itself
-    model.zero_grad()
+
+
+@pytest.mark.parametrize("reach", ["none", "phase", "all"])
+def test_the_pose_loss_shapes_only_what_pose_gradient_names(reach):
+    torch.manual_seed(0)
+    model = VQPAE(VQPAEConfig(pose_gradient=reach), [HUMAN, DOG])
     model(torch.randn(8, 63, 61), "human", torch.randn(8, 63)).pose_loss.backward()
-    assert enc.conv1.weight.grad is None or enc.conv1.weight.grad.abs().sum() == 0
+    enc = model.encoders["human"]
+
+    def moved(p):
+        return p.grad is not None and p.grad.abs().sum().item() > 0
+
+    # the phase comes from the frequency MLP and the timing convolution; the amplitude
+    # from its MLP (straight-through the codebook); both from the first convolution
+    assert moved(enc.freq_mlp[0].weight) == (reach != "none")
+    assert moved(enc.amp_mlp[0].weight) == (reach == "all")
+    assert moved(enc.conv1.weight) == (reach != "none")
     assert model.avg_pose["human"][0].weight.grad.abs().sum() > 0
 
 

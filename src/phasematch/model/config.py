@@ -58,6 +58,11 @@ class VQPAEConfig:
     phase_least_squares: bool = True  # normalised equation 1 (see phase_from_signal)
     commitment: float = 0.25  # VQ commitment weight
     pose_weight: float = 1.0  # weight of the average-pose loss in the total
+    # What the average-pose loss's gradient reaches beyond its own network: "none" (it
+    # reads P detached), "phase" (the phase, the amplitude detached: where in its cycle
+    # each posture lies, so the phase follows the legs) or "all" (phase and amplitude, as
+    # the paper's reference implementation trains it).
+    pose_gradient: str = "none"
     # Not in the paper: weight of usage_divergence (code sharing between characters)
     # in the training loss, and the sharpness of the soft assignment it is measured on.
     share_weight: float = 0.1
@@ -99,6 +104,8 @@ class VQPAEConfig:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
         if not self.min_frequency > 0:
             raise ValueError("min_frequency must be positive")
+        if self.pose_gradient not in ("none", "phase", "all"):
+            raise ValueError(f"pose_gradient must be 'none', 'phase' or 'all', got {self.pose_gradient!r}")
         if self.frequency_source not in ("signal", "hidden"):
             raise ValueError(f"frequency_source must be 'signal' or 'hidden', got {self.frequency_source!r}")
 

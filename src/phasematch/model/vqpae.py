@@ -112,8 +112,7 @@ class VQPAE(nn.Module):
         P = manifold_point(amplitude, enc["phase"])  # (B, L)
         recon = self.decoders[character](amplitude, enc["phase"], enc["frequency"],
                                          x.mean(dim=-1))  # (B, C, T)
-        # P.detach(): the average-pose network reads the manifold, it does not shape it
-        avg_pose = self.avg_pose[character](P.detach())  # (B, pose_size)
+        avg_pose = self.avg_pose[character](self._pose_input(P, amplitude, enc["phase"]))
         recon_loss = F.mse_loss(recon, x)
         loss = recon_loss + vq_loss
         pose_loss = None
@@ -143,6 +142,16 @@ class VQPAE(nn.Module):
             speed_loss=speed_loss,
             loss=loss,
         )
+
+    def _pose_input(self, P: torch.Tensor, amplitude: torch.Tensor,
+                    phase: torch.Tensor) -> torch.Tensor:
+        """P as the average-pose network reads it: detached where its loss must not shape
+        the manifold (config.pose_gradient)."""
+        if self.config.pose_gradient == "all":
+            return P
+        if self.config.pose_gradient == "phase":
+            return manifold_point(amplitude.detach(), phase)
+        return P.detach()
 
     def reinit_unused_codes(self, generator: torch.Generator | None = None) -> int:
         """Call every `config.reinit_every` steps; returns how many entries were reset."""
