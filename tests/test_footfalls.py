@@ -159,14 +159,39 @@ def test_the_stride_loss_pulls_the_frequency_to_the_stride_and_a_still_amplitude
     assert _stride_loss(out, stride, 0.0).item() == pytest.approx(np.log(2.0) ** 2 / 2)
 
 
-@pytest.mark.parametrize(("n", "width"), [(1, 3), (5, 61), (33, 61), (1000, 121), (5000, 121)])
-def test_the_running_extremes_are_scipys_nearest_mode_filters(n, width):
-    """motion.footfalls runs without scipy (the serving install has none): its running
-    min and max are scipy.ndimage's min/max filters in "nearest" mode, to the bit."""
-    from scipy.ndimage import maximum_filter1d, minimum_filter1d
-
-    from phasematch.motion.footfalls import _running
+@pytest.mark.parametrize(("n", "half"), [(1, 1), (5, 30), (33, 30), (1000, 60), (20000, 60)])
+def test_the_running_quantiles_are_numpys_nearest_percentiles_of_each_window(n, half):
+    """motion.footfalls runs without scipy or a Python loop per frame (the server's
+    footfall sync runs it on every posted window): its running quantiles are numpy's
+    "nearest" percentiles of each window, cut at the clip's ends, short windows and long
+    clips (taken in chunks) alike."""
+    from phasematch.motion.footfalls import _running_quantiles
 
     x = np.random.default_rng(n).normal(size=n)
-    assert np.array_equal(_running(x, width, np.min), minimum_filter1d(x, width, mode="nearest"))
-    assert np.array_equal(_running(x, width, np.max), maximum_filter1d(x, width, mode="nearest"))
+    quantiles = (0.0, 0.1, 0.9, 1.0)
+    got = _running_quantiles(x, half, quantiles)
+    rows = np.unique(np.r_[0:min(n, 3 * half), max(0, n - 3 * half):n, 0:n:97])
+    for i in rows:
+        window = x[max(0, i - half):i + half + 1]
+        want = np.percentile(window, [100 * q for q in quantiles], method="nearest")
+        assert [g[i] for g in got] == list(want)
+
+
+@pytest.mark.parametrize("character", ["quadruped", "biped"])
+def test_a_paw_lying_below_its_stance_for_a_moment_hides_no_steps(character):
+    """A short stretch far below the stance (a paw lying on the floor, 0.1 s) must not
+    lower the strike detector's range: the steps either side of it are all still found,
+    within a frame of where they were."""
+    from phasematch.motion.footfalls import strike_times
+
+    *_, motion, info, feats = footfalls(character, "walk" if character == "biped" else "trot")
+    fps, foot = motion.fps, stepping_feet(feats.local_positions, info)[0]
+    height, speed = feats.foot_heights[:, foot].copy(), feats.foot_speeds[:, foot].copy()
+    clean = strike_times(height, speed, fps)
+    a, lying = len(height) // 2, round(0.1 * fps)
+    height[a:a + lying] = height.min() - 0.5 * (height.max() - height.min())
+    speed[a:a + lying] = 0.0
+    found = strike_times(height, speed, fps)
+    outside = np.abs(clean - (a + lying / 2) / fps) > 0.25  # the strikes away from the stretch
+    assert outside.sum() >= 5
+    assert all(np.min(np.abs(found - t)) < 1 / fps for t in clean[outside])

@@ -1,9 +1,10 @@
 """Footfalls from the motion itself: when a foot strikes the ground, and which feet count.
 
-A strike is a foot's height coming down into the lowest fifth of its range (the lowest to
-the highest height within a second either side); the foot must rise above the middle of
-that range again before its next strike counts, so a foot resting on the ground is one
-strike, not many.  Used by the training's stride targets (database_builder.data), the
+A strike is a foot's height coming down into the lowest fifth of its range (within a second
+either side, from a low percentile to the highest: a paw lying lower than its stance for a
+moment would otherwise lower the range and hide a second of steps); the foot must rise
+above the middle of that range again before its next strike counts, so a foot resting on
+the ground is one strike, not many.  Used by the training's stride targets (database_builder.data), the
 playback's footfall sync (engine.footfall_sync) and the evaluation's cadence and timing
 (evaluation.footfalls).
 """
@@ -20,6 +21,11 @@ STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
 SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
 REARM_FRACTION = 0.5  # the foot must rise above the middle of its range between strikes
 RANGE_SECONDS = 1.0  # either side: holds a full stride down to 0.5 Hz
+# The range's bottom: this quantile, so up to 0.13 s below the stance (8 frames at 60 fps)
+# leaves it at the stance.  Not higher: a narrow dip at the strike must still reach below
+# the lowest fifth.  Its top stays the highest value: a shuffling foot lifts for a few
+# frames only, and an upper percentile would read it as not stepping.
+RANGE_LOW_QUANTILE = 0.07
 MIN_LIFT = 0.04  # leg lengths: a foot whose height range is smaller does not step
 MAX_STEP_SECONDS = 1.5  # longer gaps between footfalls are pauses, not steps
 
@@ -27,18 +33,19 @@ MAX_STEP_SECONDS = 1.5  # longer gaps between footfalls are pauses, not steps
 def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
                  size: float | None = None) -> np.ndarray:
     """Times (s) of one foot's strikes from its height and speed per frame.  The range is
-    local (the lowest and highest value within RANGE_SECONDS either side), so a clip that
-    stands most of the time still shows the steps it takes; no strike where the local
-    height range is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly
-    lifts.  The foot must also be slow (SPEED_FRACTION of its local top speed): a running
-    foot swings forward low, in the lowest fifth of its height, well before it lands."""
+    local (within RANGE_SECONDS either side), so a clip that stands most of the time still
+    shows the steps it takes, and its bottom is a low quantile (RANGE_LOW_QUANTILE), so a
+    moment far below the stance does not hide them; no strike where the local height range
+    is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly lifts.  The foot must also be slow (SPEED_FRACTION of its local top speed): a
+    running foot swings forward low, in the lowest fifth of its height, well before it
+    lands."""
     h = np.asarray(height, dtype=np.float64)
     v = np.asarray(speed, dtype=np.float64)
     if len(h) < 3:
         return np.zeros(0)
-    width = 2 * max(1, round(RANGE_SECONDS * fps)) + 1
-    lo, hi = _running(h, width, np.min), _running(h, width, np.max)
-    slow = v <= SPEED_FRACTION * _running(v, width, np.max)
+    half = max(1, round(RANGE_SECONDS * fps))
+    lo, hi = _running_quantiles(h, half, (RANGE_LOW_QUANTILE, 1.0))
+    slow = v <= SPEED_FRACTION * _running_quantiles(v, half, (1.0,))[0]
     lift = hi - lo
     steps = lift > (1e-9 if size is None else MIN_LIFT * size)
     low, rearm = lo + STRIKE_FRACTION * lift, lo + REARM_FRACTION * lift
@@ -71,15 +78,24 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
     return np.asarray(times)
 
 
-def _running(x: np.ndarray, width: int, reduce) -> np.ndarray:
-    """reduce (np.min, np.max) over the `width` values centred on each one, the ends repeated
-    (numpy only: the server's footfall sync runs this, and the serving install has no scipy)."""
-    half, n = width // 2, len(x)
-    if n * width <= 65536:  # a posted window: one gather (np.pad's overhead is most of the time)
-        idx = np.clip(np.arange(n)[:, None] + np.arange(-half, half + 1), 0, n - 1)
-        return reduce(x[idx], axis=1)
-    return reduce(np.lib.stride_tricks.sliding_window_view(np.pad(x, half, mode="edge"), width),
-                  axis=-1)
+def _running_quantiles(x: np.ndarray, half: int, quantiles) -> list[np.ndarray]:
+    """Per quantile q, the value at rank round(q * (m - 1)) of the m values within `half`
+    either side of each one (fewer at the ends: repeating the end values would weigh them
+    in the quantile).  Numpy only: the server's footfall sync runs this on every posted
+    window, and the serving install has no scipy."""
+    n = len(x)
+    out = [np.empty(n) for _ in quantiles]
+    offsets = np.arange(-half, half + 1)
+    for start in range(0, n, 8192):  # bounded memory on long clips: 8192 rows at a time
+        rows = np.arange(start, min(n, start + 8192))
+        idx = rows[:, None] + offsets
+        inside = (idx >= 0) & (idx < n)
+        windows = np.where(inside, x[np.clip(idx, 0, n - 1)], np.nan)
+        windows.sort(axis=1)  # the NaNs (outside the clip) last
+        last = inside.sum(axis=1) - 1
+        for values, q in zip(out, quantiles):
+            values[rows] = windows[np.arange(len(rows)), np.rint(q * last).astype(int)]
+    return out
 
 
 def stepping_feet(local_positions: np.ndarray, info) -> tuple[int, list[int]]:
