@@ -87,3 +87,35 @@ def test_inertialization_smooths_transitions(engine, synth_dirs):
 def test_online_replay_runs_the_servers_path(engine, synth_dirs):
     source, motion, segments = _replay(engine, _source(synth_dirs), online=True)
     assert motion.n_frames == source.n_frames and len(segments) > 1
+
+
+def test_a_transition_to_a_lower_clip_lowers_the_root_gradually(engine):
+    """Two segments whose clips stand 10 cm apart in height: with inertialization the root
+    starts where the last segment left it and decays to the new clip's height (halving
+    every half-life); without it, the body drops the whole 10 cm in one frame."""
+    from dataclasses import replace
+
+    from phasematch.clients.replay import Player, Segment
+
+    target, clip_frames = target_from_engine(engine, "quad")
+    up, root = target.info.up_axis, target.info.root
+    lowered = target.translations.copy()
+    second = int(target.clip_starts[1])
+    lowered[second:second + clip_frames[1], 0, up] -= 10.0
+    target = replace(target, translations=lowered)
+
+    def root_heights(halflife: float) -> np.ndarray:
+        player = Player(target, clip_frames, halflife=halflife, output_fps=target.fps)
+        for clip in (0, 1):
+            frames = [float(f) for f in range(10, 40)]
+            player.play(Segment(0, "", clip, frames, 1.0, {}, 40.0), len(frames))
+        return player.motion("m").global_positions()[:, root, up]
+
+    plain = target.sample(1, np.arange(10.0, 40.0), clip_frames[1]).global_positions()[:, root, up]
+    blended, popped = root_heights(0.1), root_heights(0.0)
+    np.testing.assert_allclose(popped[30:], plain, atol=1e-6)  # the clip's own height
+    offset = blended[30:] - plain
+    assert abs(blended[30] - blended[29]) < 2.0 < abs(popped[30] - popped[29])
+    assert offset[0] == pytest.approx(blended[29] - plain[0], abs=1e-6)
+    half = round(0.1 * target.fps)
+    assert offset[half] == pytest.approx(offset[0] / 2, rel=1e-6)

@@ -214,7 +214,18 @@ class Player:
         pos_offset = prev_trans - trans[0]
         pos_offset[self._root_chain] = 0.0
         trans += decay[:, None, None] * pos_offset[None]
+        # The root's height is each clip's own (the alignment moves it on the ground only):
+        # a lying dog's hips at 15 cm and a running dog's at 44 would pop the whole body up
+        # in one frame, legs still folded.  It decays from the last height like the rest.
+        up = self.target.info.up_axis
+        lift = self._root_height(prev_rot, prev_trans) - self._root_height(rot[0], trans[0])
+        trans[:, 0, up] += decay * lift
         return rot, trans
+
+    def _root_height(self, rot: np.ndarray, trans: np.ndarray) -> float:
+        """The character root's height in one pose ((J, 4) rotations, (J, 3) translations)."""
+        g = Motion(self.target.skeleton, self.output_fps, rot[None], trans[None]).global_positions()
+        return float(g[0, self.target.info.root, self.target.info.up_axis])
 
     def motion(self, name: str) -> Motion:
         return Motion(self.target.skeleton, self.output_fps, np.concatenate(self.rotations),
