@@ -36,9 +36,9 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
     local (within RANGE_SECONDS either side), so a clip that stands most of the time still
     shows the steps it takes, and its bottom is a low quantile (RANGE_LOW_QUANTILE), so a
     moment far below the stance does not hide them; no strike where the local height range
-    is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly lifts.  The foot must also be slow (SPEED_FRACTION of its local top speed): a
-    running foot swings forward low, in the lowest fifth of its height, well before it
-    lands."""
+    is under MIN_LIFT leg lengths (`size` the leg length): a foot that hardly lifts.  The
+    foot must also be slow (SPEED_FRACTION of its local top speed): a running foot swings
+    forward low, in the lowest fifth of its height, well before it lands."""
     h = np.asarray(height, dtype=np.float64)
     v = np.asarray(speed, dtype=np.float64)
     if len(h) < 3:
