@@ -869,7 +869,9 @@ def test_a_window_out_of_every_ratio_is_answered_widened_by_engine_and_server(
         assert binary.status_code == 200, binary.text
     for answer in (got, binary.json()["results"][0]):
         assert answer["widened"] is True
-        assert answer["widened_ratio"] == pytest.approx(best.widened_ratio, rel=1e-5)
+        # the binary body carries float32 positions (JSON the float64 ones): its query's
+        # frequency, so the ratio, differs in the fifth digit (2e-5 with today's test model)
+        assert answer["widened_ratio"] == pytest.approx(best.widened_ratio, rel=1e-4)
         assert answer["clip_index"] == best.clip_index
         assert answer["frame"] == pytest.approx(best.frame)
 
