@@ -4,9 +4,9 @@ A strike is a foot's height coming down into the lowest fifth of its range (with
 either side, from a low percentile to the highest: a paw lying lower than its stance for a
 moment would otherwise lower the range and hide a second of steps); the foot must rise
 above the middle of that range again before its next strike counts, so a foot resting on
-the ground is one strike, not many.  Used by the training's stride targets (database_builder.data), the
-playback's footfall sync (engine.footfall_sync) and the evaluation's cadence and timing
-(evaluation.footfalls).
+the ground is one strike, not many.  Used by the training's stride targets
+(database_builder.data), the playback's footfall sync (engine.footfall_sync) and the
+evaluation's cadence and timing (evaluation.footfalls).
 """
 
 from __future__ import annotations
