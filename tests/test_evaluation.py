@@ -13,6 +13,7 @@ import pytest
 from phasematch.cli import main
 from phasematch.evaluation.cadence import footfall_frequency
 from phasematch.evaluation.evaluate import evaluate
+from phasematch.evaluation.goals import goal_checks, goals_markdown, rank_reports, shortfall
 from phasematch.evaluation.report import check_thresholds
 from phasematch.motion import compute_features, detect
 from phasematch.motion.skeleton import leg_length
@@ -102,6 +103,15 @@ def test_evaluate_reports_every_metric(evaluated):
     label = report["databases"]["biped"]["scaled"]["label_retrieval"]
     assert label["label_source"] == "ground-truth gait per frame"
     assert label["frames"] > 0 and 0 <= label["accuracy"] <= 1
+    # the product's goals read the report's own numbers, on both paths
+    goals = {(g["goal"], g["path"], g["database"]): g for g in report["goals"]}
+    for path, mode in (("offline", "scaled"), ("online", "online")):
+        spearman = goals[("speed Spearman", path, "quad")]
+        assert spearman["value"] == report["databases"]["quad"][mode]["speed"]["spearman"]
+        assert spearman["met"] == (spearman["value"] >= 0.9)
+        assert ("same character: gait accuracy", path, "biped") in goals
+    assert goals[("Table 2: manifold overlap", None, "quad")]["value"] == \
+        report["tables"]["manifold_overlap"]["quad"]["overlap"]
     # The tiny model is barely trained: the cadence is measured, not judged, here.
     cad = report["databases"]["biped"]["scaled"]["cadence"]
     assert cad["windows"] > 0 and cad["median_ratio"] > 0 and cad["p25"] <= cad["median_ratio"] <= cad["p75"]
@@ -133,6 +143,44 @@ def test_thresholds_fail_when_unmeasured_and_pass_when_met():
     report["databases"]["dog"]["scaled"]["speed"]["spearman"] = None
     (c,) = check_thresholds(report, min_speed_spearman=-1)
     assert not c["ok"] and "not measured" in c["message"]
+
+
+def _goal_report(spearman: float, offset: float, *, online_spearman: float | None = 0.95,
+                 tables: bool = False) -> dict:
+    def mode(spearman):
+        return {"speed": {"spearman": spearman},
+                "footfalls": {"run": {"offset_median": offset, "cadence_hit": 0.9}}}
+    report = {"databases": {"dog": {"relation": "cross", "scaled": mode(spearman),
+                                    "online": mode(online_spearman)},
+                            "human": {"relation": "same", "scaled": {}}}}
+    if tables:
+        report["tables"] = {"avgpose_error": {"dog": {"mean_cm": 1.0}},
+                            "manifold_overlap": {"dog": {"overlap": 1.0}}}
+    return report
+
+
+def test_goals_are_met_at_their_target_and_missed_beyond_it():
+    checks = {(c["goal"], c["path"]): c for c in goal_checks(_goal_report(0.9, 0.10, online_spearman=None))}
+    assert checks[("speed Spearman", "offline")]["met"]  # at least 0.9: 0.9 is met
+    assert checks[("runs: footfall offset, steps", "offline")]["met"]  # at most 0.10
+    assert not checks[("speed Spearman", "online")]["met"]  # not measured
+    assert shortfall(checks[("speed Spearman", "online")]) == 1.0
+    assert not checks[("same character: gait accuracy", "offline")]["met"]
+    missed = {(c["goal"], c["path"]): c for c in goal_checks(_goal_report(0.72, 0.15))}
+    assert not missed[("speed Spearman", "offline")]["met"]
+    assert shortfall(missed[("speed Spearman", "offline")]) == pytest.approx(0.2)
+    assert shortfall(missed[("runs: footfall offset, steps", "offline")]) == pytest.approx(0.5)
+    assert "MISSED" in goals_markdown(list(missed.values()))
+
+
+def test_trainings_rank_by_goals_met_then_by_shortfall_on_the_checks_all_share():
+    ranked = rank_reports({"near": _goal_report(0.89, 0.11), "far": _goal_report(0.5, 0.3),
+                           "met": _goal_report(0.95, 0.05)})
+    assert [r["name"] for r in ranked] == ["met", "near", "far"]
+    assert ranked[1]["met"] == ranked[2]["met"] and ranked[1]["shortfall"] < ranked[2]["shortfall"]
+    # the tables' checks count only where every report has them
+    ranked = rank_reports({"tables": _goal_report(0.5, 0.3, tables=True), "plain": _goal_report(0.89, 0.11)})
+    assert ranked[0]["name"] == "plain" and ranked[0]["checks"] == ranked[1]["checks"]
 
 
 def test_queries_inside_the_database_are_flagged(tiny_bundle, synth_dirs):

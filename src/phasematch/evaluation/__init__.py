@@ -4,5 +4,6 @@
 onnxruntime and faiss only (matplotlib for the plots), never torch. The evaluate
 report reads leaf to root: `queries` (held-out clips and ground truth), `playback`
 (their replay against a database), `metrics`, `evaluate` (the driver), `report`
-(thresholds and the table); beside them `cadence`, `footfalls`, `tables`, `plots`.
+(thresholds and the table), `goals` (the product's goals checked on a report); beside
+them `cadence`, `footfalls`, `tables`, `plots`.
 """

@@ -14,6 +14,7 @@ EXIT_THRESHOLD = 3
 
 def _evaluate(args: argparse.Namespace) -> int:
     from phasematch.evaluation.evaluate import evaluate
+    from phasematch.evaluation.goals import goal_checks, goals_markdown
     from phasematch.evaluation.report import check_thresholds, markdown
 
     report = evaluate(args.bundle, args.queries, source_character=args.source_character,
@@ -28,7 +29,11 @@ def _evaluate(args: argparse.Namespace) -> int:
                               max_clip_share=args.max_clip_share)
     report["thresholds"] = checks
     report["passed"] = all(c["ok"] for c in checks)
+    report["goals"] = goal_checks(report)
     print(markdown(report))
+    if report["goals"]:
+        print("\nThe product's goals:\n")
+        print(goals_markdown(report["goals"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=1))
