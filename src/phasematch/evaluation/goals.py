@@ -96,7 +96,7 @@ def shortfall(check: dict) -> float:
     if check["value"] is None:
         return 1.0
     gap = check["target"] - check["value"] if check["at_least"] else check["value"] - check["target"]
-    return float(min(1.0, gap / abs(check["target"]) if check["target"] else gap))
+    return float(min(1.0, gap / abs(check["target"])))
 
 
 def _key(check: dict) -> tuple:
