@@ -247,32 +247,3 @@ def test_a_source_that_stands_or_changes_speed_is_asked_again_within_a_quarter_s
         assert 1 <= len(result.frames) <= cap
     steady = engine.match("biped", "quad", running, 30.0, footfall_sync=False).results[0]
     assert len(steady.frames) > cap
-
-
-def test_a_window_padded_at_a_stream_start_reads_the_amplitude_of_its_moving_frames(
-        engine, biped, monkeypatch):
-    """A client with less than a window repeats its first frame (the SDK does): the query's
-    amplitude is scaled by the window over the frames that move, at most PADDED_GAIN, and
-    not while almost nothing moves yet."""
-    from phasematch.engine import core
-
-    window = engine.character("biped").window
-    running = biped[160:160 + window + 2]
-
-    def padded(moving: int) -> np.ndarray:
-        real = running[-moving:]
-        return np.concatenate([np.repeat(real[:1], len(running) - moving, axis=0), real])
-
-    assert core.padding_gain(running, window) == 1.0  # a full window
-    assert core.padding_gain(padded(len(running)), window) == 1.0
-    assert core.padding_gain(padded(window // 2 + 1), window) == pytest.approx(window / (window // 2 + 1))
-    assert core.padding_gain(padded(round(0.25 * window)), window) == core.PADDED_GAIN
-    assert core.padding_gain(padded(2), window) == 1.0  # under MIN_MOVING_SHARE
-    assert core.padding_gain(np.repeat(running[:1], len(running), axis=0), window) == 1.0  # still
-
-    # the answer's query uses it: without the gain the same window costs otherwise
-    tail = padded(window // 2)
-    scaled = engine.match("biped", "quad", tail, 30.0, footfall_sync=False).results[0]
-    monkeypatch.setattr(core, "padding_gain", lambda tail, window: 1.0)
-    plain = engine.match("biped", "quad", tail, 30.0, footfall_sync=False).results[0]
-    assert (scaled.clip, scaled.frame, scaled.cost["phase"]) != (plain.clip, plain.frame, plain.cost["phase"])

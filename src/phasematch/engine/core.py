@@ -57,15 +57,6 @@ MAX_SEGMENT_SECONDS = 1.0
 REACT_SECONDS = 0.25
 STILL_LEG_SPEED = 0.3
 SPEED_CHANGE = 0.2
-# A client that has fewer frames than a window (a stream's first second) repeats its first
-# frame to fill it (the SDK does: clients/_streams.py).  The encoder then reads a body that
-# stood still and began to move, and an amplitude measured over the whole window: about
-# the moving frames' share of theirs, so a stream starting mid-run is first matched as a
-# walk.  The query takes the amplitude of the frames that move: scaled by the window over
-# them, at most PADDED_GAIN (few frames say little), and not at all while fewer than
-# MIN_MOVING_SHARE of the window move (nothing to read yet: a still body stays still).
-PADDED_GAIN = 3.0
-MIN_MOVING_SHARE = 0.2
 
 
 class Engine:
@@ -406,9 +397,6 @@ class Engine:
         for i, emb in embedded.items():
             if reacting[i] is not None:  # the window's mean speed lags the change
                 emb = replace(emb, speed=reacting[i])
-            gain = padding_gain(requests[i].tail, self.character(requests[i].character).window)
-            if gain != 1.0:
-                emb = replace(emb, amplitude=emb.amplitude * gain)
             try:
                 queries[i] = self.query(requests[i], emb)
             except MatchRequestError as exc:
@@ -524,18 +512,6 @@ class Engine:
         return query_from_sequence(emb["phase"], emb["frequency"], emb["amplitude"], ch.fps, frame,
                                    self.database(database).index.database.window_config,
                                    scaled=scaled, speed=float(emb["speed"][frame]))
-
-
-def padding_gain(tail: np.ndarray, window: int) -> float:
-    """The factor on a posted window's amplitude: window / its moving frames where its
-    first frames repeat (a client's padding; PADDED_GAIN, MIN_MOVING_SHARE), else 1."""
-    tail = np.asarray(tail)
-    same = np.all(np.abs(tail - tail[:1]) <= 1e-6, axis=(1, 2))
-    repeats = len(tail) if same.all() else int(np.argmin(same))  # leading frames equal to the first
-    moving = len(tail) - repeats + 1  # (the last of them is the stream's first frame)
-    if repeats < 2 or moving >= window or moving < MIN_MOVING_SHARE * window:
-        return 1.0
-    return min(PADDED_GAIN, window / moving)
 
 
 def _grouped(items: list, key) -> dict:
