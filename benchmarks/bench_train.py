@@ -97,10 +97,11 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
                   f"top codes {top.tolist()} ({shares})")
 
 
-def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0) -> None:
+def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0,
+         keep_every: int = 0) -> None:
     cfg = TrainConfig(characters={"dog": str(SHARED / "dog"), "human": str(SHARED / "human")},
                       out=out, epochs=1000, steps_per_epoch=1000, time_budget_min=minutes,
-                      progress=False, model=model_config, seed=seed)
+                      progress=False, model=model_config, seed=seed, keep_every=keep_every)
     ckpt = train(cfg)
     model = VQPAE.from_checkpoint_dict(ckpt)
     prep = prepare(cfg, log=lambda m: None)
@@ -145,6 +146,8 @@ def main() -> None:
                         help="override a VQPAEConfig field, e.g. --set share_weight=0")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--seed", type=int, default=0, help="real: training seed (init, batches, split)")
+    parser.add_argument("--keep-every", type=int, default=0, metavar="K",
+                        help="real: also keep every K-th epoch's checkpoint (OUT_STEM.epochNNN.pt)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -157,7 +160,7 @@ def main() -> None:
     elif args.mode == "synthetic":
         synthetic(args.minutes, model_config, args.out or "/tmp/bench_synth/model.pt")
     elif args.mode == "real":
-        real(args.minutes, args.out or "runs/real.pt", model_config, args.seed)
+        real(args.minutes, args.out or "runs/real.pt", model_config, args.seed, args.keep_every)
     else:
         dog2000()
 

@@ -1,9 +1,11 @@
 """Rank trainings by the product's goals on a development split.
 
 Trainings of the same recipe differ by seed more than by any change measured so far
-(docs/benchmarks.md), so one training is one draw.  Train several, build a bundle of
-each, evaluate each on the development split, and keep the one this ranks first; then
-report that one on the clips held out from the choice.
+(docs/benchmarks.md), so one training is one draw, and one training's epochs differ as
+much.  Train several (with `phasematch train --keep-every K` each keeps every K-th epoch's
+checkpoint too), build a bundle of each checkpoint, evaluate each on the development
+split, and keep the one this ranks first; then report that one on the clips held out
+from the choice.
 
     phasematch evaluate runs/b-S --queries runs/splits/dev --no-unscaled --online \\
         --no-tables --json runs/dev-S.json          # for every training S

@@ -35,6 +35,7 @@ MISTAKES = [
     ("train --character biped={root}/empty --out {root}/m.pt", ["empty", ".bvh"]),
     ("train --character biped={biped_dir} --set nosuch=1 --out {root}/m.pt", ["nosuch"]),
     ("train --character biped={biped_dir} --time-budget -1", ["--time-budget"]),
+    ("train --character biped={biped_dir} --keep-every 0", ["--keep-every"]),
     ("build --character biped={biped_dir} --model {root}/garbage.pt --out {root}/b",
      ["garbage.pt", "checkpoint"]),
     ("verify {root}/empty", ["empty"]),

@@ -446,3 +446,24 @@ def test_the_stillness_anchor_takes_the_amplitude_of_a_standing_body(standing_di
     assert still.sum() > 300 and stepping.sum() > 1000
     ratio = np.median(amplitude[still]) / np.median(amplitude[stepping])
     assert ratio < 0.2 if still_weight else ratio > 0.3, ratio
+
+
+def test_keep_every_keeps_a_copy_of_every_kth_epochs_checkpoint(synth_dirs, tmp_path):
+    """`train --keep-every 2` over 3 epochs keeps epoch 2's checkpoint beside the last one,
+    each a complete checkpoint of its own epoch."""
+    import subprocess
+    import sys
+
+    from phasematch.checkpoint import load_checkpoint
+
+    out = tmp_path / "m.pt"
+    run = subprocess.run([sys.executable, "-m", "phasematch", "train", "--character",
+                          f"biped={synth_dirs['biped']}", "--epochs", "3", "--steps-per-epoch", "4",
+                          "--keep-every", "2", "--quiet", "--set", "batch_size=8", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["m.epoch002.pt", "m.pt"]
+    kept, last = load_checkpoint(tmp_path / "m.epoch002.pt"), load_checkpoint(out)
+    assert (kept["epoch"], kept["step"], len(kept["metrics"])) == (2, 8, 2)
+    assert (last["epoch"], last["step"]) == (3, 12)
+    assert any(not torch.equal(kept["model"][k], last["model"][k]) for k in last["model"])

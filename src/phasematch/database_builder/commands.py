@@ -185,7 +185,8 @@ def training_config(args: argparse.Namespace, out: str):
         characters=_characters(args.character), out=out, epochs=args.epochs,
         steps_per_epoch=args.steps_per_epoch, time_budget_min=args.time_budget,
         device=args.device, seed=args.seed, threads=args.threads, mirror=not args.no_mirror,
-        resume=getattr(args, "resume", False), progress=not args.quiet)
+        resume=getattr(args, "resume", False), keep_every=getattr(args, "keep_every", 0),
+        progress=not args.quiet)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -204,6 +205,9 @@ def register(sub) -> None:
     add_training_args(p)
     p.add_argument("--out", default="runs/model.pt", metavar="CKPT", help="checkpoint path")
     p.add_argument("--resume", action="store_true", help="continue from --out")
+    p.add_argument("--keep-every", type=positive(int), default=0, metavar="K",
+                   help="also keep every K-th epoch's checkpoint as CKPT_STEM.epochNNN.pt, to "
+                        "build and evaluate each and choose (default: only the last)")
     p.set_defaults(func=_train)
     register_bundle_commands(sub)
 

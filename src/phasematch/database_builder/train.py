@@ -46,6 +46,7 @@ class TrainConfig:
     threads: int | None = None
     eval_windows: int = 2048  # windows per character for the epoch metrics
     resume: bool = False
+    keep_every: int = 0  # also keep a copy of every k-th epoch's checkpoint (0: none)
     progress: bool = True
     model: VQPAEConfig = field(default_factory=VQPAEConfig)
 
@@ -240,6 +241,11 @@ def _checkpoint_payload(model, optimizer, cfg, prep, step, epoch, history, rng) 
     }
 
 
+def kept_path(out: Path, epoch: int) -> Path:
+    """Where --keep-every puts epoch `epoch`'s copy of the checkpoint `out`."""
+    return out.with_name(f"{out.stem}.epoch{epoch:03d}{out.suffix}")
+
+
 def train(cfg: TrainConfig, *, log=print, prepared: Prepared | None = None) -> dict:
     """Train and return the final checkpoint dict (also written to cfg.out every epoch)."""
     if cfg.threads:
@@ -389,6 +395,9 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
                 log(f"epoch {epoch}: {len(shared)} codebook entries used by every character")
             history.append(record)
             payload = checkpoint()
+            if cfg.keep_every and epoch % cfg.keep_every == 0 and ranks.main:
+                # which goals a training meets moves along it: evaluate the kept ones and pick
+                save_checkpoint(kept_path(out, epoch), payload)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
     if stop_reason:
