@@ -63,6 +63,7 @@ def windows_of(engine: Engine, name: str, seconds: float) -> list[dict]:
             stride = (len(inside) - 1) / (inside[-1] - inside[0]) if len(inside) >= 2 else None
             advance = np.mod(np.diff(phase[a:b]) + 0.5, 1.0) - 0.5
             out.append({
+                "clip": clip.name,
                 "speed": float(feats.root_speed[a:b].mean()),
                 "stride": None if stride is None else float(stride),
                 "stepping": bool(((any_strike >= t0) & (any_strike <= t1)).any()),

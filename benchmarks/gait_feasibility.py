@@ -34,17 +34,9 @@ SPEED_GOALS = {g.name.split()[0][:-1]: g.target for g in GOALS if g.name.endswit
 
 def target_windows(engine: Engine, name: str, seconds: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """(speeds cm/s, stride rates Hz, clip names) of the windows with a stride."""
-    db = engine.database(name)
-    rows = windows_of(engine, name, seconds)
-    clips = []
-    fps_w = round(seconds * db.fps)
-    for clip in db.clips:
-        if clip.frames >= seconds * clip.fps:
-            clips += [clip.name] * len(range(0, clip.frames - fps_w + 1, round(clip.fps)))
-    assert len(clips) == len(rows)
-    keep = [i for i, r in enumerate(rows) if r["stride"]]
-    return (np.array([rows[i]["speed"] for i in keep]), np.array([rows[i]["stride"] for i in keep]),
-            [clips[i] for i in keep])
+    rows = [r for r in windows_of(engine, name, seconds) if r["stride"]]
+    return (np.array([r["speed"] for r in rows]), np.array([r["stride"] for r in rows]),
+            [r["clip"] for r in rows])
 
 
 def main(argv: list[str] | None = None) -> int:
