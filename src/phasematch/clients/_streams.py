@@ -60,7 +60,8 @@ class StreamState:
         return self.result.best if self.result is not None else None
 
     def add(self, frames) -> np.ndarray | None:
-        """Append frames; the query window (oldest frames repeated to fill it) when due."""
+        """Append frames; the query window when due (at a stream's start, the frames so far:
+        the server completes the second before them)."""
         arr = np.asarray(frames, dtype=np.float64)
         if arr.ndim == 2:
             arr = arr[None]
@@ -78,9 +79,6 @@ class StreamState:
         seg = self.segment
         if seg is not None and now < self.segment_start + len(seg.frames):
             return None
-        if len(self._buffer) < keep:  # the stream's first second: its first frame repeats
-            pad = np.repeat(self._buffer[:1], keep - len(self._buffer), axis=0)
-            return np.concatenate([pad, self._buffer])
         return self._buffer
 
     def options(self, continuation: str | None) -> dict:

@@ -107,6 +107,8 @@ class EngineMatcher:
         else:
             query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
                                               scaled=self.scaled)
+            # (the posted frames' own footfalls: the offline query is the clip's, not a
+            # completed history's)
             steps = self.engine.source_steps(self.source, window) if self.footfall_sync else None
             results = self.engine.match_many(
                 self.db, [query], [self.start], [1],
@@ -119,10 +121,9 @@ class EngineMatcher:
 
 
 def online_window(positions: np.ndarray, frame: int, window: int) -> np.ndarray:
-    """The source frames up to `frame` (now), at least `window` of them (the clip start repeats)."""
-    lo = frame - window - 1
-    idx = np.clip(np.arange(lo, frame + 1), 0, len(positions) - 1)
-    return positions[idx]
+    """The source frames up to `frame` (now): the window and two more, or as many as the
+    clip has from its start (the engine completes a stream's first second)."""
+    return positions[max(0, frame - window - 1):frame + 1]
 
 
 @dataclass

@@ -11,6 +11,7 @@ import numpy as np
 
 from phasematch.bundle import BundleError, load_array, read_manifest, verify_files
 from phasematch.engine.footfall_sync import SourceSteps, recent_steps, synced_frames
+from phasematch.engine.history import HistoryCompleter
 from phasematch.engine.types import (
     Character,
     Clip,
@@ -89,6 +90,10 @@ class Engine:
         self.databases: dict[str, Database] = {}
         for name in self.manifest["databases"]:
             self.databases[name] = self._load_database(name)
+        # a stream's first second is completed from the source character's own database
+        self.histories = {name: HistoryCompleter(self.characters[name], db)
+                          for name, db in self.databases.items()
+                          if name in self.characters and abs(db.fps - self.characters[name].fps) < 1e-6}
 
     def _load_database(self, name: str) -> Database:
         root = self.path / "databases" / name
@@ -162,7 +167,19 @@ class Engine:
     def window_tail(self, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
         """Checked global positions (F, J, 3) -> the last frames at the character's fps: the
         window and up to two more, which make its edge velocities central differences.
-        Raises MatchRequestError naming what is wrong with the window."""
+        Raises MatchRequestError naming what is wrong with the window (too_few_frames for
+        one shorter than a second: `posted_tail` completes those)."""
+        return self._tail(character, positions, fps, complete=False)[0]
+
+    def posted_tail(self, character: str, positions: np.ndarray, fps: float) -> tuple[np.ndarray, int]:
+        """A posted window (at least one frame) -> (its window_tail, how many of the tail's
+        leading frames were completed): a window shorter than one second (a stream's first
+        second) gets the frames before it from the character's own database (history.py),
+        or its oldest frame repeated where the bundle has none."""
+        return self._tail(character, positions, fps, complete=True)
+
+    def _tail(self, character: str, positions: np.ndarray, fps: float, complete: bool
+              ) -> tuple[np.ndarray, int]:
         ch = self.character(character)
         positions = np.asarray(positions, dtype=np.float64)
         J = ch.skeleton.n_joints
@@ -175,15 +192,24 @@ class Engine:
             raise MatchRequestError("bad_fps", f"fps {fps:g} is unusable for {character!r}; send "
                                     f"{ch.fps:g} fps (accepted {0.5 * ch.fps:g} to {4 * ch.fps:g})")
         need = frames_needed(ch.window, ch.fps, fps)
-        if positions.shape[0] < need:
-            raise MatchRequestError("too_few_frames", f"need at least {need} frames (one second "
-                                    f"at {fps:g} fps), got {positions.shape[0]}")
+        short = positions.shape[0] < need
+        if short and not (complete and len(positions)):
+            at_least = f"{need} frames (one second at {fps:g} fps)" if not complete else "one frame"
+            raise MatchRequestError("too_few_frames", f"need at least {at_least}, got {positions.shape[0]}")
         if abs(fps - ch.fps) > 1e-6:
             positions = resample_positions(positions, fps, ch.fps)
-        return positions[-min(len(positions), ch.window + 2):]
+        keep = ch.window + 2
+        if not short:
+            return positions[-min(len(positions), keep):], 0
+        missing = keep - len(positions)
+        history = self.histories.get(character)
+        before = None if history is None else history.complete(positions, missing)
+        if before is None:
+            before = np.repeat(positions[:1], missing, axis=0)
+        return np.concatenate([before, positions]), missing
 
     def embed(self, character: str, positions: np.ndarray, fps: float) -> Embedding:
-        return self.embed_tails(character, [self.window_tail(character, positions, fps)])[0]
+        return self.embed_tails(character, [self.posted_tail(character, positions, fps)[0]])[0]
 
     def embed_tails(self, character: str, tails: list[np.ndarray]) -> list[Embedding]:
         """Windows checked by `window_tail` -> their embeddings: the features of the tails of
@@ -357,10 +383,11 @@ class Engine:
         """A window of the source character (last frame = now) -> what the target plays next
         (tags, exclude_tags, databases, footfall_sync: MatchRequest's)."""
         self.database(database)
-        request = MatchRequest(character, database, self.window_tail(character, positions, fps),
-                               start, k, frequency_scaling, tags=tuple(tags),
-                               exclude_tags=tuple(exclude_tags), databases=tuple(databases),
-                               footfall_sync=footfall_sync)
+        tail, completed = self.posted_tail(character, positions, fps)
+        request = MatchRequest(character, database, tail, start, k, frequency_scaling,
+                               tags=tuple(tags), exclude_tags=tuple(exclude_tags),
+                               databases=tuple(databases), footfall_sync=footfall_sync,
+                               completed=completed)
         answer = self.answer_many([request], fallback=fallback)[0]
         if isinstance(answer, MatchRequestError):
             raise answer
@@ -393,7 +420,8 @@ class Engine:
                 embedded[i] = emb
                 timings[i].update(embed=share, batch=len(members))
         queries: dict[int, Query] = {}
-        reacting = {i: self.reacting(requests[i].character, requests[i].tail) for i in embedded}
+        reacting = {i: self.reacting(requests[i].character, requests[i].tail, requests[i].completed)
+                    for i in embedded}
         for i, emb in embedded.items():
             if reacting[i] is not None:  # the window's mean speed lags the change
                 emb = replace(emb, speed=reacting[i])
@@ -494,17 +522,19 @@ class Engine:
         steps = recent_steps(tail, ch.fps, list(own.footfall_joints), ch.info.up_axis, ch.leg)
         return None if steps is None else steps.scaled(ch.fps)
 
-    def reacting(self, character: str, tail: np.ndarray) -> float | None:
+    def reacting(self, character: str, tail: np.ndarray, completed: int = 0) -> float | None:
         """The source of a window (window_tail's, at the character's fps, ending now) stands
         still or changes speed: its speed now (log(1 + leg lengths/s) over the last
-        REACT_SECONDS), its next segment then short; None where it moves steadily."""
+        REACT_SECONDS), its next segment then short; a tail completed at a stream's start
+        (posted_tail) that moves steadily: its window's speed, its segment short too (the
+        next query knows more of the source); None where it moves steadily."""
         ch = self.character(character)
         per_leg = root_speed(tail, ch.info, ch.fps) / ch.leg
         window = per_leg[-ch.window:].mean()
         recent = float(np.log1p(per_leg[-max(2, round(REACT_SECONDS * ch.fps)):].mean()))
         if window < STILL_LEG_SPEED or abs(recent - np.log1p(window)) > SPEED_CHANGE:
             return recent
-        return None
+        return float(np.log1p(window)) if completed else None
 
     def offline_query(self, character: str, database: str, emb: dict, frame: int,
                       scaled: bool = True) -> Query:

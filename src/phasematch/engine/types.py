@@ -150,6 +150,7 @@ class MatchRequest:
     exclude_tags: tuple[str, ...] = ()  # and none of them
     databases: tuple[str, ...] = ()  # more target databases to search beside ``database``
     footfall_sync: bool = True  # warp each segment so the footfalls fall in step (footfall_sync.py)
+    completed: int = 0  # leading tail frames completed (Engine.posted_tail: a stream's first second)
 
 
 def resample_positions(positions: np.ndarray, fps: float, target: float) -> np.ndarray:

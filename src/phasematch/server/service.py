@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from phasematch.engine import MatchAnswer, MatchRequest, MatchRequestError, frames_needed
+from phasematch.engine import MatchAnswer, MatchRequest, MatchRequestError
 from phasematch.server.errors import ApiError
 from phasematch.server.schemas import MatchOptions
 from phasematch.server.sessions import Session
@@ -30,20 +30,6 @@ def check_positions(loaded: Loaded, character: str, positions: np.ndarray,
     largest = float(np.abs(positions).max()) if positions.size else 0.0
     if MAX_ABS_POSITION < largest < np.inf:
         raise MatchRequestError("out_of_range", f"positions exceed {MAX_ABS_POSITION:g} in magnitude")
-
-
-def pad_to_window(loaded: Loaded, character: str, positions: np.ndarray, fps: float) -> np.ndarray:
-    """A window shorter than one second with its oldest frame repeated in front up to one
-    second, as the SDK's Stream sends a stream's first second: the character stood still
-    before. A window of a second or more, and other shapes, pass unchanged (its answer is
-    the engine's; window_tail names what is wrong)."""
-    ch = loaded.engine.characters.get(character)
-    if ch is None or positions.ndim != 3 or not len(positions) or not np.isfinite(fps) or fps <= 0:
-        return positions
-    keep = frames_needed(ch.window, ch.fps, fps)
-    if len(positions) >= keep:
-        return positions
-    return np.concatenate([np.repeat(positions[:1], keep - len(positions), axis=0), positions])
 
 
 def resolve_start(state: ServerState, loaded: Loaded, opts: MatchOptions
@@ -101,15 +87,15 @@ def match_prepare(state: ServerState, opts: MatchOptions, positions: np.ndarray)
     start, session = resolve_start(state, loaded, opts)
     loaded.engine.start_pose(loaded.engine.databases[opts.database], start)  # a frame outside its clip
     check_positions(loaded, opts.character, positions, opts.joints)
-    positions = pad_to_window(loaded, opts.character, positions, opts.fps)
-    tail = loaded.engine.window_tail(opts.character, positions, opts.fps)
+    tail, completed = loaded.engine.posted_tail(opts.character, positions, opts.fps)
     if opts.databases and session is not None:
         raise ApiError(422, "invalid_request", "a session streams in one database: give "
                        "several databases with a continuation token instead of a session")
     return Pending(loaded, opts, MatchRequest(
         opts.character, opts.database, tail, start, opts.k, opts.frequency_scaling,
         tags=tuple(opts.tags), exclude_tags=tuple(opts.exclude_tags),
-        databases=tuple(opts.databases), footfall_sync=opts.footfall_sync), session)
+        databases=tuple(opts.databases), footfall_sync=opts.footfall_sync, completed=completed),
+        session)
 
 
 def match_batch(state: ServerState, requests: list[Pending]) -> list[dict | Exception]:
@@ -179,7 +165,6 @@ def embed(state: ServerState, character: str, positions: np.ndarray, fps: float,
           joints: list[str] | None) -> dict:
     loaded = state.current
     check_positions(loaded, character, positions, joints)
-    positions = pad_to_window(loaded, character, positions, fps)
     t0 = time.perf_counter()
     emb = loaded.engine.embed(character, positions, fps)
     state.metrics.labelled(state.metrics.engine, "-", "embed").observe(time.perf_counter() - t0)

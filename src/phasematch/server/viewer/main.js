@@ -119,16 +119,14 @@ function coveredUntil(stream) {
 }
 
 // The source frames that end at `now`: one second at the character's rate and two more for
-// the edge velocities (the server's window_tail), the clip's first frame repeated before it.
+// the edge velocities (the server's window_tail), or as many as the clip has from its start
+// (the server completes the second before a stream's first frames).
 function sourceWindow(now) {
   const { track, character, fps } = state.source, ch = state.info.characters[character];
-  const n = Math.ceil(((ch.window + 1) * fps) / ch.fps) + 1, J = track.joints, raw = state.source.raw;
-  const out = new Float32Array(n * J * 3);
-  for (let k = 0; k < n; k++) {
-    const f = Math.min(Math.max(now - n + 1 + k, 0), track.frames - 1);
-    out.set(raw.subarray(f * J * 3, (f + 1) * J * 3), k * J * 3);
-  }
-  return { positions: out, frames: n, joints: J };
+  const want = Math.ceil(((ch.window + 1) * fps) / ch.fps) + 1, J = track.joints, raw = state.source.raw;
+  const last = Math.min(Math.max(now, 0), track.frames - 1), first = Math.max(last - want + 1, 0);
+  const n = last - first + 1;
+  return { positions: raw.slice(first * J * 3, (last + 1) * J * 3), frames: n, joints: J };
 }
 
 async function requestSegment() {
