@@ -263,7 +263,9 @@ def test_stream_passes_each_token_to_the_next_request(server, positions):
     assert len(sent) == 10
     assert "continuation" not in sent[0]
     assert [s["continuation"] for s in sent[1:]] == tokens[:-1]
-    assert all(np.shape(s["positions"]) == (33, positions.shape[1], 3) for s in sent)
+    # the frames so far at the stream's start (the server completes the second before them)
+    assert [np.shape(s["positions"]) for s in sent] == [(min(33, a + 1), positions.shape[1], 3)
+                                                        for a in starts]
     # One output frame per source frame: each segment is asked for when the last ran out.
     assert starts[0] == 0
     assert [b - a for a, b in itertools.pairwise(starts)] == [len(s.frames) for s in segments[:-1]]
@@ -459,7 +461,7 @@ def test_async_client_maps_errors_too():
     assert (caught.value.status, caught.value.error) == (404, "not_found")
 
 
-def test_stream_waits_for_the_segment_to_run_out_and_pads_its_first_window():
+def test_stream_waits_for_the_segment_to_run_out_and_sends_its_first_frames_as_they_are():
     sent = []
     info = {"characters": {"biped": {"fps": 30.0, "window": 5, "joints": ["a", "b"]}},
             "databases": {"quad": {"clips": 1, "frames": 100, "fps": 30.0, "clip_names": ["c"]}},
@@ -485,8 +487,8 @@ def test_stream_waits_for_the_segment_to_run_out_and_pads_its_first_window():
         assert due == [True, False, False, True, False, False, True]
         assert stream.push(frames[7:9]) is None and stream.push(frames[9:]) is not None
     first = np.array(sent[0]["positions"])
-    assert first.shape == (7, 2, 3) and (first == frames[0]).all()  # window 5 + 2, padded
-    assert np.array_equal(np.array(sent[1]["positions"])[-4:], frames[:4])
+    assert first.shape == (1, 2, 3) and (first == frames[0]).all()  # the server completes it
+    assert np.array_equal(np.array(sent[1]["positions"]), frames[:4])
     assert np.array_equal(np.array(sent[3]["positions"]), frames[-7:])
     assert [s.get("continuation") for s in sent] == [None, "token-1", "token-2", "token-3"]
 

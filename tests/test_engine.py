@@ -84,7 +84,7 @@ def test_k_results_are_best_first_and_the_first_is_the_single_answer(engine, bip
 
 
 @pytest.mark.parametrize(("change", "code", "detail"), [
-    (lambda w: w[:5], "too_few_frames", "need at least 31 frames (one second at 30 fps), got 5"),
+    (lambda w: w[:0], "too_few_frames", "need at least one frame, got 0"),
     (lambda w: w[:, :3], "bad_shape", ("positions must be frames x {J} joints x 3 for 'biped', "
                                        "got 33x3x3")),
     (lambda w: np.where(np.arange(len(w))[:, None, None] == 4, np.nan, w), "not_finite",

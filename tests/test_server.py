@@ -21,6 +21,8 @@ import pytest
 pytest.register_assert_rewrite("server_fixtures")
 from server_fixtures import ADMIN, SECRET, run_server
 
+from phasematch.engine import Engine
+from phasematch.engine.core import REACT_SECONDS
 from phasematch.motion import read_bvh
 from phasematch.server.tokens import Continuation, TokenSigner
 from phasematch.wire import MEDIA_TYPE, encode_match
@@ -452,16 +454,20 @@ def test_match_rejects_positions_that_are_not_numbers_and_bodies_that_are_not_ob
     assert_error(api.post("/v1/match", json=body), 422, "invalid_request")
 
 
-def test_a_window_shorter_than_one_second_is_padded_like_the_sdk_pads_it(api, good):
-    """Its oldest frame repeated in front (the SDK's Stream does so for a stream's first
-    second): the same answer as the padded window sent whole."""
-    short = good[-10:]
-    padded = np.concatenate([np.repeat(short[:1], 33 - len(short), axis=0), short])
-    a, b = (api.post("/v1/match", json=match_body(w)) for w in (short, padded))
-    assert a.status_code == 200 and b.status_code == 200, (a.text, b.text)
-    assert a.json()["results"] == b.json()["results"]
-    one = api.post("/v1/match", json=match_body(good[-1:]))
-    assert one.status_code == 200, one.text
+def test_a_window_shorter_than_one_second_is_completed_as_the_engine_completes_it(
+        api, good, server_bundles):
+    """A stream's first frames, as the SDK's Stream sends them: the query is the engine's
+    (Engine.posted_tail: the second before them from the biped's own database; the synthetic
+    gait repeats exactly, so which cycle it comes from may differ in the last bit), and the
+    answer plays a quarter second at most (the next query knows more of the source)."""
+    engine = Engine(server_bundles["bundle"])
+    for short in (good[-10:], good[-1:]):
+        r = api.post("/v1/match", json=match_body(short))
+        assert r.status_code == 200, r.text
+        got, want = r.json(), engine.match("biped", "quad", short, 30.0)
+        assert got["query"]["frequency"] == pytest.approx(want.query["frequency"], rel=1e-3)
+        assert abs((got["query"]["phase"] - want.query["phase"] + 0.5) % 1.0 - 0.5) < 1e-3
+        assert 1 <= len(got["results"][0]["frames"]) <= round(REACT_SECONDS * 30)
 
 
 def test_match_rejects_nan_positions(api, good):

@@ -25,6 +25,9 @@ from phasematch.motion.features import facing_directions, horizontal_axes, to_ch
 # Posted frames compared, as offsets from the first: a pose alone says little of speed, and
 # a fifth of a second more of travel does (one frame posted: its pose only).
 OFFSETS = (0, 3, 7, 15)
+# Poses are compared in their first principal components (nearest neighbours much as in all
+# 3 x joints coordinates, at a fraction of the memory and of the search).
+COMPONENTS = 24
 _CHUNK = 16384  # database frames posed at once while building
 
 
@@ -40,16 +43,23 @@ class HistoryCompleter:
         starts = np.asarray(database.clip_starts)
         clip_of = np.repeat(np.arange(len(lengths)), lengths)
         frame = np.arange(int(lengths.sum()))
-        self.before = frame - starts[clip_of]  # frames of its clip before each frame
-        self.after = starts[clip_of] + lengths[clip_of] - 1 - frame  # and after it
+        self.before = (frame - starts[clip_of]).astype(np.int32)  # frames of its clip before each
+        self.after = (starts[clip_of] + lengths[clip_of] - 1 - frame).astype(np.int32)  # and after
         parts = [self._features(self._positions(a, min(a + _CHUNK, len(frame))))
                  for a in range(0, len(frame), _CHUNK)]
-        self.pose = np.concatenate([p[0] for p in parts]).astype(np.float32)  # (F, 3 body joints)
+        pose = np.concatenate([p[0] for p in parts])
+        root = np.concatenate([p[1] for p in parts])
+        facing = np.concatenate([p[2] for p in parts])
+        self.mean = pose.mean(axis=0)
+        _, _, vt = np.linalg.svd((pose - self.mean)[:: max(1, len(pose) // 20000)], full_matrices=False)
+        self.basis = vt[:COMPONENTS].T  # (3 body joints, components)
+        self.pose = self._project(pose)  # (F, components) float32
         self.sq = np.einsum("ij,ij->i", self.pose, self.pose)
-        self.root = np.concatenate([p[1] for p in parts])  # (F, 3) on the ground
-        self.facing = np.concatenate([p[2] for p in parts])  # (F, 3)
         # root travel from each frame to OFFSETS on, in its own character frame
-        self.travel = {j: _travel(self.root, self.facing, j, info.up_axis) for j in OFFSETS[1:]}
+        self.travel = {j: _travel(root, facing, j, info.up_axis).astype(np.float32) for j in OFFSETS[1:]}
+
+    def _project(self, pose: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray((pose - self.mean) @ self.basis, dtype=np.float32)
 
     def _positions(self, a: int, b: int) -> np.ndarray:
         db = self.database
@@ -72,23 +82,29 @@ class HistoryCompleter:
             return np.zeros((0,) + posted.shape[1:])
         offsets = [j for j in OFFSETS if j < len(posted)]
         pose, root, facing = self._features(np.asarray(posted[: offsets[-1] + 1], dtype=np.float64))
+        pose = self._project(pose)
         up = self.character.info.up_axis
         n = len(self.pose) - offsets[-1]
         ok = (self.before[:n] >= missing) & (self.after[:n] >= offsets[-1])
         if not ok.any():
             return None
-        body = int(self.body.sum())
-        cost = np.zeros(n)
+        body = np.float32(self.body.sum())
+        cost = np.zeros(n, dtype=np.float32)
         for j in offsets:
-            q = pose[j].astype(np.float32)
-            cost += self.sq[j:j + n] - 2.0 * (self.pose[j:j + n] @ q) + float(q @ q)
+            q = pose[j]
+            cost += self.sq[j:j + n] - 2.0 * (self.pose[j:j + n] @ q)
             if j:  # a root displaced moves every body joint with it
-                seen = _travel(root[[0, j]], facing[[0, j]], 1, up)[0]
+                seen = _travel(root[[0, j]], facing[[0, j]], 1, up)[0].astype(np.float32)
                 cost += body * ((self.travel[j][:n] - seen) ** 2).sum(axis=1)
-        best = int(np.flatnonzero(ok)[np.argmin(cost[ok])])
-        before = self._positions(best - missing, best)
-        # the database frame `best` onto the first posted frame: local to `best`, global to it
-        local = to_character_frame(before - self.root[best], np.broadcast_to(self.facing[best], (missing, 3)), up)
+        cost[~ok] = np.inf
+        best = int(np.argmin(cost))
+        # FK of the frames before `best` and of `best` itself: its root and facing are the
+        # last frame's (facing smoothed over the frames before it only)
+        frames = self._positions(best - missing, best + 1)
+        _, best_root, best_facing = self._features(frames)
+        before = frames[:-1]
+        # the database frame `best` onto the first posted frame: local to it, then global
+        local = to_character_frame(before - best_root[-1], np.broadcast_to(best_facing[-1], (missing, 3)), up)
         placed = _from_character_frame(local, facing[0], up) + root[0]
         placed[:, ~self.body] = posted[0, ~self.body]
         return placed

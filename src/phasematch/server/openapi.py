@@ -10,7 +10,7 @@ added later get them too):
   middleware) and 422 (a value the schema rules out).
 - `declare_bundle`: with a bundle loaded (the live /openapi.json), what the server checks
   against it becomes schema: characters and databases as enums; per character its fps
-  range, its joint count and names (any number of frames: a short window is padded);
+  range, its joint count and names (any number of frames: a short window is completed);
   per database its clip names and
   indices and each clip's frame range for `start`, and the tags `tags` and `exclude_tags`
   may name (its own; with `databases`, any searched database's); `databases` as an enum,
@@ -74,7 +74,7 @@ def declare_errors(schema: dict) -> dict:
 
 def _character_branches(engine, fps_bounds: tuple[float, float]) -> list[dict]:
     """One branch per character: its fps range, its joints (count and names), the bound on
-    coordinates. (Any number of frames from 1: a short window is padded, service.py.)"""
+    coordinates. (Any number of frames from 1: a short window is completed, Engine.posted_tail.)"""
     branches = []
     coordinate = {"type": "number", "minimum": -MAX_ABS_POSITION, "maximum": MAX_ABS_POSITION}
     for name, ch in engine.characters.items():
