@@ -83,7 +83,8 @@ def register(sub) -> None:
                    help="skip the comparison replays without frequency scaling (halves the time)")
     p.add_argument("--online", action="store_true",
                    help="also replay through the server's path (each query the last second of "
-                        "source frames, as a client posts it): the \"online\" column")
+                        "source frames, as a client posts it; at the clip's start the frames so "
+                        "far, the second before them completed): the \"online\" column")
     p.add_argument("--online-only", action="store_true",
                    help="only the server's path (no offline replays)")
     p.add_argument("--no-footfall-sync", action="store_true",
