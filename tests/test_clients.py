@@ -161,6 +161,9 @@ def test_match_json_and_binary_give_the_same_answer(client, positions):
     assert info.databases["quad"].clip_names[best.clip_index] == best.clip
     assert best.frames[0] == pytest.approx(best.frame) and best.playback_rate > 0
     assert isinstance(as_json.continuation, str) and as_json.bundle == info.bundle
+    assert as_json.query.completed_frames == 0  # a whole second posted
+    first = client.match(w[:5], character="biped", database="quad", fps=30)
+    assert first.query.completed_frames == 33 - 5  # the server completed the rest
 
 
 def test_match_warps_into_step_unless_told_not_to(client, positions):

@@ -92,7 +92,8 @@ def test_biped_window_returns_a_quadruped_segment(api, info, biped_positions):
     answer = r.json()
     assert answer["bundle"] == info["bundle"]
     assert isinstance(answer["continuation"], str)
-    assert set(answer["query"]) == {"phase", "frequency", "code", "cycle_frames"}
+    assert set(answer["query"]) == {"phase", "frequency", "code", "cycle_frames", "completed_frames"}
+    assert answer["query"]["completed_frames"] == 0  # a whole second posted
     (best,) = answer["results"]
     assert best["clip"] in info["databases"]["quad"]["clip_names"]
     assert info["databases"]["quad"]["clip_names"][best["clip_index"]] == best["clip"]
@@ -468,6 +469,7 @@ def test_a_window_shorter_than_one_second_is_completed_as_the_engine_completes_i
         assert got["query"]["frequency"] == pytest.approx(want.query["frequency"], rel=1e-3)
         assert abs((got["query"]["phase"] - want.query["phase"] + 0.5) % 1.0 - 0.5) < 1e-3
         assert 1 <= len(got["results"][0]["frames"]) <= round(REACT_SECONDS * 30)
+        assert got["query"]["completed_frames"] == want.query["completed_frames"] == 33 - len(short)
 
 
 def test_match_rejects_nan_positions(api, good):

@@ -84,11 +84,13 @@ class Query:
     frequency: float
     code: int
     cycle_frames: float
+    completed_frames: int = 0  # frames the server put before a window shorter than a second
 
     @classmethod
     def from_json(cls, d: dict) -> Query:
         return _parse(cls, d, lambda d: cls(float(d["phase"]), float(d["frequency"]), int(d["code"]),
-                                            float(d["cycle_frames"])))
+                                            float(d["cycle_frames"]),
+                                            int(d.get("completed_frames", 0))))
 
 
 @dataclass(frozen=True)

@@ -493,7 +493,8 @@ class Engine:
             out[i] = MatchAnswer(results=results, scaled=r.frequency_scaling,
                                  pose_used=r.start is not None, timings=timings[i],
                                  query={"phase": emb.phase_now, "frequency": query.frequency,
-                                        "code": emb.code, "cycle_frames": query.frames})
+                                        "code": emb.code, "cycle_frames": query.frames,
+                                        "completed_frames": r.completed})
         return out
 
     def embed_clip_frames(self, character: str, positions: np.ndarray, batch: int = 1024) -> dict:

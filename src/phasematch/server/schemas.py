@@ -123,6 +123,9 @@ class QueryPublic(BaseModel):
     frequency: float
     code: int
     cycle_frames: float
+    completed_frames: int = Field(0, description="frames completed before the posted window "
+                                  "from the character's own database (a stream's first second; "
+                                  "0 for a window of a second or more)")
 
 
 class MatchPublic(BaseModel):

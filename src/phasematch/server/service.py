@@ -155,7 +155,8 @@ def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> di
                      "continued": bool(r.continued), "footfalls_synced": int(r.footfalls_synced)}
                     for r in results],
         "query": {"phase": float(q["phase"]), "frequency": float(q["frequency"]),
-                  "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"])},
+                  "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"]),
+                  "completed_frames": int(q.get("completed_frames", 0))},
         "continuation": token,
         "bundle": loaded.version,
     }
