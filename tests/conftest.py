@@ -95,3 +95,21 @@ def annotated_bundle(tiny_bundle, synth_dirs, tmp_path_factory) -> Path:
                     source_bundle=tiny_bundle, log=lambda m: None, calibration_queries=20,
                     annotations={"quad": read_annotations(root / "quad.toml")})
     return out
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_bundle):
+    """The tiny bundle loaded (one per test module)."""
+    from phasematch.engine import Engine
+
+    return Engine(tiny_bundle)
+
+
+@pytest.fixture(scope="module")
+def biped(synth_dirs):
+    """The first biped clip's global positions at its own 30 fps (in the tiny bundle's
+    database too): stands (frames 0-93), speeds up into a run (93-123), runs from 123."""
+    from phasematch.motion import read_bvh
+
+    files = sorted(f for f in synth_dirs["biped"].glob("*.bvh") if "mirror" not in f.name)
+    return read_bvh(files[0]).global_positions()

@@ -12,19 +12,6 @@ import pytest
 from phasematch.bundle import BundleError, read_manifest, write_manifest
 from phasematch.engine import Engine, MatchRequest, MatchRequestError, resample_positions
 from phasematch.matching import DEFAULT_POLICY
-from phasematch.motion import read_bvh
-
-
-@pytest.fixture(scope="module")
-def engine(tiny_bundle) -> Engine:
-    return Engine(tiny_bundle)
-
-
-@pytest.fixture(scope="module")
-def biped(synth_dirs) -> np.ndarray:
-    """A biped clip's global positions at its own 30 fps."""
-    files = sorted(f for f in synth_dirs["biped"].glob("*.bvh") if "mirror" not in f.name)
-    return read_bvh(files[0]).global_positions()
 
 
 def test_a_window_posted_at_another_fps_is_resampled_to_the_characters(engine, biped):

@@ -5,21 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from phasematch.engine import Engine
 from phasematch.engine.core import REACT_SECONDS
-from phasematch.motion import read_bvh
-
-
-@pytest.fixture(scope="module")
-def engine(tiny_bundle) -> Engine:
-    return Engine(tiny_bundle)
-
-
-@pytest.fixture(scope="module")
-def biped(synth_dirs) -> np.ndarray:
-    """The first biped clip (in the database too): stands (frames 0-93), speeds up, runs from 123."""
-    files = sorted(f for f in synth_dirs["biped"].glob("*.bvh") if "mirror" not in f.name)
-    return read_bvh(files[0]).global_positions()
 
 
 def turned(positions: np.ndarray, up: int, angle: float, shift: np.ndarray) -> np.ndarray:
