@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from phasematch.motion import Motion
-from phasematch.motion.features import facing_directions, horizontal_axes, to_character_frame
+from phasematch.motion.features import facing_directions, ground_root, horizontal_axes, to_character_frame
 
 # Posted frames compared, as offsets from the first: a pose alone says little of speed, and
 # a fifth of a second more of travel does (one frame posted: its pose only).
@@ -69,17 +69,14 @@ class HistoryCompleter:
 
     def _features(self, positions: np.ndarray):
         info = self.character.info
-        root = positions[:, info.root].copy()
-        root[:, info.up_axis] = 0.0
+        root = ground_root(positions, info)
         facing = facing_directions(positions, info, self.character.skeleton.parents, fps=self.character.fps)
         local = to_character_frame(positions[:, self.body] - root[:, None], facing, info.up_axis)
         return local.reshape(len(positions), -1), root, facing
 
     def complete(self, posted: np.ndarray, missing: int) -> np.ndarray | None:
-        """(missing, J, 3) global positions to put before posted (F, J, 3, at the character's
+        """(missing >= 1, J, 3) global positions to put before posted (F, J, 3, at the character's
         fps, oldest first), or None where no database clip has that much before a match."""
-        if missing <= 0:
-            return np.zeros((0,) + posted.shape[1:])
         offsets = [j for j in OFFSETS if j < len(posted)]
         pose, root, facing = self._features(np.asarray(posted[: offsets[-1] + 1], dtype=np.float64))
         pose = self._project(pose)

@@ -203,7 +203,7 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     if positions.shape[0] < 2:
         raise ValueError("need at least two frames to compute velocities")
     up = info.up_axis
-    root = _ground_root(positions, info)
+    root = ground_root(positions, info)
     facing = facing_directions(positions, info, parents, fps=fps)
     velocity = time_derivative(positions, fps)  # (F, J, 3)
     local_vel = to_character_frame(velocity, facing, up)
@@ -225,7 +225,7 @@ def compute_features(positions: np.ndarray, info: SkeletonInfo, parents: np.ndar
     )
 
 
-def _ground_root(positions: np.ndarray, info: SkeletonInfo) -> np.ndarray:
+def ground_root(positions: np.ndarray, info: SkeletonInfo) -> np.ndarray:
     """(F, ..., 3) the root's position projected on the ground (up coordinate 0)."""
     root = np.asarray(positions, dtype=np.float64)[..., info.root, :].copy()
     root[..., info.up_axis] = 0.0
@@ -235,7 +235,7 @@ def _ground_root(positions: np.ndarray, info: SkeletonInfo) -> np.ndarray:
 def root_speed(positions: np.ndarray, info: SkeletonInfo, fps: float) -> np.ndarray:
     """(F, ...) ground speed of the root from global positions (F, ..., J, 3), units/s: the
     ``root_speed`` of compute_features."""
-    return np.linalg.norm(time_derivative(_ground_root(positions, info), fps), axis=-1)
+    return np.linalg.norm(time_derivative(ground_root(positions, info), fps), axis=-1)
 
 
 def body_speed(speed: np.ndarray, leg: float, window: int, clip_starts=None,

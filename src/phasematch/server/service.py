@@ -156,7 +156,7 @@ def answer_body(state: ServerState, pending: Pending, answer: MatchAnswer) -> di
                     for r in results],
         "query": {"phase": float(q["phase"]), "frequency": float(q["frequency"]),
                   "code": int(q["code"]), "cycle_frames": float(q["cycle_frames"]),
-                  "completed_frames": int(q.get("completed_frames", 0))},
+                  "completed_frames": int(q["completed_frames"])},
         "continuation": token,
         "bundle": loaded.version,
     }
