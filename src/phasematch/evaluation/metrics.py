@@ -198,13 +198,15 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
                           "reason": "no window where both input and output are periodic"}
 
     # speed ordering and gait semantics
-    units, still = [], {}
+    names = [c.name.removesuffix("_mirror") for c in db.clips]  # (a mirror counts as its clip)
+    units, still, label_clips = [], {}, {}
     for q, p in items:
         for label, mask in _units(q).items():
             units.append((label, float(np.median(q.root_speed[mask])),
                           float(np.median(db.root_speed[p.global_frame[mask]]))))
             played = db.body_speed[p.global_frame[mask]] < STILL_BODY_SPEED
             still.setdefault(label, []).append(played)
+            label_clips.setdefault(label, Counter()).update(names[c] for c in p.clip[mask])
     rho, pval = spearman([u[1] for u in units], [u[2] for u in units])
     out["speed"] = {"spearman": rounded(rho), "p_value": rounded(pval, 6), "units": len(units),
                     "unit": "labelled stretch of a clip" if any(u[0] is not None for u in units) else "clip"}
@@ -212,13 +214,15 @@ def mode_metrics(engine, target: str, relation: str, items: list[tuple[QueryClip
     for label in sorted({u[0] for u in units if u[0] is not None}):
         sel = [u for u in units if u[0] == label]
         r, _ = spearman([u[1] for u in sel], [u[2] for u in sel])
+        top, top_n = label_clips[label].most_common(1)[0]
         gaits[label] = {"units": len(sel),
                         "median_query_speed": rounded(np.median([u[1] for u in sel]), 2),
                         "median_target_speed": rounded(np.median([u[2] for u in sel]), 2),
                         "spearman": rounded(r),
-                        "still_share": rounded(np.concatenate(still[label]).mean())}
+                        "still_share": rounded(np.concatenate(still[label]).mean()),
+                        "top_clip": top, "top_clip_share": rounded(top_n / label_clips[label].total()),
+                        "source_clips_used": len(label_clips[label])}
     counts = Counter()
-    names = [c.name.removesuffix("_mirror") for c in db.clips]
     for _, p in items:
         counts.update(names[c] for c in p.clip)
     total = sum(counts.values())
