@@ -86,6 +86,7 @@ def test_evaluate_reports_every_metric(evaluated):
             assert {"walk_target_speed", "run_target_speed", "walk_spearman", "run_spearman",
                     "top_clip_share", "per_label"} <= set(m["gait"])
             assert 0 < m["gait"]["top_clip_share"] <= 1
+            assert m["gait"]["per_label"]  # (synthetic gaits carry labels)
             for label, g in m["gait"]["per_label"].items():  # the top clip of each gait too
                 assert 0 < g["top_clip_share"] <= 1 and g["source_clips_used"] >= 1
                 assert not g["top_clip"].endswith("_mirror")  # (a mirror counts as its clip)
