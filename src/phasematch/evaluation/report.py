@@ -84,8 +84,7 @@ def markdown(report: dict) -> str:
     row("run: target speed / Spearman", lambda m, s, mode:
         f"{_f(m['gait']['run_target_speed'], '{:.1f}')} / {_f(m['gait']['run_spearman'])}")
     def top_clip(m, s, mode):
-        per = [f"{k} {_f(g.get('top_clip_share'))}" for k, g in m["gait"]["per_label"].items()
-               if g.get("top_clip_share") is not None]
+        per = [f"{k} {_f(g['top_clip_share'])}" for k, g in m["gait"]["per_label"].items()]
         return _f(m["gait"]["top_clip_share"]) + (f" ({', '.join(per)})" if per else "")
     row("top source clip share (by label)", top_clip)
     labels = sorted({k for _, _, _, m, _ in cols for k in m.get("footfalls", {})} - {"all"})
