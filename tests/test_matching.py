@@ -283,6 +283,60 @@ def test_the_speed_term_is_its_weighted_square_and_the_index_finds_its_optimum(
     assert err_on.mean() < 0.75 * err_off.mean()
 
 
+@pytest.fixture(scope="module")
+def synth_side(synth):
+    """The synthetic database with a side term (lambda_side 20) on stride phases that are
+    not a function of the manifold, a tenth of the frames outside any stride."""
+    s = synth[0]
+    rng = np.random.default_rng(4)
+    phase = rng.uniform(0.0, 1.0, s.frequency.size)
+    phase[rng.random(s.frequency.size) < 0.1] = np.nan
+    db = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths, s.fps)
+    db.with_sides(phase, 20.0)
+    return s, phase, db, build_index(db, MatchConfig(lambda_side=20.0))
+
+
+def _circular(a, b):
+    d = np.abs(np.asarray(a) - np.asarray(b)) % 1.0
+    return np.minimum(d, 1.0 - d)
+
+
+def test_the_side_term_is_its_weighted_circular_square_and_the_index_finds_its_optimum(
+        synth, synth_side):
+    s, phase, db, index = synth_side
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 60, fps=30.0, seed=23)
+    sides = np.random.default_rng(5).uniform(0.0, 1.0, len(queries))
+    sided = [replace(q, side=float(u)) for q, u in zip(queries, sides)]
+    for q, pose in zip(sided, poses):
+        m = oracle_search(db, q, pose)
+        want = 20.0 * (_circular(q.side, phase[m.frame]) ** 2 if np.isfinite(phase[m.frame])
+                       else 0.25 ** 2)
+        assert m.side_cost == pytest.approx(want, rel=1e-9, abs=1e-12)
+        costs = db.layout(True, index.config).breakdown(m)
+        assert costs["side"] == m.side_cost and costs["total"] == pytest.approx(
+            m.phase_cost + m.pose_cost + m.frequency_cost + m.side_cost)
+    report = agreement(index, sided, poses)
+    assert report["agreement"] >= 0.99 and report["worst_excess"] <= 0.01
+    # the answers' counting foot is where the query's is, far more often than without it
+    plain = synth[1]
+    on = [phase[oracle_search(db, q, None).frame] for q in sided]
+    off = [phase[oracle_search(plain, q, None).frame] for q in queries]
+    assert np.nanmean(_circular(on, sides)) < 0.5 * np.nanmean(_circular(off, sides))
+    # a query without a side pays nothing: the answer is the plain database's
+    for q, pose in zip(queries[:10], poses[:10]):
+        a, b = oracle_search(db, q, pose), oracle_search(plain, q, pose)
+        assert (a.frame, a.cost, a.side_cost) == (b.frame, b.cost, 0.0)
+
+
+def test_side_phases_must_cover_the_database(synth):
+    db = build_database(*(getattr(synth[0], k) for k in ("manifold", "frequency", "pose",
+                                                          "clip_starts", "clip_lengths", "fps")))
+    with pytest.raises(ValueError, match="side phases cover 3 frames"):
+        db.with_sides(np.zeros(3), 1.0)
+    with pytest.raises(ValueError, match="lambda_side"):
+        MatchConfig(lambda_side=-1.0)
+
+
 def test_windows_with_a_speed_coordinate_refuse_a_query_without_a_speed(synth):
     with pytest.raises(ValueError, match="needs its speed"):
         query_from_embedding(0.1, 1.0, synth[0].amplitude[0], 30.0, WindowConfig(speed_weight=1.0))
@@ -788,7 +842,8 @@ def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth
     s, speed, db, index = synth_speed
     for scaled in (True, False):
         layout = db.layout(scaled, index.config)
-        assert [t.name for t in layout.terms] == ["phase", "speed", "pose", "frequency", "bias"]
+        assert [t.name for t in layout.terms] == ["phase", "speed", "pose", "frequency", "bias",
+                                                  "side"]
         assert layout.window_size == db.windows(scaled).vectors.shape[1]
         assert layout.term("speed").size == 1 and layout.term("speed").weight == 4.0
         name = ("cycle" if scaled else "fixed") + "_pose"
@@ -800,7 +855,7 @@ def test_the_cost_layout_covers_every_coordinate_and_its_breakdown_adds_up(synth
     m = oracle_search(db, q[0], poses[0])
     costs = db.layout(True).breakdown(m)
     assert costs["speed"] > 0 and costs["total"] == m.cost
-    assert "bias" not in costs  # (reported where a database has biases)
+    assert "bias" not in costs and "side" not in costs  # (reported where a database has them)
     m.speed_cost += 1.0
     with pytest.raises(ValueError, match="do not add up"):
         db.layout(True).breakdown(m)

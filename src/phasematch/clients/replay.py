@@ -109,11 +109,11 @@ class EngineMatcher:
                                               scaled=self.scaled)
             # (the posted frames' own footfalls: the offline query is the clip's, not a
             # completed history's)
-            steps = self.engine.source_steps(self.source, window) if self.footfall_sync else None
+            steps = self.engine.source_steps(self.source, window)
             results = self.engine.match_many(
-                self.db, [query], [self.start], [1],
+                self.db, [self.engine.with_side(query, steps)], [self.start], [1],
                 filters=[self.engine.tag_filter(self.tags, self.exclude_tags)],
-                source_steps=[steps])[0]
+                source_steps=[steps if self.footfall_sync else None])[0]
         r = results[0]  # never empty: with none within the ratio, the widened answer
         self.start = (r.clip_index, min(r.next_frame, self.db.clips[r.clip_index].frames - 1))
         return Segment(frame, r.clip, r.clip_index, [float(x) for x in r.frames], r.playback_rate,

@@ -89,14 +89,16 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
                         "share_weight=0.1), e.g. --set learning_rate=3e-4 (repeat)")
 
 
-COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio")
+COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio", "lambda_side")
 # The product's cost where build is not told otherwise (reindex keeps its source bundle's):
 # the gait-aware speed term, its weight chosen on a development split of the human clips,
 # and the bounded start-pose term, which keeps a stream from being trapped in the clip it
-# started in (docs/benchmarks.md has the evidence).  --lambda-speed 0 --max-pose-cost none
-# is the paper's cost exactly.
+# started in, and the side term, which keeps one foot striking at the source's rate across
+# segments (docs/benchmarks.md has the evidence).  --lambda-speed 0 --max-pose-cost none
+# --lambda-side 0 is the paper's cost exactly.
 DEFAULT_LAMBDA_SPEED = 90.0
 DEFAULT_MAX_POSE_COST = 2.0
+DEFAULT_LAMBDA_SIDE = 100.0
 
 
 def _cost_value(field: str, owner: str = "MatchConfig"):
@@ -137,6 +139,11 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
                    metavar="W", help="weight of the body-speed term lambda_speed (s_i - s_k)^2, "
                    "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off "
                    f"(build's default {DEFAULT_LAMBDA_SPEED:g})")
+    g.add_argument("--lambda-side", type=_cost_value("lambda_side"), metavar="W",
+                   help="weight of the side term lambda_side circ(sigma_i - sigma_k)^2, sigma the "
+                   "counting foot's stride phase (0 at its strike, 1 at the next), so one foot "
+                   "strikes at the source's rate across segments; not in the paper: 0, off "
+                   f"(build's default {DEFAULT_LAMBDA_SIDE:g})")
     g.add_argument("--max-pose-cost", type=_pose_bound, metavar="C|none",
                    help="bound of the start-pose term, min(lambda1 |J_start - J_k|^2, C): a "
                    "start pose far from every other clip's cannot trap a stream in its clip; "
@@ -154,7 +161,10 @@ def match_config(args: argparse.Namespace, base: dict | None = None):
     flags given."""
     from phasematch.matching import MatchConfig  # lazy: faiss (see the module's docstring)
 
-    config = _config(MatchConfig, base, {k: getattr(args, k, None) for k in COST_FIELDS})
+    changes = {k: getattr(args, k, None) for k in COST_FIELDS}
+    if changes["lambda_side"] is None and not base:
+        changes["lambda_side"] = DEFAULT_LAMBDA_SIDE
+    config = _config(MatchConfig, base, changes)
     bound = getattr(args, "max_pose_cost", None)
     if bound is None:
         bound = config.max_pose_cost if base else DEFAULT_MAX_POSE_COST

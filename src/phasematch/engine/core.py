@@ -39,6 +39,7 @@ from phasematch.matching import (
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
 from phasematch.motion.features import body_speed, root_speed
+from phasematch.motion.footfalls import stride_phase
 from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
@@ -145,6 +146,9 @@ class Engine:
             feet, counts = np.unique(steps[:, 1].astype(int), return_counts=True)
             pair = sorted(feet[np.argsort(-counts, kind="stable")[:2]])  # (a clip may pick others)
             joints = tuple(int(ch.info.feet[f]) for f in pair)
+            # the side term's counting foot, the first of the pair, as recent_steps' is
+            index.database.with_sides(stride_phase(steps[steps[:, 1] == pair[0], 0], starts, n,
+                                                   ch.fps), index.config.lambda_side)
         return Database(name, index, clips, starts, embedding, rotations, translations,
                         root_speed, speeds, footfalls, joints)
 
@@ -437,8 +441,10 @@ class Engine:
             except MatchRequestError as exc:
                 out[i] = exc
                 del queries[i]
-        footfalls = {i: self.source_steps(requests[i].character, requests[i].tail)
-                for i in queries if requests[i].footfall_sync}
+        steps = {i: self.source_steps(requests[i].character, requests[i].tail) for i in queries}
+        for i, found_steps in steps.items():
+            queries[i] = self.with_side(queries[i], found_steps)
+        footfalls = {i: steps[i] for i in queries if requests[i].footfall_sync}
         found: dict[int, list[Result]] = {i: [] for i in queries}
         errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
         for name, members in jobs.items():
@@ -511,6 +517,12 @@ class Engine:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         out["speed"] = body_speed(feats.root_speed, ch.leg, ch.window)
         return out
+
+    @staticmethod
+    def with_side(query: Query, steps: SourceSteps | None) -> Query:
+        """The query carrying its source's counting-foot stride phase (the cost's side
+        term), where its window holds one (steps: source_steps')."""
+        return query if steps is None or steps.side is None else replace(query, side=steps.side)
 
     def source_steps(self, character: str, tail: np.ndarray) -> SourceSteps | None:
         """The footfalls of a window (window_tail's, or any positions at the character's

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phasematch.motion.features import time_derivative
-from phasematch.motion.footfalls import strike_times
+from phasematch.motion.footfalls import MAX_STEP_SECONDS, strike_times
 
 MAX_WARP = 1.6  # a stretch between two anchors plays at most this much faster or slower
 PAIR_REACH = 0.5  # a target footfall pairs with a source footfall at most half a step away
@@ -30,32 +30,52 @@ STILL_STEPS = 1.5  # a source whose last footfall is longer ago (in steps) is no
 @dataclass(frozen=True)
 class SourceSteps:
     """The source's recent footfalls, in output frames: `age` from the last one to now,
-    `step` between footfalls (None: the window held fewer than two)."""
+    `step` between footfalls (None: the window held fewer than two); `side`: the stride
+    phase now (0 at a strike, to 1 at the next) of the counting foot, the first of the
+    feet (None: it did not strike in the window, or not within MAX_STEP_SECONDS), which
+    the cost's side term (MatchConfig.lambda_side) matches to the target's."""
 
     age: float
     step: float | None = None
+    side: float | None = None
 
     def scaled(self, factor: float) -> SourceSteps:
-        return SourceSteps(self.age * factor, None if self.step is None else self.step * factor)
+        return SourceSteps(self.age * factor, None if self.step is None else self.step * factor,
+                           self.side)
 
 
 def recent_steps(tail: np.ndarray, fps: float, feet: list[int], up_axis: int,
                  size: float) -> SourceSteps | None:
-    """The footfalls of any of `feet` (joint indices) in a window (tail: global positions
-    (F, J, 3) at fps, its last frame now), in seconds; None where none struck in it."""
+    """The footfalls of any of `feet` (joint indices, the counting foot first) in a window
+    (tail: global positions (F, J, 3) at fps, its last frame now), in seconds; None where
+    none struck in it."""
     tail = np.asarray(tail, dtype=np.float64)
     if len(tail) < 3 or not feet:
         return None
     foot = tail[:, feet]
     speed = np.linalg.norm(time_derivative(foot, fps), axis=-1)
-    times = np.sort(np.concatenate([strike_times(foot[:, f, up_axis], speed[:, f], fps, size=size)
-                                    for f in range(len(feet))]))
+    each = [strike_times(foot[:, f, up_axis], speed[:, f], fps, size=size) for f in range(len(feet))]
+    times = np.sort(np.concatenate(each))
     if len(times) == 0:
         return None
     gaps = np.diff(times)
     gaps = gaps[gaps > 2.0 / fps]  # (two feet landing together are one footfall)
-    return SourceSteps(float((len(tail) - 1) / fps - times[-1]),
-                       float(np.median(gaps)) if len(gaps) else None)
+    step = float(np.median(gaps)) if len(gaps) else None
+    return SourceSteps(float((len(tail) - 1) / fps - times[-1]), step,
+                       _stride_phase_now(each[0], (len(tail) - 1) / fps, step))
+
+
+def _stride_phase_now(strikes: np.ndarray, now: float, step: float | None) -> float | None:
+    """The counting foot's stride phase at `now` (s) from its strikes in the window: the
+    time since its last one over its stride (the median between its strikes, else twice
+    the step between either foot's footfalls)."""
+    if len(strikes) == 0 or now - strikes[-1] > MAX_STEP_SECONDS:
+        return None
+    strides = np.diff(strikes)
+    stride = float(np.median(strides)) if len(strides) else (None if step is None else 2 * step)
+    if not stride or stride <= 0:
+        return None
+    return float((now - strikes[-1]) / stride % 1.0)
 
 
 def synced_frames(frames: np.ndarray, rate: float, query_frames: float,

@@ -11,6 +11,14 @@ windows are fixed-length and there is neither a frequency term nor an
 exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
 + lambda_speed (s_i - s_k)^2 on body speeds, a coordinate of the windows themselves
 (WindowConfig.speed_weight), reported apart from the phase term;
++ lambda_side circ(sigma_i - sigma_k)^2, the side term: sigma the counting foot's stride
+phase (0 at its strike, 1 at the next; motion.footfalls.stride_phase), the source's from its
+posted window (Query.side), the target's from its database footfalls (MatchDatabase.side_phase);
+a window outside a stride pays lambda_side / 16 (a quarter stride off), a query without a side
+nothing.  It picks, of two windows at the same manifold phase (a clip and its mirror), the one
+whose counting foot is where the source's is, so that foot strikes at the source's rate across
+segments; it is computed with the bias, never in the index's vectors (its bounds stay bounds:
+it is never negative);
 + b_k, the database's bias of frame k (controls.py), and, when a stream continues a
 segment, the continuing bias c on every answer but the continuing frame (oracle.py's
 ``continue_or``).  The candidates are the windows that may start a segment
@@ -44,6 +52,9 @@ __all__ = [
 ]
 
 
+UNKNOWN_SIDE = 0.25  # a window outside a stride pays the side term of a quarter stride off
+
+
 @dataclass(frozen=True)
 class MatchConfig:
     lambda_pose: float = 0.5  # lambda1
@@ -57,9 +68,10 @@ class MatchConfig:
     # pose-free search plus the bound (min over k of min(a_k, b_k) = min(min a, min b)),
     # which keeps the index exact with the indices it has (index.py).
     max_pose_cost: float | None = None
+    lambda_side: float = 0.0  # the side term's weight (0: off, the paper's cost)
 
     def __post_init__(self) -> None:
-        for name in ("lambda_pose", "lambda_frequency"):
+        for name in ("lambda_pose", "lambda_frequency", "lambda_side"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -87,6 +99,10 @@ class MatchDatabase:
     fps: float
     window_config: WindowConfig
     controls: FrameControls | None = None  # None: FrameControls.none (no tags, biases, ranges)
+    # (F,) the counting foot's stride phase per frame (NaN outside a stride) and the side
+    # term's weight (MatchConfig.lambda_side), set together by with_sides; None: no side term
+    side_phase: np.ndarray | None = None
+    side_weight: float = 0.0
     _norms: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -132,11 +148,35 @@ class MatchDatabase:
             self._starts[key] = found
         return found
 
-    def row_bias(self, frames) -> np.ndarray | None:
-        """The biases b_k of frames (float64), None when every bias is 0."""
-        if not self.controls.biased():
+    def with_sides(self, phase: np.ndarray | None, weight: float) -> None:
+        """Switch the side term on (phase per frame, weight > 0) or off."""
+        if phase is not None and np.shape(phase) != self.frequency.shape:
+            raise ValueError(f"side phases cover {np.size(phase)} frames, the database "
+                             f"{self.frequency.size}")
+        self.side_phase = None if phase is None or weight <= 0 else np.asarray(phase, np.float64)
+        self.side_weight = float(weight) if self.side_phase is not None else 0.0
+
+    def side_cost(self, frames, side) -> np.ndarray | None:
+        """The side term of frames for a query side phase (a float, or one per frame; None
+        or NaN: no side), float64; None when the database has no side term."""
+        if self.side_phase is None or side is None:
             return None
-        return self.controls.bias[frames]
+        side = np.asarray(side, dtype=np.float64)
+        if not np.isfinite(side).any():
+            return None
+        d = np.abs(self.side_phase[frames] - side) % 1.0
+        d = np.minimum(d, 1.0 - d)
+        cost = self.side_weight * np.where(np.isfinite(d), d * d, UNKNOWN_SIDE ** 2)
+        return np.where(np.isfinite(side), cost, 0.0)
+
+    def row_bias(self, frames, side=None) -> np.ndarray | None:
+        """The biases b_k of frames plus their side term for the query's side phase(s)
+        (float64), None when both are 0."""
+        bias = self.controls.bias[frames] if self.controls.biased() else None
+        extra = self.side_cost(frames, side)
+        if extra is None:
+            return bias
+        return extra if bias is None else bias + extra
 
     def windows(self, scaled: bool) -> Windows:
         return self.cycle if scaled else self.fixed
@@ -151,7 +191,8 @@ class MatchDatabase:
                 speed_weight=self.window_config.speed_weight, lambda_pose=config.lambda_pose,
                 lambda_frequency=config.lambda_frequency,
                 bias_coordinate=self.controls.bias_varies(),
-                biased=self.controls.biased() or self.controls.continuing_bias > 0)
+                biased=self.controls.biased() or self.controls.continuing_bias > 0,
+                side_weight=self.side_weight)
         return found
 
     def norms(self, name: str, chunk: int = 65_536) -> np.ndarray:
@@ -182,6 +223,7 @@ class Match:
     widened: bool = False
     widened_ratio: float | None = None
     bias_cost: float = 0.0  # b_k (controls.bias), plus the continuing bias when it applied
+    side_cost: float = 0.0  # lambda_side circ(sigma_i - sigma_k)^2, not part of bias_cost
     continued: bool = False  # True: the window continues the segment playing (continue_or)
 
 
@@ -325,10 +367,12 @@ def make_match(database: MatchDatabase, query: Query, frame: int, phase: float, 
     part = database.layout(query.scaled).window_part("speed")
     speed = float(np.square(windows.vectors[frame, part].astype(np.float64)
                             - query.window[part].astype(np.float64)).sum())
+    side = database.side_cost(np.array([frame]), query.side)
+    side = 0.0 if side is None else float(side[0])
     return Match(frame=int(frame), cost=phase + pose + freq + bias, phase_cost=phase - speed,
                  pose_cost=pose, frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
                  query_frames=query.frames, frames=frames, speed_cost=speed,
-                 bias_cost=float(bias))
+                 bias_cost=float(bias) - side, side_cost=side)
 
 
 def check_query(database: MatchDatabase, query: Query, start_pose) -> None:

@@ -7,6 +7,7 @@
     frequency  1 (a ratio, not an L2)    lambda_frequency    c log f (scaled modes; bounds.py)
     bias       1 of x when biases differ 1                   sqrt(b_k - b_min), the query's 0
                (b_k per frame, controls)                     (+ b_min on every bound)
+    side       none (with the bias)      lambda_side         none: >= 0, bounds stay bounds
 
 The windows (windows.py) carry the phase and speed coordinates already weighted; the
 index's vectors add the weighted pose (``index_scale``) and the bias coordinate; ``cost_rows``
@@ -39,12 +40,13 @@ class CostLayout:
     @classmethod
     def of(cls, window_size: int, pose_size: int, *, speed_weight: float, lambda_pose: float,
            lambda_frequency: float, bias_coordinate: bool = False,
-           biased: bool = False) -> CostLayout:
+           biased: bool = False, side_weight: float = 0.0) -> CostLayout:
         """The layout of a database whose windows have window_size coordinates (the last the
         speed's when speed_weight > 0) and whose poses J have pose_size; bias_coordinate:
         its biases differ between frames (the index's x then ends with sqrt(b_k - b_min));
         biased: it has a bias or a continuing bias (the breakdown reports the bias term:
-        answers of a database without controls keep the keys they had)."""
+        answers of a database without controls keep the keys they had); side_weight: the
+        side term's (reported where it is on)."""
         speed = 1 if speed_weight > 0 else 0
         if window_size - speed < 1 or pose_size < 1:
             raise ValueError(f"a cost layout needs phase and pose coordinates, got a window of "
@@ -53,7 +55,8 @@ class CostLayout:
                     CostTerm("speed", speed, float(speed_weight)),
                     CostTerm("pose", pose_size, float(lambda_pose)),
                     CostTerm("frequency", 1, float(lambda_frequency)),
-                    CostTerm("bias", int(bias_coordinate), 1.0, reported=biased)))
+                    CostTerm("bias", int(bias_coordinate), 1.0, reported=biased),
+                    CostTerm("side", 0, float(side_weight), reported=side_weight > 0)))
 
     def term(self, name: str) -> CostTerm:
         return next(t for t in self.terms if t.name == name)

@@ -71,7 +71,7 @@ def _optimum(database: MatchDatabase, query: Query, start_pose, config: MatchCon
     for s in range(0, allowed.size, chunk):
         rows = slice(s, s + chunk)
         terms = cost_terms(query, start_pose, windows.vectors[rows], database.pose[rows],
-                           database.frequency[rows], config, database.row_bias(rows))
+                           database.frequency[rows], config, database.row_bias(rows, query.side))
         cost = terms.total()
         cost[~(terms.eligible & allowed[rows])] = np.inf
         i = int(np.argmin(cost))
@@ -121,7 +121,7 @@ def _optimum_screened(database: MatchDatabase, query: Query, start_pose, config:
             lo += config.lambda_frequency * ratio
             hi += config.lambda_frequency * ratio
             ok &= ratio <= config.max_frequency_ratio
-        bias = database.row_bias(rows)
+        bias = database.row_bias(rows, query.side)
         if bias is not None:  # (exact values; a margin for the sums' rounding)
             margin = 1e-12 * (np.abs(bias) + np.abs(lo))
             lo += bias - margin
@@ -135,7 +135,7 @@ def _optimum_screened(database: MatchDatabase, query: Query, start_pose, config:
     if frames.size == 0:
         return None
     terms = cost_terms(query, start_pose, windows.vectors[frames], database.pose[frames],
-                       database.frequency[frames], config, database.row_bias(frames))
+                       database.frequency[frames], config, database.row_bias(frames, query.side))
     cost = terms.total()
     cost[~terms.eligible] = np.inf
     i = int(np.lexsort((frames, cost))[0])
@@ -199,7 +199,7 @@ def continue_or(database: MatchDatabase, query: Query, start_pose, config: Match
     if windows.valid[frame] and (tagged is None or tagged[frame]):
         rows = np.array([frame])
         terms = cost_terms(query, start_pose, windows.vectors[rows], database.pose[rows],
-                           database.frequency[rows], config, database.row_bias(rows))
+                           database.frequency[rows], config, database.row_bias(rows, query.side))
         within = bool(terms.eligible[0])
         if within or best is None or best.widened:
             own = make_match(database, query, frame, *(t[0] for t in terms[:4]))
@@ -232,7 +232,7 @@ def top_k(database: MatchDatabase, query: Query, pose: np.ndarray | None, k: int
         allowed = allowed.copy()
         allowed[continuing] = True  # (it may be blocked)
     terms = cost_terms(query, pose, windows.vectors, database.pose, database.frequency, config,
-                       database.row_bias(slice(None)))
+                       database.row_bias(slice(None), query.side))
     eligible = terms.eligible
     widened = not (eligible & allowed).any() and widened_config(database, query, config,
                                                                 tag_filter)

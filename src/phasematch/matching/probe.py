@@ -228,7 +228,7 @@ def score(searches: list[QuerySearch], found: list[np.ndarray]) -> None:
         f = found[0]
         s0.keep_best(f, cost_rows(s0.query.window, s0.query.frequency, s0.query.scaled,
                                   s0.start_pose, s0.windows.vectors[f], db.pose[f],
-                                  db.frequency[f], cfg, bias=db.row_bias(f)))
+                                  db.frequency[f], cfg, bias=db.row_bias(f, s0.query.side)))
         return
     frames = np.concatenate(found)
     window = np.stack([s.query.window for s in searches])
@@ -237,7 +237,8 @@ def score(searches: list[QuerySearch], found: list[np.ndarray]) -> None:
         [np.asarray(s.start_pose, dtype=np.float64) for s in searches])
     terms = cost_rows(window, freq, s0.query.scaled, pose, s0.windows.vectors[frames],
                       db.pose[frames], db.frequency[frames], cfg, counts=np.array(sizes),
-                      bias=db.row_bias(frames))
+                      bias=db.row_bias(frames, np.repeat(
+                          [np.nan if s.query.side is None else s.query.side for s in searches], sizes)))
     ends = np.cumsum(sizes)
     for s, f, lo, hi in zip(searches, found, ends - sizes, ends):
         if f.size:

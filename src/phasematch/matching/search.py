@@ -282,7 +282,7 @@ def _bounded(index: MatchIndex, query: Query, start_pose, posed: Match, free: Ma
     windows = db.windows(query.scaled)
     terms = cost_rows(query.window, query.frequency, query.scaled, start_pose,
                       windows.vectors[frames], db.pose[frames], db.frequency[frames],
-                      index.config, bias=db.row_bias(frames))
+                      index.config, bias=db.row_bias(frames, query.side))
     i = int(np.lexsort((frames, terms.total()))[0])
     found = make_match(db, query, int(frames[i]), *(t[i] for t in terms[:4]))
     found.widened, found.widened_ratio = posed.widened, posed.widened_ratio

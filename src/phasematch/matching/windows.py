@@ -98,6 +98,7 @@ class Query:
     frames: float  # L_i in query frames (cycle, or T0 * fps_query)
     scaled: bool
     extrapolated: bool = False  # True: built from one embedding, not from coming frames
+    side: float | None = None  # the source's counting-foot stride phase now (cost.py's side term)
 
 
 def manifold_point(phase: np.ndarray, amplitude: np.ndarray) -> np.ndarray:

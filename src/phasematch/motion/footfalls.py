@@ -15,7 +15,7 @@ import numpy as np
 
 from phasematch.motion.features import horizontal_axes
 
-__all__ = ["MAX_STEP_SECONDS", "footfall_times", "stepping_feet", "strike_times"]
+__all__ = ["MAX_STEP_SECONDS", "footfall_times", "stepping_feet", "stride_phase", "strike_times"]
 
 STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
 SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
@@ -76,6 +76,31 @@ def strike_times(height: np.ndarray, speed: np.ndarray, fps: float, *,
         times.append((i - 1 + frac) / fps)
         pos = i
     return np.asarray(times)
+
+
+def stride_phase(strikes: np.ndarray, clip_starts: np.ndarray, n_frames: int, fps: float
+                 ) -> np.ndarray:
+    """(n_frames,) one foot's stride phase per frame: 0 at its strike, rising linearly to 1
+    at its next one; NaN where the frame lies outside a stride (before the clip's first
+    strike, after its last, or in a gap longer than MAX_STEP_SECONDS: a pause).  strikes:
+    the foot's strike frames over a database of clips starting at clip_starts; a stride
+    never spans two clips."""
+    t = np.sort(np.asarray(strikes, dtype=np.float64))
+    phase = np.full(n_frames, np.nan)
+    if len(t) < 2:
+        return phase
+    frames = np.arange(n_frames)
+    starts = np.asarray(clip_starts, dtype=np.int64)
+    clip = starts.searchsorted(frames, "right") - 1
+    strike_clip = starts.searchsorted(np.floor(t), "right") - 1
+    after = t.searchsorted(frames, "right")  # the index of the next strike
+    nxt = np.clip(after, 1, len(t) - 1)
+    prev_t, next_t = t[nxt - 1], t[nxt]
+    inside = ((after > 0) & (after < len(t)) & (strike_clip[nxt - 1] == clip)
+              & (strike_clip[nxt] == clip) & (next_t > prev_t)
+              & (next_t - prev_t <= MAX_STEP_SECONDS * fps))
+    phase[inside] = ((frames - prev_t) / np.maximum(next_t - prev_t, 1e-9))[inside]
+    return phase
 
 
 def _running_quantiles(x: np.ndarray, half: int, quantiles) -> list[np.ndarray]:

@@ -95,6 +95,9 @@ class CostPublic(BaseModel):
     speed: float = Field(0.0, description="lambda_speed (s_query - s_target)^2, body speeds in "
                          "log(1 + leg lengths per second); 0 unless the bundle's windows carry "
                          "a speed coordinate")
+    side: float = Field(0.0, description="lambda_side circ(sigma_query - sigma_target)^2, sigma "
+                        "the counting foot's stride phase (0 at its strike, 1 at the next); "
+                        "0 unless the bundle's cost has a side term")
 
 
 class ResultPublic(BaseModel):
