@@ -186,6 +186,49 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
     assert result.returncode != 0 and "--lambda-speed" in result.stderr
 
 
+def test_reindex_with_a_side_weight_adds_the_side_term_and_keeps_it(tiny_bundle, synth_dirs,
+                                                                     tmp_path):
+    from phasematch.engine.core import side_offset
+    from phasematch.motion import read_bvh
+
+    sided = tmp_path / "sided"
+    result = _reindex_synth(tiny_bundle, sided, synth_dirs, "--lambda-side", "40")
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(sided)["match_config"]["lambda_side"] == 40.0
+    assert "lambda_side" not in read_manifest(tiny_bundle)["match_config"] or read_manifest(
+        tiny_bundle)["match_config"]["lambda_side"] == 0.0
+    engine = Engine(sided)
+    quad = engine.databases["quad"]
+    md = quad.index.database
+    assert md.side_weight == 40.0 and np.isfinite(md.side_phase).mean() > 0.3
+    # the stored phases are the counting foot's less the database's offset from the manifold
+    raw = (md.side_phase + quad.side_offset) % 1.0
+    assert side_offset(raw, quad.embedding["phase"]) == pytest.approx(quad.side_offset, abs=1e-6)
+    clip = read_bvh(min(synth_dirs["biped"].glob("*_run-*.bvh")))
+    positions = clip.global_positions()[:90]
+    tail, _ = engine.posted_tail("biped", positions, clip.fps)
+    steps = engine.source_steps("biped", tail)
+    assert steps is not None and steps.side is not None
+    # the answer reports the side term, lambda_side circ(sigma_i - sigma_k)^2, with or without
+    # the footfall sync
+    for sync in (True, False):
+        r = engine.match("biped", "quad", positions, clip.fps, footfall_sync=sync).results[0]
+        k = quad.global_frame(r.clip_index, r.frame)
+        d = abs(steps.side - md.side_phase[int(k)]) % 1.0
+        want = 40.0 * (min(d, 1 - d) ** 2 if np.isfinite(d) else 0.25 ** 2)
+        assert r.cost["side"] == pytest.approx(want, rel=1e-6, abs=1e-9)
+        assert r.cost["total"] == pytest.approx(r.cost["phase"] + r.cost["pose"] + r.cost[
+            "frequency"] + r.cost["side"] + r.cost.get("bias", 0.0))
+    assert "side" not in Engine(tiny_bundle).match("biped", "quad", positions,
+                                                   clip.fps).results[0].cost
+    again = tmp_path / "again"
+    result = _reindex_synth(sided, again, synth_dirs)
+    assert result.returncode == 0, result.stderr
+    assert read_manifest(again)["match_config"]["lambda_side"] == 40.0
+    result = _reindex_synth(sided, tmp_path / "bad", synth_dirs, "--lambda-side", "-1")
+    assert result.returncode != 0 and "--lambda-side" in result.stderr
+
+
 def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):
     result = _cli("reindex", str(tiny_bundle), "--character", f"quad={synth_dirs['quadruped']}",
                   "--out", str(tmp_path / "x"))

@@ -12,6 +12,7 @@ from phasematch.engine import Engine
 from phasematch.engine.footfall_sync import MAX_WARP, SourceSteps, recent_steps, synced_frames
 from phasematch.evaluation.footfalls import clip_footfalls, footfall_offsets
 from phasematch.motion import compute_features, detect
+from phasematch.motion.footfalls import footfall_times, stride_phase
 from phasematch.motion.skeleton import leg_length
 from phasematch.motion.synthetic import generate_clip
 
@@ -62,6 +63,39 @@ def test_the_source_steps_are_read_from_the_window():
     before = strikes[strikes <= now + 1e-9]
     assert steps.age == pytest.approx(now - before.max(), abs=1.5 / motion.fps)
     assert steps.step == pytest.approx(np.median(np.diff(before[-4:])), rel=0.1)
+    # the side: the counting foot's (the first's) stride phase now, from its own strikes
+    # (a 2 s window holds two of them)
+    window = positions[int(now * motion.fps) - 2 * int(motion.fps):int(now * motion.fps) + 1]
+    steps = recent_steps(window, motion.fps, [info.feet[0], info.feet[1]], info.up_axis, size)
+    times = footfall_times(feats, info, size)[0]
+    last = times[times <= now + 1e-9]
+    stride = np.median(np.diff(last[-3:]))
+    assert steps.side == pytest.approx((now - last[-1]) / stride, abs=0.04)
+    other = recent_steps(window, motion.fps, [info.feet[1], info.feet[0]], info.up_axis, size)
+    gap = abs(other.side - steps.side)
+    assert min(gap, 1 - gap) == pytest.approx(0.5, abs=0.08)  # the other foot: half a stride off
+
+
+def test_a_foot_that_has_not_struck_for_long_has_no_side():
+    motion, _ = generate_clip("biped", ["walk"], seed=2, segment_seconds=4)
+    info = detect(motion)
+    positions = motion.global_positions()
+    window = positions[:61].copy()
+    window[:, info.feet[0], info.up_axis] = window[0, info.feet[0], info.up_axis]  # held still
+    steps = recent_steps(window, motion.fps, [info.feet[0], info.feet[1]], info.up_axis,
+                         leg_length(motion.skeleton, info))
+    assert steps is not None and steps.side is None
+
+
+def test_the_stride_phase_runs_from_strike_to_strike_within_a_clip():
+    # clips of 100 and 200 frames at 60 fps; strikes of one foot at 10, 40, 70 and 110,
+    # 130, 250 (250 - 130 frames is 2 s: a pause)
+    phase = stride_phase(np.array([10.0, 40.0, 70.0, 110.0, 130.0, 250.0]), np.array([0, 100]),
+                         300, 60.0)
+    assert np.isnan(phase[:10]).all() and phase[10] == 0 and phase[25] == pytest.approx(0.5)
+    assert phase[69] == pytest.approx(29 / 30) and np.isnan(phase[70:110]).all()
+    assert phase[120] == pytest.approx(0.5) and np.isnan(phase[130:]).all()
+    assert np.isnan(stride_phase(np.array([5.0]), np.array([0]), 20, 60.0)).all()
 
 
 def _offsets(engine, path, sync: bool) -> float:

@@ -61,6 +61,15 @@ STILL_LEG_SPEED = 0.3
 SPEED_CHANGE = 0.2
 
 
+def side_offset(side: np.ndarray, phase: np.ndarray) -> float:
+    """The circular mean of side - phase (0..1) over the frames where side is defined."""
+    inside = np.isfinite(side)
+    if not inside.any():
+        return 0.0
+    turn = np.exp(2j * np.pi * (side[inside] - np.asarray(phase, dtype=np.float64)[inside])).mean()
+    return float(np.angle(turn) / (2 * np.pi) % 1.0)
+
+
 class Engine:
     def __init__(self, path: str | Path, *, threads: int = 1, verify_hashes: bool = True,
                  max_segment_seconds: float | None = MAX_SEGMENT_SECONDS):
@@ -134,7 +143,7 @@ class Engine:
         starts = np.array([c.start for c in clips])
         ch = self.characters[name]
         speeds = body_speed(root_speed, ch.leg, ch.window, starts, [c.frames for c in clips])
-        footfalls, joints = None, ()
+        footfalls, joints, offset = None, (), 0.0
         if f"databases/{name}/motion/footfalls.npy" in self.manifest["files"]:
             steps = load_array(root / "motion" / "footfalls.npy", dtype=np.float64, shape=(None, 2))
             if len(steps) and not (np.isfinite(steps).all() and (steps[:, 0] >= 0).all()
@@ -147,10 +156,11 @@ class Engine:
             pair = sorted(feet[np.argsort(-counts, kind="stable")[:2]])  # (a clip may pick others)
             joints = tuple(int(ch.info.feet[f]) for f in pair)
             # the side term's counting foot, the first of the pair, as recent_steps' is
-            index.database.with_sides(stride_phase(steps[steps[:, 1] == pair[0], 0], starts, n,
-                                                   ch.fps), index.config.lambda_side)
+            side = stride_phase(steps[steps[:, 1] == pair[0], 0], starts, n, ch.fps)
+            offset = side_offset(side, embedding["phase"])
+            index.database.with_sides((side - offset) % 1.0, index.config.lambda_side)
         return Database(name, index, clips, starts, embedding, rotations, translations,
-                        root_speed, speeds, footfalls, joints)
+                        root_speed, speeds, footfalls, joints, offset)
 
     # ------------------------------------------------------------ embedding
 
@@ -526,14 +536,19 @@ class Engine:
 
     def source_steps(self, character: str, tail: np.ndarray) -> SourceSteps | None:
         """The footfalls of a window (window_tail's, or any positions at the character's
-        fps ending now), in frames of the character's fps; None where no foot struck in it,
-        or the bundle has no footfalls of the character."""
+        fps ending now), in frames of the character's fps, its side less the character's
+        side_offset; None where no foot struck in it, or the bundle has no footfalls of the
+        character."""
         own = self.databases.get(character)
         if own is None or not own.footfall_joints:
             return None
         ch = self.character(character)
         steps = recent_steps(tail, ch.fps, list(own.footfall_joints), ch.info.up_axis, ch.leg)
-        return None if steps is None else steps.scaled(ch.fps)
+        if steps is None:
+            return None
+        if steps.side is not None:  # (the side term's convention: less the character's offset)
+            steps = replace(steps, side=(steps.side - own.side_offset) % 1.0)
+        return steps.scaled(ch.fps)
 
     def reacting(self, character: str, tail: np.ndarray, completed: int = 0) -> float | None:
         """The source of a window (window_tail's, at the character's fps, ending now) stands

@@ -88,6 +88,11 @@ class Database:
     # it is the source): None and () in bundles built before footfalls were stored
     footfalls: np.ndarray | None = None
     footfall_joints: tuple[int, ...] = ()
+    # the counting foot's stride phase less the manifold phase, circular mean over the frames
+    # in a stride: where each character's foot strikes on the shared cycle (a trained
+    # manifold may put the dog's left hind strike half a cycle from the human's left foot);
+    # the side term compares both characters' stride phases less their own offset
+    side_offset: float = 0.0
 
     @property
     def fps(self) -> float:

@@ -12,8 +12,9 @@ exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default
 + lambda_speed (s_i - s_k)^2 on body speeds, a coordinate of the windows themselves
 (WindowConfig.speed_weight), reported apart from the phase term;
 + lambda_side circ(sigma_i - sigma_k)^2, the side term: sigma the counting foot's stride
-phase (0 at its strike, 1 at the next; motion.footfalls.stride_phase), the source's from its
-posted window (Query.side), the target's from its database footfalls (MatchDatabase.side_phase);
+phase (0 at its strike, 1 at the next; motion.footfalls.stride_phase) less its character's
+offset from the manifold phase (engine Database.side_offset), the source's from its posted
+window (Query.side), the target's from its database footfalls (MatchDatabase.side_phase);
 a window outside a stride pays lambda_side / 16 (a quarter stride off), a query without a side
 nothing.  It picks, of two windows at the same manifold phase (a clip and its mirror), the one
 whose counting foot is where the source's is, so that foot strikes at the source's rate across
