@@ -98,7 +98,7 @@ COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio", "lambda
 # --lambda-side 0 is the paper's cost exactly.
 DEFAULT_LAMBDA_SPEED = 90.0
 DEFAULT_MAX_POSE_COST = 2.0
-DEFAULT_LAMBDA_SIDE = 100.0
+DEFAULT_LAMBDA_SIDE = 300.0
 
 
 def _cost_value(field: str, owner: str = "MatchConfig"):
