@@ -73,7 +73,7 @@ def _stride_phase_now(strikes: np.ndarray, now: float, step: float | None) -> fl
         return None
     strides = np.diff(strikes)
     stride = float(np.median(strides)) if len(strides) else (None if step is None else 2 * step)
-    if not stride or stride <= 0:
+    if not stride:  # (strikes are sorted: a stride is positive where there is one)
         return None
     return float((now - strikes[-1]) / stride % 1.0)
 
