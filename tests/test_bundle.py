@@ -188,8 +188,8 @@ def test_reindex_with_a_speed_weight_adds_the_speed_term_and_keeps_it(tiny_bundl
 
 def test_reindex_with_a_side_weight_adds_the_side_term_and_keeps_it(tiny_bundle, synth_dirs,
                                                                      tmp_path):
-    from phasematch.engine.core import side_offset
     from phasematch.motion import read_bvh
+    from phasematch.motion.footfalls import side_offset
 
     sided = tmp_path / "sided"
     result = _reindex_synth(tiny_bundle, sided, synth_dirs, "--lambda-side", "40")
@@ -227,6 +227,9 @@ def test_reindex_with_a_side_weight_adds_the_side_term_and_keeps_it(tiny_bundle,
     assert read_manifest(again)["match_config"]["lambda_side"] == 40.0
     result = _reindex_synth(sided, tmp_path / "bad", synth_dirs, "--lambda-side", "-1")
     assert result.returncode != 0 and "--lambda-side" in result.stderr
+    # verify searches with the side term, and the index agrees with the oracle on them
+    report = verify_bundle(sided, sample=40)["databases"]["quad"]
+    assert report["sided"] > 10 and report["agree"] == report["searches"] == 40
 
 
 def test_reindex_needs_every_database(tiny_bundle, synth_dirs, tmp_path):

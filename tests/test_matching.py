@@ -804,6 +804,22 @@ def test_calibration_on_a_tagged_database_checks_filtered_queries_too(synth_cont
     assert all(r["filtered"] == 60 for r in report["modes"].values())
 
 
+def test_calibration_queries_carry_their_frames_side_and_agree_with_the_sided_oracle(
+        synth_side):
+    """With the side term on, a calibration query carries its source frame's side (none
+    where the frame has none), and the calibrated policy agrees with the oracle on them."""
+    s, phase, _db, index = synth_side
+    sources = _sources(s)
+    sources["same"] = replace(sources["same"], side=phase)
+    samples = sample_queries(index, sources, 60, seed=3)
+    for queries, _, _ in samples.values():
+        sides = np.array([np.nan if q.side is None else q.side for q in queries])
+        own, other = sides[:60], sides[60:]
+        assert np.isnan(other).all()  # that source has no sides
+        assert 0.7 < np.isfinite(own).mean() < 1.0 and np.isin(own[np.isfinite(own)], phase).all()
+    _calibrates(index, samples)
+
+
 def test_the_calibrated_policy_is_saved_and_an_index_without_one_loads_the_defaults(
         synth, tmp_path):
     import json

@@ -58,6 +58,7 @@ from phasematch.matching import (
     sample_queries,
 )
 from phasematch.motion import CharacterData, Normalizer, SkeletonInfo
+from phasematch.motion.footfalls import database_sides
 from phasematch.progress import progress_bar
 from phasematch.runtime import ENCODER_OUTPUTS
 from phasematch.runtime.loaded import LoadedExport
@@ -107,9 +108,10 @@ def embed_with_onnx(encoder, arr: CharacterArrays, *, batch: int = 256, workers:
 
 def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
                    progress: bool = False, workers: int = 1
-                   ) -> tuple[CharacterArrays, dict[str, np.ndarray], float]:
+                   ) -> tuple[CharacterArrays, dict[str, np.ndarray], np.ndarray, float]:
     """Embed (``workers`` threads) one character's clips into root/databases/<name>, with the
-    playback data; returns the arrays, the embedding and the seconds it took."""
+    playback data; returns the arrays, the embedding, the footfalls (database_footfalls)
+    and the seconds it took."""
     out = root / "databases" / data.name
     started = time.perf_counter()
     arr = character_arrays(data, window_seconds=meta["window_seconds"],
@@ -124,18 +126,27 @@ def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
     save_array(out / "motion" / "translations.npy",
                np.concatenate([c.motion.translations for c in data.clips]).astype(np.float32))
     save_array(out / "motion" / "root_speed.npy", arr.root_speed.astype(np.float32))
-    save_array(out / "motion" / "footfalls.npy", database_footfalls(data, arr.clip_starts))
-    return arr, emb, time.perf_counter() - started
+    footfalls = database_footfalls(data, arr.clip_starts)
+    save_array(out / "motion" / "footfalls.npy", footfalls)
+    return arr, emb, footfalls, time.perf_counter() - started
 
 
-def query_source(arr: CharacterArrays, emb: dict[str, np.ndarray]) -> QuerySource:
-    """A character's embedded frames as calibration queries come from them."""
+def frame_sides(arr: CharacterArrays, emb: dict[str, np.ndarray], footfalls: np.ndarray
+                ) -> np.ndarray:
+    """Each frame's side phase (motion.footfalls.database_sides, as the engine loads it)."""
+    return database_sides(footfalls, arr.clip_starts, arr.n_frames, arr.fps, emb["phase"])[0]
+
+
+def query_source(arr: CharacterArrays, emb: dict[str, np.ndarray], footfalls: np.ndarray
+                 ) -> QuerySource:
+    """A character's embedded frames as calibration queries come from them, each with its
+    own side phase (a query's side is its source's stride phase less the same offset)."""
     return QuerySource(phase=emb["phase"], frequency=emb["frequency"], amplitude=emb["amplitude"],
-                       speed=arr.body_speed(), fps=arr.fps)
+                       speed=arr.body_speed(), fps=arr.fps, side=frame_sides(arr, emb, footfalls))
 
 
-def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray], *,
-                   window_config: WindowConfig, match_config: MatchConfig,
+def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
+                   footfalls: np.ndarray, *, window_config: WindowConfig, match_config: MatchConfig,
                    sources: dict[str, QuerySource], calibration_queries: int,
                    log: Callable[[str], None], embed_seconds: float = 0.0,
                    annotations: notes.Annotations | None = None) -> dict:
@@ -160,6 +171,8 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
                         speed=arr.body_speed() if window_config.speed_weight > 0 else None,
                         controls=controls)
     index = build_index(db, match_config)
+    # the side term as the engine will load it, so that calibration searches with it
+    db.with_sides(frame_sides(arr, emb, footfalls), match_config.lambda_side)
     calibrated = ""
     if calibration_queries > 0:
         samples = sample_queries(index, sources, calibration_queries)
@@ -269,13 +282,14 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
         embedded = {name: embed_database(tmp, char_meta[name], export.encoder(name), data,
                                          progress=progress, workers=workers)
                     for name, data in datas.items()}
-        sources = {name: query_source(arr, emb) for name, (arr, emb, _) in embedded.items()}
-        databases = {name: index_database(tmp, arr, emb, window_config=window_config,
+        sources = {name: query_source(arr, emb, steps) for name, (arr, emb, steps, _)
+                   in embedded.items()}
+        databases = {name: index_database(tmp, arr, emb, steps, window_config=window_config,
                                           match_config=match_config, sources=sources,
                                           calibration_queries=calibration_queries, log=log,
                                           embed_seconds=seconds,
                                           annotations=annotations[name])
-                     for name, (arr, emb, seconds) in embedded.items()}
+                     for name, (arr, emb, steps, seconds) in embedded.items()}
         manifest = {
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "versions": _versions(),

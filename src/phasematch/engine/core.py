@@ -39,7 +39,7 @@ from phasematch.matching import (
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
 from phasematch.motion.features import body_speed, root_speed
-from phasematch.motion.footfalls import stride_phase
+from phasematch.motion.footfalls import counted_pair, database_sides
 from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
@@ -59,15 +59,6 @@ MAX_SEGMENT_SECONDS = 1.0
 REACT_SECONDS = 0.25
 STILL_LEG_SPEED = 0.3
 SPEED_CHANGE = 0.2
-
-
-def side_offset(side: np.ndarray, phase: np.ndarray) -> float:
-    """The circular mean of side - phase (0..1) over the frames where side is defined."""
-    inside = np.isfinite(side)
-    if not inside.any():
-        return 0.0
-    turn = np.exp(2j * np.pi * (side[inside] - np.asarray(phase, dtype=np.float64)[inside])).mean()
-    return float(np.angle(turn) / (2 * np.pi) % 1.0)
 
 
 class Engine:
@@ -152,13 +143,11 @@ class Engine:
                 raise BundleError(f"{root / 'motion' / 'footfalls.npy'}: footfalls must be sorted "
                                   f"database frames (0..{n - 1}) and feet (0..{len(ch.info.feet) - 1})")
             footfalls = np.ascontiguousarray(steps[:, 0])
-            feet, counts = np.unique(steps[:, 1].astype(int), return_counts=True)
-            pair = sorted(feet[np.argsort(-counts, kind="stable")[:2]])  # (a clip may pick others)
-            joints = tuple(int(ch.info.feet[f]) for f in pair)
-            # the side term's counting foot, the first of the pair, as recent_steps' is
-            side = stride_phase(steps[steps[:, 1] == pair[0], 0], starts, n, ch.fps)
-            offset = side_offset(side, embedding["phase"])
-            index.database.with_sides((side - offset) % 1.0, index.config.lambda_side)
+            if len(steps):
+                # the side term's counting foot, the first of the pair, as recent_steps' is
+                joints = tuple(int(ch.info.feet[f]) for f in counted_pair(steps))
+                side, offset = database_sides(steps, starts, n, ch.fps, embedding["phase"])
+                index.database.with_sides(side, index.config.lambda_side)
         return Database(name, index, clips, starts, embedding, rotations, translations,
                         root_speed, speeds, footfalls, joints, offset)
 

@@ -42,6 +42,7 @@ class QuerySource:
     amplitude: np.ndarray  # (F, L, 2)
     speed: np.ndarray  # (F,) body speed (motion.features.body_speed)
     fps: float
+    side: np.ndarray | None = None  # (F,) the side term's phase (NaN: none; None: no footfalls)
 
 
 def calibration_filters(db: MatchDatabase, seed: int = 0) -> list[TagFilter]:
@@ -67,8 +68,9 @@ def calibration_filters(db: MatchDatabase, seed: int = 0) -> list[TagFilter]:
 def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_source: int,
                    seed: int = 0) -> dict[str, tuple[list[Query], list, list]]:
     """Per mode name: per_source queries from random frames of each source (same character
-    and others), with start poses from random frames of the index's database in the posed
-    modes, and every other query a random one of calibration_filters (else None)."""
+    and others), each with its frame's side where the source has one, with start poses from
+    random frames of the index's database in the posed modes, and every other query a random
+    one of calibration_filters (else None)."""
     rng = np.random.default_rng(seed)
     db = index.database
     choices = calibration_filters(db, seed)
@@ -79,9 +81,12 @@ def sample_queries(index: MatchIndex, sources: dict[str, QuerySource], per_sourc
             frames = rng.choice(source.phase.size, min(per_source, source.phase.size),
                                 replace=False)
             for f in frames:
-                queries.append(query_from_embedding(
+                query = query_from_embedding(
                     float(source.phase[f]), float(source.frequency[f]), source.amplitude[f],
-                    source.fps, db.window_config, scaled=scaled, speed=float(source.speed[f])))
+                    source.fps, db.window_config, scaled=scaled, speed=float(source.speed[f]))
+                if source.side is not None and np.isfinite(source.side[f]):
+                    query = replace(query, side=float(source.side[f]))
+                queries.append(query)
                 poses.append(db.pose[rng.integers(db.pose.shape[0])] if posed else None)
                 filtered = choices and len(filters) % 2 == 1
                 filters.append(choices[rng.integers(len(choices))] if filtered else None)

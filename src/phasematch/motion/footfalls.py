@@ -15,7 +15,8 @@ import numpy as np
 
 from phasematch.motion.features import horizontal_axes
 
-__all__ = ["MAX_STEP_SECONDS", "footfall_times", "stepping_feet", "stride_phase", "strike_times"]
+__all__ = ["MAX_STEP_SECONDS", "counted_pair", "database_sides", "footfall_times", "side_offset",
+           "stepping_feet", "stride_phase", "strike_times"]
 
 STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
 SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
@@ -101,6 +102,37 @@ def stride_phase(strikes: np.ndarray, clip_starts: np.ndarray, n_frames: int, fp
               & (next_t - prev_t <= MAX_STEP_SECONDS * fps))
     phase[inside] = ((frames - prev_t) / np.maximum(next_t - prev_t, 1e-9))[inside]
     return phase
+
+
+def counted_pair(steps: np.ndarray) -> list[int]:
+    """The two feet (indices into info.feet, in that order) with the most footfalls of a
+    database's (S, 2) footfalls (database_builder.data.database_footfalls: a clip may count
+    another pair, the most counted is the character's); the first is the counting foot."""
+    feet, counts = np.unique(np.asarray(steps)[:, 1].astype(int), return_counts=True)
+    return sorted(int(f) for f in feet[np.argsort(-counts, kind="stable")[:2]])
+
+
+def side_offset(side: np.ndarray, phase: np.ndarray) -> float:
+    """The circular mean of side - phase (0..1) over the frames where side is defined."""
+    inside = np.isfinite(side)
+    if not inside.any():
+        return 0.0
+    turn = np.exp(2j * np.pi * (side[inside] - np.asarray(phase, dtype=np.float64)[inside])).mean()
+    return float(np.angle(turn) / (2 * np.pi) % 1.0)
+
+
+def database_sides(steps: np.ndarray, clip_starts: np.ndarray, n_frames: int, fps: float,
+                   phase: np.ndarray) -> tuple[np.ndarray, float]:
+    """The side term's phase of every database frame (matching.cost): its counting foot's
+    stride phase (counted_pair's first) less the character's offset from the manifold phase
+    (side_offset; phase: the frames' embedded phase), NaN outside a stride; and that offset,
+    which a query of the character subtracts from its own stride phase."""
+    steps = np.asarray(steps, dtype=np.float64)
+    if not len(steps):
+        return np.full(n_frames, np.nan), 0.0
+    side = stride_phase(steps[steps[:, 1] == counted_pair(steps)[0], 0], clip_starts, n_frames, fps)
+    offset = side_offset(side, phase)
+    return (side - offset) % 1.0, offset
 
 
 def _running_quantiles(x: np.ndarray, half: int, quantiles) -> list[np.ndarray]:
