@@ -1,14 +1,16 @@
 """Two checkouts' servers on one bundle, measured interleaved: is a change as fast as before?
 
     python benchmarks/bench_compare_servers.py BEFORE_CHECKOUT AFTER_CHECKOUT BUNDLE \
-        [--rounds 5] [--duration 5] [--bvh FILE --character NAME]
+        [--after-bundle BUNDLE] [--rounds 5] [--duration 5] [--bvh FILE --character NAME]
 
 Starts `phasematch serve` from each checkout's src/ (one worker, one search thread) on
 127.0.0.1, both up at once, then in every round measures each in turn (the order
 alternating between rounds): the binary /v1/match throughput with 16 connections and the
 p50 latency with one connection, through bench_server's load generator.  Prints each
 round and, per measure, the median over rounds of after / before.  Both servers read the
-bundle as they find it, so a bundle both versions load compares the code alone.
+bundle as they find it, so a bundle both versions load compares the code alone; with
+--after-bundle (one checkout given twice) the after server loads another bundle: what a cost
+change (a reindex with other weights) costs a request through HTTP.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def main() -> int:
     p.add_argument("before", type=Path)
     p.add_argument("after", type=Path)
     p.add_argument("bundle")
+    p.add_argument("--after-bundle", default=None, help="the after server's bundle (default: BUNDLE)")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--duration", type=float, default=5.0, help="seconds per measurement")
     p.add_argument("--bvh", default=None, help="source clip (default: a synthetic biped)")
@@ -74,7 +77,8 @@ def main() -> int:
     servers = {}
     try:
         for name in ("before", "after"):
-            servers[name] = start(getattr(args, name).resolve(), args.bundle, tmp / f"{name}.log")
+            bundle = args.after_bundle if name == "after" and args.after_bundle else args.bundle
+            servers[name] = start(getattr(args, name).resolve(), bundle, tmp / f"{name}.log")
         info = httpx.get(servers["after"][1] + "/v1/databases").json()
         database = args.database or next((d for d in info["databases"] if d != character),
                                          next(iter(info["databases"])))
@@ -89,7 +93,8 @@ def main() -> int:
                                   headers={"content-type": MEDIA_TYPE}).json() for b in bodies]
             firsts.append([(a["results"][0]["clip"], a["results"][0]["frame"]) for a in answers])
         same = sum(a == b for a, b in zip(*firsts))
-        print(f"bundle {info['bundle'][:12]}; {character} -> {database}; {len(bodies)} binary "
+        print(f"bundle {httpx.get(servers['before'][1] + '/v1/databases').json()['bundle'][:12]} -> "
+              f"{info['bundle'][:12]}; {character} -> {database}; {len(bodies)} binary "
               f"windows in turn; {args.duration:g} s per measurement; load generator "
               f"{load.__name__}; the two servers answer {same}/{len(bodies)} windows alike")
         ratios: dict[str, list[float]] = {"16 connections req/s": [], "1 connection p50 ms": []}
