@@ -215,7 +215,8 @@ def test_reindex_with_a_side_weight_adds_the_side_term_and_keeps_it(tiny_bundle,
         r = engine.match("biped", "quad", positions, clip.fps, footfall_sync=sync).results[0]
         k = quad.global_frame(r.clip_index, r.frame)
         d = abs(steps.side - md.side_phase[int(k)]) % 1.0
-        want = 40.0 * (min(d, 1 - d) ** 2 if np.isfinite(d) else 0.25 ** 2)
+        d = min(d, 1 - d) if np.isfinite(d) else 0.25
+        want = 40.0 / np.pi ** 2 * np.sin(np.pi * d) ** 2
         assert r.cost["side"] == pytest.approx(want, rel=1e-6, abs=1e-9)
         assert r.cost["total"] == pytest.approx(r.cost["phase"] + r.cost["pose"] + r.cost[
             "frequency"] + r.cost["side"] + r.cost.get("bias", 0.0))

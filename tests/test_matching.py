@@ -309,8 +309,10 @@ def test_the_side_term_is_its_weighted_circular_square_and_the_index_finds_its_o
     sided = [replace(q, side=float(u)) for q, u in zip(queries, sides)]
     for q, pose in zip(sided, poses):
         m = oracle_search(db, q, pose)
-        want = 20.0 * (_circular(q.side, phase[m.frame]) ** 2 if np.isfinite(phase[m.frame])
-                       else 0.25 ** 2)
+        # a squared chord: 20 / pi^2 sin^2(pi d), about 20 d^2 for a small d; a window
+        # outside a stride as a quarter off
+        d = _circular(q.side, phase[m.frame]) if np.isfinite(phase[m.frame]) else 0.25
+        want = 20.0 / np.pi ** 2 * np.sin(np.pi * d) ** 2
         assert m.side_cost == pytest.approx(want, rel=1e-9, abs=1e-12)
         costs = db.layout(True, index.config).breakdown(m)
         assert costs["side"] == m.side_cost and costs["total"] == pytest.approx(
@@ -325,7 +327,16 @@ def test_the_side_term_is_its_weighted_circular_square_and_the_index_finds_its_o
     # a query without a side pays nothing: the answer is the plain database's
     for q, pose in zip(queries[:10], poses[:10]):
         a, b = oracle_search(db, q, pose), oracle_search(plain, q, pose)
-        assert (a.frame, a.cost, a.side_cost) == (b.frame, b.cost, 0.0)
+        assert (a.frame, a.side_cost) == (b.frame, 0.0) and a.cost == pytest.approx(b.cost)
+    # the side is three coordinates of the index's vectors: the server's path (no oracle)
+    # answers the oracle's optimum without reading more of the index than a plain query
+    fast = replace(index.policy, oracle_fallback=False)
+    for queries_of in (sided, queries):
+        traces = [{} for _ in queries_of]
+        found = search(index, queries_of, poses, fast, traces=traces)
+        want = [oracle_search(db, q, p) for q, p in zip(queries_of, poses)]
+        assert all(g.frame == w.frame or g.cost <= w.cost * (1 + 1e-9) for g, w in zip(found, want))
+        assert np.mean([t["rounds"] == 1 for t in traces]) >= 0.9
 
 
 def test_side_phases_must_cover_the_database(synth):

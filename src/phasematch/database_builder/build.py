@@ -170,9 +170,9 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
                         arr.clip_lengths, arr.fps, window_config,
                         speed=arr.body_speed() if window_config.speed_weight > 0 else None,
                         controls=controls)
-    index = build_index(db, match_config)
-    # the side term as the engine will load it, so that calibration searches with it
+    # the side term, whose coordinates the index's vectors carry
     db.with_sides(frame_sides(arr, emb, footfalls), match_config.lambda_side)
+    index = build_index(db, match_config)
     calibrated = ""
     if calibration_queries > 0:
         samples = sample_queries(index, sources, calibration_queries)

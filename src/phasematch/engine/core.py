@@ -147,7 +147,9 @@ class Engine:
                 # the side term's counting foot, the first of the pair, as recent_steps' is
                 joints = tuple(int(ch.info.feet[f]) for f in counted_pair(steps))
                 side, offset = database_sides(steps, starts, n, ch.fps, embedding["phase"])
-                index.database.with_sides(side, index.config.lambda_side)
+                if index.database.side_phase is None:  # (an index with side coordinates
+                    # stores its own phases: the ones its vectors were built from)
+                    index.database.with_sides(side, index.config.lambda_side)
         return Database(name, index, clips, starts, embedding, rotations, translations,
                         root_speed, speeds, footfalls, joints, offset)
 

@@ -4,7 +4,9 @@ The first two cost terms are one squared L2 distance between x = [Q, sqrt(l1) J]
 vectors (``index_rows``).  When the database's biases b_k differ, x ends with
 sqrt(b_k - b_min) and a query's with 0: the squared distance then carries b_k - b_min
 exactly, and every bound below adds the constant b_min (``ModeIndex.bias_min``) as it adds
-lambda2; nothing else about the bounds changes (x is just one coordinate longer).
+lambda2; nothing else about the bounds changes (x is just one coordinate longer).  With the
+side term x ends with its three coordinates (cost.side_points; ``ModeIndex.side_axis``) and
+a query's with its own: the squared distance carries the side term exactly.
 
 The IVF stores each x as y (``index_vectors``): its coordinates on the d leading principal
 axes of the database (d = 32 scaled, 96 fixed), the norms of its coordinates in bands of
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost import MatchConfig, MatchDatabase
+from .cost import MatchConfig, MatchDatabase, side_points
 from .windows import Windows
 
 __all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "index_rows",
@@ -36,7 +38,8 @@ __all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "ind
 def index_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, posed: bool,
                config: MatchConfig) -> np.ndarray:
     """x rows (n, X) float64: [Q, sqrt(lambda_pose) J], and sqrt(b_k - b_min) when the
-    database's biases differ (``bias_column``)."""
+    database's biases differ (``bias_column``), and the side term's coordinates when it is
+    on (cost.side_points)."""
     x = windows.vectors[frames].astype(np.float64)
     layout = database.layout(windows.scaled, config)
     parts = [x]
@@ -44,6 +47,8 @@ def index_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, po
         parts.append(database.pose[frames].astype(np.float64) * layout.index_scale())
     if layout.term("bias").size:
         parts.append(bias_column(database, frames))
+    if layout.term("side").size:
+        parts.append(side_points(database.side_phase[frames], database.side_weight, row=True))
     return np.concatenate(parts, axis=1) if len(parts) > 1 else x
 
 

@@ -137,7 +137,8 @@ def _mode_build(database: MatchDatabase, config: MatchConfig, scaled: bool, pose
                      centroids=centroids, keys=keys, radius=radius, fmin=fmin, fmax=fmax,
                      norm_max=norm_max, code_error=code_error, fweight=fweight,
                      bias_min=database.controls.bias_floor(),
-                     bias_axis=bool(database.layout(scaled, config).term("bias").size))
+                     bias_axis=bool(database.layout(scaled, config).term("bias").size),
+                     side_axis=bool(database.layout(scaled, config).term("side").size))
 
 
 def build_index(
@@ -172,8 +173,8 @@ def build_index(
         freq = database.frequency[valid]
         order = np.argsort(freq, kind="stable")
         frame, freq = valid[order], freq[order]
-        # One covariance of [Q, sqrt(l1) J (, bias)]; the no-pose mode uses its Q (and bias)
-        # block. From a
+        # One covariance of [Q, sqrt(l1) J (, bias) (, side)]; the no-pose mode uses all
+        # but J. From a
         # random sample: any centre and any orthonormal basis keep the bounds exact (only
         # their tightness depends on them), and the full Gram matrix was a fifth of the build.
         rows = np.sort(np.random.default_rng(seed).choice(
@@ -185,10 +186,9 @@ def build_index(
             gram = gram + x.T @ x
         mean = total / rows.size
         cov = gram / rows.size - np.outer(mean, mean)
-        p = windows.vectors.shape[1]
-        free = np.arange(p)  # the no-pose mode's coordinates of x
-        if database.layout(scaled, config).term("bias").size:
-            free = np.append(free, mean.size - 1)
+        p, pose = windows.vectors.shape[1], database.pose.shape[1]
+        # the no-pose mode's coordinates of x: all but J's (the bias's and the side's after)
+        free = np.concatenate([np.arange(p), np.arange(p + pose, mean.size)])
         for posed in (True, False):
             m, c = (mean, cov) if posed else (mean[free], cov[np.ix_(free, free)])
             name = ("cycle" if scaled else "fixed") + ("_pose" if posed else "")

@@ -11,16 +11,16 @@ windows are fixed-length and there is neither a frequency term nor an
 exclusion.  Ties go to the lowest frame index.  Not in the paper, off by default:
 + lambda_speed (s_i - s_k)^2 on body speeds, a coordinate of the windows themselves
 (WindowConfig.speed_weight), reported apart from the phase term;
-+ lambda_side circ(sigma_i - sigma_k)^2, the side term: sigma the counting foot's stride
-phase (0 at its strike, 1 at the next; motion.footfalls.stride_phase) less its character's
-offset from the manifold phase (engine Database.side_offset), the source's from its posted
-window (Query.side), the target's from its database footfalls (MatchDatabase.side_phase);
-a window outside a stride pays lambda_side / 16 (a quarter stride off), a query without a side
-nothing.  It picks, of two windows at the same manifold phase (a clip and its mirror), the one
-whose counting foot is where the source's is, so that foot strikes at the source's rate across
-segments; it is computed with the bias, never in the index's vectors (its bounds stay bounds:
-it is never negative);
-+ b_k, the database's bias of frame k (controls.py), and, when a stream continues a
++ the side term, about lambda_side (sigma_i - sigma_k)^2 near 0 (exactly (lambda_side / pi^2)
+sin^2(pi (sigma_i - sigma_k)), a squared chord, so that it is three coordinates of the index's
+vectors: side_points): sigma the counting foot's stride phase (0 at its strike, 1 at the next;
+motion.footfalls.stride_phase) less its character's offset from the manifold phase
+(database_sides), the source's from its posted window (Query.side), the target's from its
+database footfalls (MatchDatabase.side_phase); a window outside a stride pays
+lambda_side / (2 pi^2) (as a quarter stride off), a query without a side nothing.  It picks,
+of two windows at the same manifold phase (a clip and its mirror), the one whose counting
+foot is where the source's is, so that foot strikes at the source's rate across segments;
++ b_k, the database's bias of frame k+ b_k, the database's bias of frame k (controls.py), and, when a stream continues a
 segment, the continuing bias c on every answer but the continuing frame (oracle.py's
 ``continue_or``).  The candidates are the windows that may start a segment
 (``MatchDatabase.starts``: valid, not blocked, passing the request's tag filter).
@@ -53,7 +53,22 @@ __all__ = [
 ]
 
 
-UNKNOWN_SIDE = 0.25  # a window outside a stride pays the side term of a quarter stride off
+def side_points(sigma, weight: float, *, row: bool) -> np.ndarray:
+    """(n, 3) float64: the side term's coordinates of side phases sigma (n,), for the
+    index's vectors (row) or a query's.  A phase is c (cos 2 pi sigma, sin 2 pi sigma, 0),
+    c = sqrt(weight) / (2 pi); a row without one (outside a stride) c (0, 0, 1), a query
+    without one 0: the squared distance is then (weight / pi^2) sin^2(pi (sigma_i -
+    sigma_k)) between phases, 2 c^2 from a query's phase to a row without one, and c^2 from
+    a query without one to every row (a constant)."""
+    sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
+    c = np.sqrt(weight) / (2 * np.pi)
+    out = np.zeros((sigma.size, 3))
+    known = np.isfinite(sigma)
+    out[known, 0] = c * np.cos(2 * np.pi * sigma[known])
+    out[known, 1] = c * np.sin(2 * np.pi * sigma[known])
+    if row:
+        out[~known, 2] = c
+    return out
 
 
 @dataclass(frozen=True)
@@ -156,19 +171,28 @@ class MatchDatabase:
                              f"{self.frequency.size}")
         self.side_phase = None if phase is None or weight <= 0 else np.asarray(phase, np.float64)
         self.side_weight = float(weight) if self.side_phase is not None else 0.0
+        self._layouts.clear()
 
     def side_cost(self, frames, side) -> np.ndarray | None:
         """The side term of frames for a query side phase (a float, or one per frame; None
-        or NaN: no side), float64; None when the database has no side term."""
-        if self.side_phase is None or side is None:
+        or NaN: no side), float64, as the index's side coordinates give it (side_points):
+        (lambda_side / pi^2) sin^2(pi (sigma_i - sigma_k)), about lambda_side (sigma_i -
+        sigma_k)^2 near 0; lambda_side / (2 pi^2) for a window outside a stride; for a
+        query without a side the same lambda_side / (4 pi^2) on every window (a constant,
+        side_constant: the answer reports it as 0).  None when the database has none."""
+        if self.side_phase is None:
             return None
-        side = np.asarray(side, dtype=np.float64)
-        if not np.isfinite(side).any():
-            return None
-        d = np.abs(self.side_phase[frames] - side) % 1.0
-        d = np.minimum(d, 1.0 - d)
-        cost = self.side_weight * np.where(np.isfinite(d), d * d, UNKNOWN_SIDE ** 2)
-        return np.where(np.isfinite(side), cost, 0.0)
+        rows = side_points(self.side_phase[frames], self.side_weight, row=True)
+        query = side_points(np.broadcast_to(np.nan if side is None else side,
+                                            rows.shape[:1]), self.side_weight, row=False)
+        return np.square(rows - query).sum(axis=1)
+
+    def side_constant(self, query: Query) -> float:
+        """What side_cost adds to every window for this query: lambda_side / (4 pi^2)
+        without a side, else 0."""
+        if self.side_phase is None or (query.side is not None and np.isfinite(query.side)):
+            return 0.0
+        return self.side_weight / (4 * np.pi ** 2)
 
     def row_bias(self, frames, side=None) -> np.ndarray | None:
         """The biases b_k of frames plus their side term for the query's side phase(s)
@@ -368,12 +392,14 @@ def make_match(database: MatchDatabase, query: Query, frame: int, phase: float, 
     part = database.layout(query.scaled).window_part("speed")
     speed = float(np.square(windows.vectors[frame, part].astype(np.float64)
                             - query.window[part].astype(np.float64)).sum())
-    side = database.side_cost(np.array([frame]), query.side)
+    side = database.side_cost(np.array([frame]), query.side)  # (with side_constant: in bias)
     side = 0.0 if side is None else float(side[0])
-    return Match(frame=int(frame), cost=phase + pose + freq + bias, phase_cost=phase - speed,
-                 pose_cost=pose, frequency_cost=freq, rate=rate, cycle_frames=cycle_frames,
-                 query_frames=query.frames, frames=frames, speed_cost=speed,
-                 bias_cost=float(bias) - side, side_cost=side)
+    constant = database.side_constant(query)
+    return Match(frame=int(frame), cost=phase + pose + freq + bias - constant,
+                 phase_cost=phase - speed, pose_cost=pose, frequency_cost=freq, rate=rate,
+                 cycle_frames=cycle_frames, query_frames=query.frames, frames=frames,
+                 speed_cost=speed, bias_cost=float(bias) - side,
+                 side_cost=0.0 if constant else side)  # (a constant's rounding: 0)
 
 
 def check_query(database: MatchDatabase, query: Query, start_pose) -> None:

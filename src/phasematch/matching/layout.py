@@ -7,7 +7,8 @@
     frequency  1 (a ratio, not an L2)    lambda_frequency    c log f (scaled modes; bounds.py)
     bias       1 of x when biases differ 1                   sqrt(b_k - b_min), the query's 0
                (b_k per frame, controls)                     (+ b_min on every bound)
-    side       none (with the bias)      lambda_side         none: >= 0, bounds stay bounds
+    side       3 of x when it is on      lambda_side         cost.side_points (the query's
+               (with the bias rows)                          likewise; none: 0)
 
 The windows (windows.py) carry the phase and speed coordinates already weighted; the
 index's vectors add the weighted pose (``index_scale``) and the bias coordinate; ``cost_rows``
@@ -56,7 +57,8 @@ class CostLayout:
                     CostTerm("pose", pose_size, float(lambda_pose)),
                     CostTerm("frequency", 1, float(lambda_frequency)),
                     CostTerm("bias", int(bias_coordinate), 1.0, reported=biased),
-                    CostTerm("side", 0, float(side_weight), reported=side_weight > 0)))
+                    CostTerm("side", 3 if side_weight > 0 else 0, float(side_weight),
+                             reported=side_weight > 0)))
 
     def term(self, name: str) -> CostTerm:
         return next(t for t in self.terms if t.name == name)

@@ -99,6 +99,7 @@ class ModeIndex:
     fweight: float  # scaled modes: y's last coordinate is fweight * log f (see frequency_weight)
     bias_min: float = 0.0  # b_min: every bound adds it (the least bias of the database)
     bias_axis: bool = False  # x ends with sqrt(b_k - b_min) (the query's: 0; bounds.py)
+    side_axis: bool = False  # x ends with the side term's 3 coordinates (cost.side_points)
     sizes: np.ndarray = field(init=False, repr=False)  # (nlist,) members per list
     # every id (an IdSubset): sizes, count_below (scaled modes: per list the count below each
     # multiple of _cell); the list of every id; the tag filters' subsets, cached

@@ -253,7 +253,8 @@ def top_k(database: MatchDatabase, query: Query, pose: np.ndarray | None, k: int
         m = make_match(database, query, int(i), *(t[i] for t in terms[:4]))
         m.continued = bool(i == continuing)
         if paid[i]:
-            m.cost, m.bias_cost = cost[i], m.bias_cost + database.controls.continuing_bias
+            c = database.controls.continuing_bias
+            m.cost, m.bias_cost = m.cost + c, m.bias_cost + c
         if widened:
             _flag_widened(database, query, m)
         found.append(m)

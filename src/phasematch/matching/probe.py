@@ -16,7 +16,7 @@ import numpy as np
 
 from .bounds import index_vectors, padded
 from .controls import TagFilter
-from .cost import CostRows, Match, cost_rows, make_match
+from .cost import CostRows, Match, cost_rows, make_match, side_points
 from .mode_index import MatchIndex
 from .windows import Query
 
@@ -261,6 +261,9 @@ def query_searches(index: MatchIndex, queries: list[Query], poses: list,
         q = np.concatenate([q, j], axis=1)
     if mi.bias_axis:  # (the query's bias coordinate: 0)
         q = np.concatenate([q, np.zeros((q.shape[0], 1))], axis=1)
+    if mi.side_axis:
+        sides = [np.nan if query.side is None else query.side for query in queries]
+        q = np.concatenate([q, side_points(sides, index.database.side_weight, row=False)], axis=1)
     y = index_vectors(q - mi.mean, mi.basis, mi.layout)
     if mi.fweight > 0:
         f = np.array([query.frequency for query in queries])

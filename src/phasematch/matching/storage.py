@@ -23,7 +23,9 @@ from .windows import WindowConfig, Windows
 __all__ = ["FORMAT_VERSION", "index_load", "index_save"]
 
 # matching.json's "policy" and "calibration" are optional within version 3: older bundles
-# load with DEFAULT_POLICY; so are "controls" and a mode's "bias_min" and "bias_axis" (none).
+# load with DEFAULT_POLICY; so are "controls" and a mode's "bias_min", "bias_axis" and
+# "side_axis" (none: an index from before the side term entered its vectors searches with it
+# as a term of the rows' bias only, exact but slower where it decides).
 FORMAT_VERSION = 3
 
 _DB_ARRAYS = ("cycle_vectors", "cycle_frames", "cycle_valid", "fixed_vectors", "fixed_frames",
@@ -51,6 +53,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
         arrays.update({f"controls_{key}": getattr(db.controls, key) for key in _CONTROL_ARRAYS})
         controls = {"tag_names": list(db.controls.tag_names),
                     "continuing_bias": db.controls.continuing_bias}
+    if any(mi.side_axis for mi in index.modes.values()):  # (the coordinates' phases)
+        arrays["side_phase"] = db.side_phase
     files = []
     for name, arr in arrays.items():
         np.save(out / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
@@ -66,6 +70,8 @@ def index_save(index: MatchIndex, directory: str | Path) -> list[str]:
                        "fweight": mi.fweight}
         if mi.bias_axis or mi.bias_min:
             modes[name].update(bias_min=mi.bias_min, bias_axis=mi.bias_axis)
+        if mi.side_axis:
+            modes[name].update(side_axis=True)
     meta = {
         "format": "phasematch.matching",
         "format_version": FORMAT_VERSION,
@@ -130,6 +136,7 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
                                 fweight=float(info["fweight"]),
                                 bias_min=float(info.get("bias_min", 0.0)),
                                 bias_axis=bool(info.get("bias_axis", False)),
+                                side_axis=bool(info.get("side_axis", False)),
                                 **arrays)
     # a bundle from before calibration: the policy it was built with, today's defaults
     policy = DEFAULT_POLICY
@@ -138,5 +145,12 @@ def index_load(directory: str | Path, *, mmap: bool = False) -> MatchIndex:
             policy = SearchPolicy.from_dict(meta["policy"])
         except ValueError as exc:
             raise ValueError(f"{src / 'matching.json'}: {exc}") from None
-    return MatchIndex(database=db, config=MatchConfig(**meta["match_config"]), modes=modes,
-                      policy=policy, calibration=meta.get("calibration"))
+    config = MatchConfig(**meta["match_config"])
+    if any(mi.side_axis for mi in modes.values()):
+        side = load("side_phase")
+        if side.shape != db.frequency.shape or config.lambda_side <= 0:
+            raise ValueError(f"{src}: the index's side coordinates need side_phase.npy of "
+                             f"{db.frequency.size} frames and a lambda_side > 0")
+        db.with_sides(side, config.lambda_side)
+    return MatchIndex(database=db, config=config, modes=modes, policy=policy,
+                      calibration=meta.get("calibration"))
