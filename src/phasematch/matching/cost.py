@@ -20,7 +20,7 @@ database footfalls (MatchDatabase.side_phase); a window outside a stride pays
 lambda_side / (2 pi^2) (as a quarter stride off), a query without a side nothing.  It picks,
 of two windows at the same manifold phase (a clip and its mirror), the one whose counting
 foot is where the source's is, so that foot strikes at the source's rate across segments;
-+ b_k, the database's bias of frame k+ b_k, the database's bias of frame k (controls.py), and, when a stream continues a
++ b_k, the database's bias of frame k (controls.py), and, when a stream continues a
 segment, the continuing bias c on every answer but the continuing frame (oracle.py's
 ``continue_or``).  The candidates are the windows that may start a segment
 (``MatchDatabase.starts``: valid, not blocked, passing the request's tag filter).
