@@ -140,7 +140,7 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
                    "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off "
                    f"(build's default {DEFAULT_LAMBDA_SPEED:g})")
     g.add_argument("--lambda-side", type=_cost_value("lambda_side"), metavar="W",
-                   help="weight of the side term lambda_side circ(sigma_i - sigma_k)^2, sigma the "
+                   help="weight of the side term, about lambda_side (sigma_i - sigma_k)^2, sigma the "
                    "counting foot's stride phase (0 at its strike, 1 at the next), so one foot "
                    "strikes at the source's rate across segments; not in the paper: 0, off "
                    f"(build's default {DEFAULT_LAMBDA_SIDE:g})")

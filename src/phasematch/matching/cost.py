@@ -248,7 +248,7 @@ class Match:
     widened: bool = False
     widened_ratio: float | None = None
     bias_cost: float = 0.0  # b_k (controls.bias), plus the continuing bias when it applied
-    side_cost: float = 0.0  # lambda_side circ(sigma_i - sigma_k)^2, not part of bias_cost
+    side_cost: float = 0.0  # the side term (side_cost, less side_constant), not in bias_cost
     continued: bool = False  # True: the window continues the segment playing (continue_or)
 
 

@@ -95,9 +95,10 @@ class CostPublic(BaseModel):
     speed: float = Field(0.0, description="lambda_speed (s_query - s_target)^2, body speeds in "
                          "log(1 + leg lengths per second); 0 unless the bundle's windows carry "
                          "a speed coordinate")
-    side: float = Field(0.0, description="lambda_side circ(sigma_query - sigma_target)^2, sigma "
-                        "the counting foot's stride phase (0 at its strike, 1 at the next); "
-                        "0 unless the bundle's cost has a side term")
+    side: float = Field(0.0, description="(lambda_side / pi^2) sin^2(pi (sigma_query - "
+                        "sigma_target)), about lambda_side d^2 for a small d, sigma the counting "
+                        "foot's stride phase (0 at its strike, 1 at the next); 0 unless the "
+                        "bundle's cost has a side term")
 
 
 class ResultPublic(BaseModel):
