@@ -339,6 +339,30 @@ def test_the_side_term_is_its_weighted_circular_square_and_the_index_finds_its_o
         assert np.mean([t["rounds"] == 1 for t in traces]) >= 0.9
 
 
+def test_a_sided_index_keeps_its_side_phases_and_an_older_one_still_finds_the_optimum(
+        synth_side, tmp_path):
+    """A saved index with side coordinates loads with the phases they were made from; an
+    index from before them (no side coordinates) searches with the side term in the rows'
+    cost only, and its answers are still the oracle's."""
+    s, phase, db, index = synth_side
+    index_save(index, tmp_path / "sided")
+    loaded = index_load(tmp_path / "sided")
+    assert all(mi.side_axis for mi in loaded.modes.values())
+    np.testing.assert_array_equal(loaded.database.side_phase, phase)
+    queries, poses = synthetic_queries(s.amplitude, s.frequency, s.pose, 30, fps=30.0, seed=29)
+    sided = [replace(q, side=float(u))
+             for q, u in zip(queries, np.random.default_rng(6).uniform(0.0, 1.0, len(queries)))]
+    assert [m.frame for m in search(loaded, sided, poses)] == [m.frame for m in search(
+        index, sided, poses)]
+    older = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths, s.fps)
+    old_index = build_index(older, MatchConfig(lambda_side=20.0))  # (no sides yet)
+    assert not any(mi.side_axis for mi in old_index.modes.values())
+    older.with_sides(phase, 20.0)
+    for got, q, pose in zip(search(old_index, sided, poses), sided, poses):
+        want = oracle_search(db, q, pose)
+        assert got.frame == want.frame or got.cost <= want.cost * (1 + 1e-9)
+
+
 def test_side_phases_must_cover_the_database(synth):
     db = build_database(*(getattr(synth[0], k) for k in ("manifold", "frequency", "pose",
                                                           "clip_starts", "clip_lengths", "fps")))
