@@ -73,3 +73,30 @@ def test_a_users_mistake_is_one_line_and_exit_code_2(line, words, files, synth_d
     last = result.stderr.strip().splitlines()[-1]
     assert errors and last.startswith(f"phasematch {command}: "), result.stderr
     assert all(word in last for word in words), last
+
+
+def test_build_defaults_to_the_products_cost_and_reindex_keeps_its_source_bundles():
+    """build, not told otherwise: speed 180, ratio cap 1.8, pose bound 2, side 300 (chosen
+    on the development split); the paper's cost stays one set of flags away; reindex keeps
+    what its source bundle has unless a flag says otherwise."""
+    import argparse
+
+    from phasematch.database_builder.commands import match_config, window_config
+
+    def args(**given):
+        names = ("lambda_pose", "lambda_frequency", "max_frequency_ratio", "lambda_side",
+                 "lambda_speed", "max_pose_cost")
+        return argparse.Namespace(**{n: given.get(n) for n in names})
+
+    built = match_config(args())
+    assert (built.max_frequency_ratio, built.max_pose_cost, built.lambda_side) == (1.8, 2.0, 300.0)
+    assert window_config(args()).speed_weight == 180.0
+    paper = match_config(args(max_frequency_ratio=1.5, max_pose_cost=float("inf"), lambda_side=0.0))
+    assert (paper.max_frequency_ratio, paper.max_pose_cost, paper.lambda_side) == (1.5, None, 0.0)
+    assert window_config(args(lambda_speed=0.0)).speed_weight == 0.0
+    source = {"lambda_pose": 0.5, "lambda_frequency": 1.0, "max_frequency_ratio": 1.5,
+              "max_pose_cost": None, "lambda_side": 0.0}
+    kept = match_config(args(), base=source)
+    assert (kept.max_frequency_ratio, kept.max_pose_cost, kept.lambda_side) == (1.5, None, 0.0)
+    assert window_config(args(), base={"speed_weight": 0.0}).speed_weight == 0.0
+    assert match_config(args(lambda_side=40.0), base=source).lambda_side == 40.0

@@ -91,12 +91,14 @@ def add_training_args(p: argparse.ArgumentParser) -> None:
 
 COST_FIELDS = ("lambda_pose", "lambda_frequency", "max_frequency_ratio", "lambda_side")
 # The product's cost where build is not told otherwise (reindex keeps its source bundle's):
-# the gait-aware speed term, its weight chosen on a development split of the human clips,
-# and the bounded start-pose term, which keeps a stream from being trapped in the clip it
+# the gait-aware speed term and the wider frequency cap it needs to reach the runs' speeds,
+# the bounded start-pose term, which keeps a stream from being trapped in the clip it
 # started in, and the side term, which keeps one foot striking at the source's rate across
-# segments (docs/benchmarks.md has the evidence).  --lambda-speed 0 --max-pose-cost none
-# --lambda-side 0 is the paper's cost exactly.
-DEFAULT_LAMBDA_SPEED = 90.0
+# segments, chosen together on a development split of the human clips with two trainings
+# (docs/benchmarks.md has the evidence).  --lambda-speed 0 --max-frequency-ratio 1.5
+# --max-pose-cost none --lambda-side 0 is the paper's cost exactly.
+DEFAULT_LAMBDA_SPEED = 180.0
+DEFAULT_MAX_FREQUENCY_RATIO = 1.8
 DEFAULT_MAX_POSE_COST = 2.0
 DEFAULT_LAMBDA_SIDE = 300.0
 
@@ -134,7 +136,7 @@ def add_cost_args(p: argparse.ArgumentParser, default: str) -> None:
                    help="weight of the frequency-ratio term lambda2 (paper: 1)")
     g.add_argument("--max-frequency-ratio", type=_cost_value("max_frequency_ratio"), metavar="R",
                    help="windows whose frequency differs by more than this factor (> 1) are "
-                        "never candidates (paper: 1.5)")
+                        f"never candidates (paper: 1.5; build's default {DEFAULT_MAX_FREQUENCY_RATIO:g})")
     g.add_argument("--lambda-speed", type=_cost_value("speed_weight", "WindowConfig"),
                    metavar="W", help="weight of the body-speed term lambda_speed (s_i - s_k)^2, "
                    "s = log(1 + root speed in leg lengths per second); not in the paper: 0, off "
@@ -162,8 +164,11 @@ def match_config(args: argparse.Namespace, base: dict | None = None):
     from phasematch.matching import MatchConfig  # lazy: faiss (see the module's docstring)
 
     changes = {k: getattr(args, k, None) for k in COST_FIELDS}
-    if changes["lambda_side"] is None and not base:
-        changes["lambda_side"] = DEFAULT_LAMBDA_SIDE
+    if not base:
+        for name, default in (("lambda_side", DEFAULT_LAMBDA_SIDE),
+                              ("max_frequency_ratio", DEFAULT_MAX_FREQUENCY_RATIO)):
+            if changes[name] is None:
+                changes[name] = default
     config = _config(MatchConfig, base, changes)
     bound = getattr(args, "max_pose_cost", None)
     if bound is None:
@@ -373,7 +378,8 @@ def register_bundle_commands(sub) -> None:
     p.add_argument("--model", metavar="CKPT", help="reuse a trained checkpoint (no training)")
     p.add_argument("--skip-bad-files", action="store_true",
                    help="leave out BVH files that fail to load (each is reported) instead of stopping")
-    add_cost_args(p, "the paper's value, but for --lambda-speed and --max-pose-cost")
+    add_cost_args(p, "the paper's value, but for --lambda-speed, --max-frequency-ratio, "
+                  "--max-pose-cost and --lambda-side")
     add_calibration_arg(p)
     add_annotations_arg(p, ", else none (tags from labelled file names only)")
     p.set_defaults(func=_build)
