@@ -344,7 +344,7 @@ def test_a_sided_index_keeps_its_side_phases_and_an_older_one_still_finds_the_op
     """A saved index with side coordinates loads with the phases they were made from; an
     index from before them (no side coordinates) searches with the side term in the rows'
     cost only, and its answers are still the oracle's."""
-    s, phase, db, index = synth_side
+    s, phase, _db, index = synth_side
     index_save(index, tmp_path / "sided")
     loaded = index_load(tmp_path / "sided")
     assert all(mi.side_axis for mi in loaded.modes.values())
@@ -355,12 +355,20 @@ def test_a_sided_index_keeps_its_side_phases_and_an_older_one_still_finds_the_op
     assert [m.frame for m in search(loaded, sided, poses)] == [m.frame for m in search(
         index, sided, poses)]
     older = build_database(s.manifold, s.frequency, s.pose, s.clip_starts, s.clip_lengths, s.fps)
-    old_index = build_index(older, MatchConfig(lambda_side=20.0))  # (no sides yet)
+    old_index = build_index(older, MatchConfig(lambda_side=2000.0))  # (no sides yet)
     assert not any(mi.side_axis for mi in old_index.modes.values())
-    older.with_sides(phase, 20.0)
+    older.with_sides(phase, 2000.0)
     for got, q, pose in zip(search(old_index, sided, poses), sided, poses):
-        want = oracle_search(db, q, pose)
+        want = oracle_search(older, q, pose, old_index.config)
         assert got.frame == want.frame or got.cost <= want.cost * (1 + 1e-9)
+    # a query without a side pays the same constant on every window (here 51, far above the
+    # phase term's): its bounds know it, so it settles in one round, as without the term
+    traces = [{} for _ in queries]
+    fast = replace(old_index.policy, oracle_fallback=False)
+    for got, q, pose in zip(search(old_index, queries, poses, fast, traces=traces), queries, poses):
+        assert got.frame == oracle_search(older, q, pose, old_index.config).frame
+        assert got.side_cost == 0.0
+    assert np.mean([t["rounds"] == 1 for t in traces]) >= 0.9
 
 
 def test_side_phases_must_cover_the_database(synth):

@@ -45,12 +45,15 @@ def lists_bound(searches: list[QuerySearch], lists: list[np.ndarray]) -> list[np
     mi, cfg = s0.mi, s0.index.config
     if len(searches) == 1:
         flat, y, tol, fi = lists[0], s0.y, s0.tol, s0.query.frequency
+        floor, side_floor = s0.floor, s0.side_floor
     else:
         owner = np.repeat(np.arange(len(searches)), [a.size for a in lists])
         flat = np.concatenate(lists)
         y = np.stack([s.y for s in searches])[owner]
         tol = np.array([s.tol for s in searches])[owner][:, None]
         fi = np.array([s.query.frequency for s in searches])[owner]
+        floor = np.array([s.floor for s in searches])[owner]  # (the side's differs by query)
+        side_floor = np.array([s.side_floor for s in searches])[owner]
     sq = np.add.reduceat(np.square(mi.centroids[flat] - y), mi.edges[:-1], axis=1)  # (n, B)
     terms = np.square(np.maximum(0.0, np.sqrt(sq) - mi.radius[flat] - tol))
     bound = terms.sum(1)
@@ -59,11 +62,10 @@ def lists_bound(searches: list[QuerySearch], lists: list[np.ndarray]) -> list[np
         fmin, fmax = mi.fmin[flat], mi.fmax[flat]
         ratio = np.where(fi < fmin, fmin / fi, np.where(fi > fmax, fi / fmax, 1.0))
         by_range = l2 + cfg.lambda_frequency * np.minimum(ratio, cfg.max_frequency_ratio)
-        if mi.bias_min:
-            by_range += mi.bias_min
-        bound = np.maximum(bound + s0.floor, by_range)
-    elif s0.floor:  # (b_min)
-        bound += s0.floor
+        by_range += mi.bias_min + side_floor
+        bound = np.maximum(bound + floor, by_range)
+    else:  # (b_min, the side's floor)
+        bound = bound + floor
     if len(lists) == 1:
         return [bound]
     ends = np.cumsum([a.size for a in lists])
@@ -95,8 +97,10 @@ class QuerySearch:
             self.hi = int(mi.frequency.searchsorted(self.f_hi, "right"))
             self.everything = self.lo == 0 and self.hi == mi.frame.size
             self.floor = cfg.lambda_frequency
-        if mi.bias_min:
-            self.floor += mi.bias_min
+        # an index without the side's coordinates (from before them) leaves the side term to
+        # the rows' cost: every window then pays at least its constant (cost.side_constant)
+        self.side_floor = 0.0 if mi.side_axis else db.side_constant(query)
+        self.floor += mi.bias_min + self.side_floor
         self.count = self.ids.in_range(self.lo, self.hi)  # eligible ids
         # cost, frame, phase, pose, frequency and bias terms
         self.best = (np.inf, -1, 0.0, 0.0, 0.0, 0.0)
