@@ -131,22 +131,18 @@ def embed_database(root: Path, meta: dict, encoder, data: CharacterData, *,
     return arr, emb, footfalls, time.perf_counter() - started
 
 
-def frame_sides(arr: CharacterArrays, emb: dict[str, np.ndarray], footfalls: np.ndarray
-                ) -> np.ndarray:
-    """Each frame's side phase (motion.footfalls.database_sides, as the engine loads it)."""
-    return database_sides(footfalls, arr.clip_starts, arr.n_frames, arr.fps, emb["phase"])[0]
-
-
 def query_source(arr: CharacterArrays, emb: dict[str, np.ndarray], footfalls: np.ndarray
                  ) -> QuerySource:
     """A character's embedded frames as calibration queries come from them, each with its
-    own side phase (a query's side is its source's stride phase less the same offset)."""
+    side phase (motion.footfalls.database_sides, as the engine loads it: a query's side is
+    its source's stride phase less the same offset; also the database's own side term)."""
+    side = database_sides(footfalls, arr.clip_starts, arr.n_frames, arr.fps, emb["phase"])[0]
     return QuerySource(phase=emb["phase"], frequency=emb["frequency"], amplitude=emb["amplitude"],
-                       speed=arr.body_speed(), fps=arr.fps, side=frame_sides(arr, emb, footfalls))
+                       speed=arr.body_speed(), fps=arr.fps, side=side)
 
 
-def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
-                   footfalls: np.ndarray, *, window_config: WindowConfig, match_config: MatchConfig,
+def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray], *,
+                   window_config: WindowConfig, match_config: MatchConfig,
                    sources: dict[str, QuerySource], calibration_queries: int,
                    log: Callable[[str], None], embed_seconds: float = 0.0,
                    annotations: notes.Annotations | None = None) -> dict:
@@ -170,8 +166,8 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
                         arr.clip_lengths, arr.fps, window_config,
                         speed=arr.body_speed() if window_config.speed_weight > 0 else None,
                         controls=controls)
-    # the side term, whose coordinates the index's vectors carry
-    db.with_sides(frame_sides(arr, emb, footfalls), match_config.lambda_side)
+    # the side term, whose coordinates the index's vectors carry (its own source's phases)
+    db.with_sides(sources[name].side, match_config.lambda_side)
     index = build_index(db, match_config)
     calibrated = ""
     if calibration_queries > 0:
@@ -284,12 +280,12 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     for name, data in datas.items()}
         sources = {name: query_source(arr, emb, steps) for name, (arr, emb, steps, _)
                    in embedded.items()}
-        databases = {name: index_database(tmp, arr, emb, steps, window_config=window_config,
+        databases = {name: index_database(tmp, arr, emb, window_config=window_config,
                                           match_config=match_config, sources=sources,
                                           calibration_queries=calibration_queries, log=log,
                                           embed_seconds=seconds,
                                           annotations=annotations[name])
-                     for name, (arr, emb, steps, seconds) in embedded.items()}
+                     for name, (arr, emb, _, seconds) in embedded.items()}
         manifest = {
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "versions": _versions(),

@@ -25,12 +25,12 @@ def verify_bundle(path: str | Path, *, sample: int = 50, seed: int = 0) -> dict:
         fps = db.fps
         frames = rng.choice(len(emb["phase"]), min(sample, len(emb["phase"])), replace=False)
         agree, total, sided = 0, 0, 0
+        side = db.index.database.side_phase  # a frame's own side, as its queries carry it
         for i, f in enumerate(frames):
             scaled = bool(i % 2 == 0)
             query = query_from_embedding(float(emb["phase"][f]), float(emb["frequency"][f]),
                                          emb["amplitude"][f], fps, db.index.database.window_config,
                                          scaled=scaled, speed=float(db.body_speed[f]))
-            side = db.index.database.side_phase  # the frame's own side, as its queries carry
             if side is not None and np.isfinite(side[f]):
                 query = replace(query, side=float(side[f]))
                 sided += 1

@@ -50,6 +50,7 @@ __all__ = [
     "cost_terms",
     "make_match",
     "match_playback",
+    "side_points",
 ]
 
 
