@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost import MatchConfig, MatchDatabase, side_points
+from .cost import MatchConfig, MatchDatabase
 from .windows import Windows
 
 __all__ = ["axis_layout", "bias_column", "block_edges", "frequency_weight", "index_rows",
@@ -48,7 +48,7 @@ def index_rows(database: MatchDatabase, windows: Windows, frames: np.ndarray, po
     if layout.term("bias").size:
         parts.append(bias_column(database, frames))
     if layout.term("side").size:
-        parts.append(side_points(database.side_phase[frames], database.side_weight, row=True))
+        parts.append(database.side_rows[frames])
     return np.concatenate(parts, axis=1) if len(parts) > 1 else x
 
 

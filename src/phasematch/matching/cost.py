@@ -120,6 +120,9 @@ class MatchDatabase:
     # term's weight (MatchConfig.lambda_side), set together by with_sides; None: no side term
     side_phase: np.ndarray | None = None
     side_weight: float = 0.0
+    side_rows: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    # (F, 3) the rows' side coordinates (side_points), made once by with_sides: the index's
+    # vectors and every scoring read them
     _norms: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -172,6 +175,8 @@ class MatchDatabase:
                              f"{self.frequency.size}")
         self.side_phase = None if phase is None or weight <= 0 else np.asarray(phase, np.float64)
         self.side_weight = float(weight) if self.side_phase is not None else 0.0
+        self.side_rows = (None if self.side_phase is None
+                          else side_points(self.side_phase, self.side_weight, row=True))
         self._layouts.clear()
 
     def side_cost(self, frames, side) -> np.ndarray | None:
@@ -183,7 +188,7 @@ class MatchDatabase:
         side_constant: the answer reports it as 0).  None when the database has none."""
         if self.side_phase is None:
             return None
-        rows = side_points(self.side_phase[frames], self.side_weight, row=True)
+        rows = self.side_rows[frames]
         query = side_points(np.broadcast_to(np.nan if side is None else side,
                                             rows.shape[:1]), self.side_weight, row=False)
         return np.square(rows - query).sum(axis=1)
