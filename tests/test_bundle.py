@@ -300,3 +300,38 @@ def test_embedding_threads_keep_every_frame_in_order(tiny_bundle, synth_dirs):
         turn = np.abs(other["phase"] - whole["phase"])
         assert np.minimum(turn, 1.0 - turn).max() < 1e-4  # cycles, across the 0/1 wrap
         assert (other["code"] == whole["code"]).mean() >= 0.99
+
+
+
+
+def test_shared_codes_quantise_every_character_to_the_entries_all_of_them_use(
+        tiny_bundle, tiny_model, synth_dirs, tmp_path):
+    """build --shared-codes quad: the tiny model's characters share no entry; with it the
+    manifold overlap (the paper's Table 2) is 100% for both, in the bundle's embedding and
+    through its served encoders, on entries the quad used before."""
+    from phasematch.evaluation.tables import manifold_overlap
+    from phasematch.motion import read_bvh
+
+    plain = Engine(tiny_bundle)
+    assert max(r["overlap"] for r in manifold_overlap(plain).values()) < 1.0
+    before = set(np.unique(plain.database("quad").embedding["code"]).tolist())
+
+    def build(out, *more):
+        return _cli("build", "--model", str(tiny_model), "--character", f"biped={synth_dirs['biped']}",
+                    "--character", f"quad={synth_dirs['quadruped']}", "--out", str(out),
+                    "--quiet", "--calibration-queries", "20", *more)
+
+    result = build(tmp_path / "shared", "--shared-codes", "quad")
+    assert result.returncode == 0, result.stderr[-2000:]
+    engine = Engine(tmp_path / "shared")
+    assert all(r["overlap"] == 1.0 for r in manifold_overlap(engine).values())
+    entries = read_manifest(tmp_path / "shared")["training"]["shared_codes"]
+    assert entries and set(entries) <= before
+    for name, folder in (("biped", "biped"), ("quad", "quadruped")):  # the served encoders
+        clip = read_bvh(min(synth_dirs[folder].glob("*.bvh")))
+        served = engine.embed_clip_frames(name, clip.global_positions())["code"]
+        assert set(served.tolist()) <= set(entries)
+    result = build(tmp_path / "cat", "--shared-codes", "cat")
+    assert result.returncode == 2 and result.stderr.count("\n") == 1
+    assert "--shared-codes cat: not a character of this build" in result.stderr
+    assert not (tmp_path / "cat").exists()

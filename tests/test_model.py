@@ -467,3 +467,40 @@ def test_keep_every_keeps_a_copy_of_every_kth_epochs_checkpoint(synth_dirs, tmp_
     assert (kept["epoch"], kept["step"], len(kept["metrics"])) == (2, 8, 2)
     assert (last["epoch"], last["step"]) == (3, 12)
     assert any(not torch.equal(kept["model"][k], last["model"][k]) for k in last["model"])
+
+
+def test_restricted_codes_hold_in_encode_training_checkpoint_and_onnx(tmp_path):
+    """restrict_codes keeps a character on the entries named (and already allowed), in
+    torch, through a checkpoint and in the exported graph; the others keep theirs."""
+    ort = pytest.importorskip("onnxruntime")
+    torch.manual_seed(0)
+    model = VQPAE(VQPAEConfig(), [HUMAN, DOG]).eval()
+    x = torch.randn(64, 63, 61)
+    free = model.encode(x, "human").code
+    allowed = [2, 5]
+    assert not set(free.tolist()) <= set(allowed)  # the restriction has something to do
+    model.restrict_codes(allowed, ["human"])
+    assert set(model.encode(x, "human").code.tolist()) <= set(allowed)
+    model.train()
+    assert set(model(x, "human").code.tolist()) <= set(allowed)
+    y = torch.randn(64, 66, 31)
+    assert not set(model.encode(y, "dog").code.tolist()) <= set(allowed)
+    with pytest.raises(ValueError, match="human: no codebook entry left"):
+        model.restrict_codes([7], ["human"])  # 7 is not among the entries it may use
+    model.eval()
+    clone = VQPAE.from_checkpoint_dict(model.checkpoint_dict())
+    torch.testing.assert_close(clone.encode(x, "human").code, model.encode(x, "human").code)
+    old = model.checkpoint_dict()
+    del old["model"]["code_mask"]  # a checkpoint from before masks: every entry allowed
+    torch.testing.assert_close(VQPAE.from_checkpoint_dict(old).encode(x, "human").code, free)
+    path = tmp_path / "human.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model.encoder_for("human"), (x[:2],), str(path), dynamo=False,
+                          opset_version=17, input_names=["x"],
+                          output_names=["phase", "frequency", "amplitude", "code", "manifold"],
+                          dynamic_axes={"x": {0: "batch"}})
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    code = sess.run(["code"], {"x": x.numpy()})[0]
+    np.testing.assert_array_equal(code, model.encode(x, "human").code.numpy())
+

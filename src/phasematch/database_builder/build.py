@@ -36,7 +36,7 @@ from phasematch.bundle import (
     temporary_dir,
     write_manifest,
 )
-from phasematch.checkpoint import load_checkpoint
+from phasematch.checkpoint import load_checkpoint, save_checkpoint
 from phasematch.database_builder import annotations as notes
 from phasematch.database_builder import frame_controls as per_frame
 from phasematch.database_builder.data import (
@@ -200,6 +200,54 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
             "build_seconds": round(embed_seconds + elapsed, 2)}
 
 
+def _embed_on_shared_codes(embedded: dict, target: str, checkpoint, restricted: Path,
+                           export_and_embed: Callable, log: Callable[[str], None]
+                           ) -> tuple[dict, list[int]]:
+    """assemble_bundle's shared_codes: every other character restricted to the entries the
+    target's frames use, then every character to the entries all of them then use; each
+    time the model is exported and every character embedded again (only where a character
+    uses an entry it may no longer). Returns the embedding and the shared entries."""
+    if target not in embedded:
+        raise BundleError(f"--shared-codes {target}: not a character of this build "
+                          f"({', '.join(embedded)})")
+
+    def used(name: str) -> list[int]:
+        return np.unique(embedded[name][1]["code"]).tolist()
+
+    masks: dict[str, list[int]] = {}
+    for step in ("others", "all"):
+        if step == "others":
+            allowed = {name: used(target) for name in embedded if name != target}
+        else:
+            entries = sorted(set.intersection(*(set(used(name)) for name in embedded)))
+            allowed = {name: entries for name in embedded}
+        if all(np.isin(embedded[n][1]["code"], a).all() for n, a in allowed.items()):
+            continue
+        masks.update(allowed)
+        log(f"shared codes: {', '.join(f'{n} on {len(a)} entries' for n, a in allowed.items())}; "
+            "exporting and embedding again")
+        try:
+            restrict_checkpoint(checkpoint, masks, restricted)
+        except ValueError as exc:
+            raise BundleError(f"--shared-codes {target}: {exc}") from None
+        embedded = export_and_embed(restricted)
+        restricted.unlink()
+    return embedded, entries
+
+
+def restrict_checkpoint(checkpoint: str | os.PathLike, masks: dict[str, list[int]],
+                        dest: Path) -> None:
+    """A copy of the checkpoint in which each named character quantises only to its
+    entries (masks: name -> entry indices)."""
+    from phasematch.model import VQPAE  # lazy: torch (a build from a checkpoint has it)
+
+    ckpt = load_checkpoint(checkpoint)
+    model = VQPAE.from_checkpoint_dict(ckpt)
+    for name, entries in masks.items():
+        model.restrict_codes(entries, [name])
+    save_checkpoint(dest, {**ckpt, "model": model.state_dict()})
+
+
 def character_manifest(ckpt: dict, name: str) -> dict:
     meta = ckpt["character_data"][name]
     spec = next(c for c in ckpt["characters"] if c["name"] == name)
@@ -234,7 +282,8 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
                     log: Callable[[str], None] = print, progress: bool = False,
                     verify_sample: int = 50, threads: int | None = None,
                     calibration_queries: int = 100,
-                    annotations: dict[str, notes.Annotations | str] | None = None) -> dict:
+                    annotations: dict[str, notes.Annotations | str] | None = None,
+                    shared_codes: str | None = None) -> dict:
     """Model + databases into a temporary directory, verify, then publish at `out`.
 
     The model comes from a training checkpoint (exported to ONNX here) or, for a
@@ -243,6 +292,8 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     character, the queries each database's search policy is calibrated on (matching).
     annotations: per character, its annotation file or its path (docs/annotations.md); where
     one is not given, the clip folder's phasematch.toml, else (reindex) the source bundle's.
+    shared_codes (with a checkpoint): a character whose codebook entries every character's
+    frames must share (the paper's Table 2 at 100%; _embed_on_shared_codes).
     """
     if (checkpoint is None) == (source_bundle is None):
         raise ValueError("give exactly one of checkpoint and source_bundle")
@@ -265,19 +316,28 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
         per_frame.controls_for(data, annotations[name])
     tmp = temporary_dir(out)
     try:
-        if checkpoint is not None:
-            # ONNX against torch on real windows of every character built: a failed parity
-            # check stops the build before anything is published.
-            parity = {name: raw_windows(data, 500) for name, data in datas.items()}
-            export_checkpoint(checkpoint, tmp / "model", log=log, parity_windows=parity,
-                              parity_sources={name: str(characters[name]) for name in datas})
-        else:
-            shutil.copytree(Path(source_bundle) / "model", tmp / "model")
-        export = LoadedExport(tmp / "model", threads=1)  # parallel batches instead
-        workers = threads or os.cpu_count() or 1
-        embedded = {name: embed_database(tmp, char_meta[name], export.encoder(name), data,
+        def export_and_embed(model_checkpoint) -> dict:
+            if model_checkpoint is not None:
+                # ONNX against torch on real windows of every character built: a failed
+                # parity check stops the build before anything is published.
+                parity = {name: raw_windows(data, 500) for name, data in datas.items()}
+                shutil.rmtree(tmp / "model", ignore_errors=True)
+                export_checkpoint(model_checkpoint, tmp / "model", log=log, parity_windows=parity,
+                                  parity_sources={name: str(characters[name]) for name in datas})
+            else:
+                shutil.copytree(Path(source_bundle) / "model", tmp / "model")
+            export = LoadedExport(tmp / "model", threads=1)  # parallel batches instead
+            workers = threads or os.cpu_count() or 1
+            return {name: embed_database(tmp, char_meta[name], export.encoder(name), data,
                                          progress=progress, workers=workers)
                     for name, data in datas.items()}
+
+        embedded = export_and_embed(checkpoint)
+        if shared_codes and checkpoint is not None:
+            embedded, entries = _embed_on_shared_codes(embedded, shared_codes, checkpoint,
+                                                       tmp / "shared-codes.pt", export_and_embed,
+                                                       log)
+            training = {**training, "shared_codes": entries}
         sources = {name: query_source(arr, emb, steps) for name, (arr, emb, steps, _)
                    in embedded.items()}
         databases = {name: index_database(tmp, arr, emb, window_config=window_config,

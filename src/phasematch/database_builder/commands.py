@@ -249,7 +249,8 @@ def _build(args: argparse.Namespace) -> int:
                         threads=args.threads,
                         on_error="skip" if args.skip_bad_files else "raise", match_config=costs,
                         window_config=window_config(args),
-                        calibration_queries=args.calibration_queries, annotations=annotations)
+                        calibration_queries=args.calibration_queries, annotations=annotations,
+                        shared_codes=args.shared_codes)
     except (TrainingError, CheckpointError, BundleError, ValueError) as exc:
         print(f"phasematch build: error: {error_message(exc)}", file=sys.stderr)
         return 2
@@ -381,6 +382,12 @@ def register_bundle_commands(sub) -> None:
     add_cost_args(p, "the paper's value, but for --lambda-speed, --max-frequency-ratio, "
                   "--max-pose-cost and --lambda-side")
     add_calibration_arg(p)
+    p.add_argument("--shared-codes", metavar="CHARACTER",
+                   help="every other character quantises only to the codebook entries "
+                   "CHARACTER's frames use, then every character to the entries all of them "
+                   "use: each frame's entry is one the others play too (the paper's manifold "
+                   "overlap, Table 2, at 100%%); exports and embeds up to twice more "
+                   "(docs/configuration.md)")
     add_annotations_arg(p, ", else none (tags from labelled file names only)")
     p.set_defaults(func=_build)
 

@@ -272,7 +272,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, *, log, prepared: Prepared | None) ->
     step, epoch, history = 0, 0, []
     if cfg.resume and out.exists():  # every rank loads it (a shared disk across machines)
         ckpt = load_checkpoint(out)
-        model.load_state_dict(ckpt["model"])
+        model.load_weights(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, epoch, history = ckpt["step"], ckpt["epoch"], ckpt["metrics"]
         rng.bit_generator.state = ckpt["rng"]

@@ -29,14 +29,20 @@ class VectorQuantizer(nn.Module):
         e = self.codebook  # (K, D)
         return (z * z).sum(-1, keepdim=True) - 2 * z @ e.t() + (e * e).sum(-1)[None, :]
 
-    def quantize(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Nearest codebook entry. z: (B, D) -> entries (B, D), indices (B,). No gradient."""
-        code = self.distances(z).argmin(dim=-1)  # (B,)
+    def quantize(self, z: torch.Tensor, penalty: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Nearest codebook entry. z: (B, D) -> entries (B, D), indices (B,). No gradient.
+        penalty (K,): added to the distances (a large value keeps an entry from being picked)."""
+        d = self.distances(z)
+        if penalty is not None:
+            d = d + penalty
+        code = d.argmin(dim=-1)  # (B,)
         return self.codebook[code], code
 
-    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, z: torch.Tensor, penalty: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """z: (B, D) -> straight-through quantised (B, D), code (B,), vq loss ()."""
-        e, code = self.quantize(z)  # (B, D), (B,)
+        e, code = self.quantize(z, penalty)  # (B, D), (B,)
         # ||sg(z) - e||^2 moves the codebook, commitment * ||z - sg(e)||^2 the encoder.
         # Squared norms (sum over the 2L dims, mean over the batch), not an element mean:
         # the stronger commitment keeps z near e, so re-initialised entries (copies of

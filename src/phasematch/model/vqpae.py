@@ -70,6 +70,11 @@ class VQPAE(nn.Module):
             config.codebook_size, 2 * L, config.commitment, config.reinit_buffer
         )
         self.speed_head = nn.Linear(L, 1) if config.speed_weight > 0 else None  # shared
+        # Which codebook entries each character may quantise to (row: character, in order):
+        # all by default (restrict_codes).
+        self._order = {name: i for i, name in enumerate(names)}
+        self.register_buffer("code_mask", torch.ones(len(names), config.codebook_size,
+                                                     dtype=torch.bool))
 
     @property
     def codebook(self) -> torch.Tensor:
@@ -93,7 +98,7 @@ class VQPAE(nn.Module):
         self._check_input(x, character)
         enc = self.encoders[character](x)
         B, L = x.shape[0], self.config.latent_channels
-        e, code = self.quantizer.quantize(enc["raw_amplitude"])  # (B, 2L), (B,)
+        e, code = self.quantizer.quantize(enc["raw_amplitude"], self._penalty(character))
         amplitude = e.view(B, L, 2)  # (B, L, 2)
         P = manifold_point(amplitude, enc["phase"])  # (B, L)
         return Encoding(enc["phase"], enc["frequency"], amplitude, code, P)
@@ -107,7 +112,7 @@ class VQPAE(nn.Module):
         self._check_input(x, character)
         enc = self.encoders[character](x)
         B, L = x.shape[0], self.config.latent_channels
-        z_q, code, vq_loss = self.quantizer(enc["raw_amplitude"])  # (B, 2L), (B,), ()
+        z_q, code, vq_loss = self.quantizer(enc["raw_amplitude"], self._penalty(character))
         amplitude = z_q.view(B, L, 2)  # (B, L, 2)
         P = manifold_point(amplitude, enc["phase"])  # (B, L)
         recon = self.decoders[character](amplitude, enc["phase"], enc["frequency"],
@@ -153,6 +158,26 @@ class VQPAE(nn.Module):
             return manifold_point(amplitude.detach(), phase)
         return P.detach()
 
+    def _penalty(self, character: str) -> torch.Tensor | None:
+        """(K,) added to the quantiser's distances: 0 where the character may use an
+        entry, a distance no latent reaches where it may not; None when all are allowed."""
+        mask = self.code_mask[self._order[character]]
+        if bool(mask.all()):  # a buffer: a constant of an exported graph, not of its input
+            return None
+        return (~mask).to(self.codebook.dtype) * 1e12
+
+    def restrict_codes(self, allowed, characters) -> None:
+        """Let each of `characters` quantise only to those of the entries `allowed` (indices)
+        it may use already; the others keep theirs."""
+        keep = torch.zeros(self.config.codebook_size, dtype=torch.bool,
+                           device=self.code_mask.device)
+        keep[torch.as_tensor(allowed, dtype=torch.long, device=keep.device)] = True
+        for name in characters:
+            row = self.code_mask[self._order[name]] & keep
+            if not row.any():
+                raise ValueError(f"{name}: no codebook entry left to quantise to")
+            self.code_mask[self._order[name]] = row
+
     def reinit_unused_codes(self, generator: torch.Generator | None = None) -> int:
         """Call every `config.reinit_every` steps; returns how many entries were reset."""
         return self.quantizer.reinit_unused(generator)
@@ -175,8 +200,14 @@ class VQPAE(nn.Module):
         config = VQPAEConfig.from_dict({"speed_weight": 0.0, **checkpoint["model_config"]})
         characters = [CharacterSpec.from_dict(c) for c in checkpoint["characters"]]
         model = cls(config, characters)
-        model.load_state_dict(checkpoint["model"])
+        model.load_weights(checkpoint["model"])
         return model
+
+    def load_weights(self, state: dict[str, Any]) -> None:
+        """load_state_dict, for checkpoints from before code masks too (every entry allowed)."""
+        state = dict(state)
+        state.setdefault("code_mask", self.code_mask)
+        self.load_state_dict(state)
 
 
 class _EncodeOne(nn.Module):
