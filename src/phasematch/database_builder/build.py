@@ -204,13 +204,9 @@ def _embed_on_shared_codes(embedded: dict, target: str, checkpoint, restricted: 
                            export_and_embed: Callable, log: Callable[[str], None]
                            ) -> tuple[dict, list[int]]:
     """assemble_bundle's shared_codes: every other character restricted to the entries the
-    target's frames use, then every character to the entries all of them then use; each
-    time the model is exported and every character embedded again (only where a character
-    uses an entry it may no longer). Returns the embedding and the shared entries."""
-    if target not in embedded:
-        raise BundleError(f"--shared-codes {target}: not a character of this build "
-                          f"({', '.join(embedded)})")
-
+    target's frames use, then every character to the entries all of them then use. After
+    each step that moves a frame, the model is exported and every character embedded again.
+    Returns the embedding and the shared entries."""
     def used(name: str) -> list[int]:
         return np.unique(embedded[name][1]["code"]).tolist()
 
@@ -297,6 +293,9 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
     """
     if (checkpoint is None) == (source_bundle is None):
         raise ValueError("give exactly one of checkpoint and source_bundle")
+    if shared_codes is not None and shared_codes not in characters:
+        raise BundleError(f"--shared-codes {shared_codes}: not a character of this build "
+                          f"({', '.join(characters)})")
     out = Path(out)
     remove_stale_temporaries(out)
     if checkpoint is not None:

@@ -34,6 +34,10 @@ Where this departs from the paper, and why (numbers in the session notes of issu
 - speed_weight: a linear map shared by all characters predicts log(1 + root speed in leg
   lengths per second) from |A|, so the amplitude space is ordered by speed alike for
   every body (human walks played as idle dogs before).
+- code_mask (every entry allowed unless restricted): the entries each character may
+  quantise to. `build --shared-codes` narrows them (VQPAE.restrict_codes) so that every
+  frame's entry is one the other characters use too (the paper's Table 2 at 100%; here
+  training alone leaves the human's runs on entries no dog frame uses).
 - advance_weight (off by default, see the field): training also encodes the window
   advance_seconds later and penalises the circular error between its phase and phi + f dt
   (database_builder.train). The reconstruction alone fixes f only loosely inside a 1 s
