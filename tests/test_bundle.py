@@ -331,6 +331,13 @@ def test_shared_codes_quantise_every_character_to_the_entries_all_of_them_use(
         clip = read_bvh(min(synth_dirs[folder].glob("*.bvh")))
         served = engine.embed_clip_frames(name, clip.global_positions())["code"]
         assert set(served.tolist()) <= set(entries)
+    reindexed = tmp_path / "reindexed"  # the bundle's own encoders, so its entries stay
+    result = _cli("reindex", str(tmp_path / "shared"), "--character", f"biped={synth_dirs['biped']}",
+                  "--character", f"quad={synth_dirs['quadruped']}", "--out", str(reindexed),
+                  "--quiet", "--calibration-queries", "20")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert read_manifest(reindexed)["training"]["shared_codes"] == entries
+    assert all(r["overlap"] == 1.0 for r in manifold_overlap(Engine(reindexed)).values())
     result = build(tmp_path / "cat", "--shared-codes", "cat")
     assert result.returncode == 2 and result.stderr.count("\n") == 1
     assert "--shared-codes cat: not a character of this build" in result.stderr
