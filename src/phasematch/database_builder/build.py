@@ -200,35 +200,35 @@ def index_database(root: Path, arr: CharacterArrays, emb: dict[str, np.ndarray],
             "build_seconds": round(embed_seconds + elapsed, 2)}
 
 
-def _embed_on_shared_codes(embedded: dict, target: str, checkpoint, restricted: Path,
+def _embed_on_shared_codes(embedded: dict, target: str, checkpoint, restricted_path: Path,
                            export_and_embed: Callable, log: Callable[[str], None]
                            ) -> tuple[dict, list[int]]:
     """assemble_bundle's shared_codes: every other character restricted to the entries the
     target's frames use, then every character to the entries all of them then use. After
     each step that moves a frame, the model is exported and every character embedded again.
     Returns the embedding and the shared entries."""
-    def used(name: str) -> list[int]:
-        return np.unique(embedded[name][1]["code"]).tolist()
+    def used(embedded: dict, name: str) -> set[int]:
+        return set(np.unique(embedded[name][1]["code"]).tolist())
 
-    masks: dict[str, list[int]] = {}
-    for step in ("others", "all"):
-        if step == "others":
-            allowed = {name: used(target) for name in embedded if name != target}
-        else:
-            entries = sorted(set.intersection(*(set(used(name)) for name in embedded)))
-            allowed = {name: entries for name in embedded}
+    def restricted(embedded: dict, allowed: dict[str, list[int]]) -> dict:
+        """The embedding with each named character on its allowed entries. Each step starts
+        from the checkpoint: the second step's entries lie within the first's."""
         if all(np.isin(embedded[n][1]["code"], a).all() for n, a in allowed.items()):
-            continue
-        masks.update(allowed)
+            return embedded
         log(f"shared codes: {', '.join(f'{n} on {len(a)} entries' for n, a in allowed.items())}; "
             "exporting and embedding again")
         try:
-            restrict_checkpoint(checkpoint, masks, restricted)
+            restrict_checkpoint(checkpoint, allowed, restricted_path)
         except ValueError as exc:
             raise BundleError(f"--shared-codes {target}: {exc}") from None
-        embedded = export_and_embed(restricted)
-        restricted.unlink()
-    return embedded, entries
+        out = export_and_embed(restricted_path)
+        restricted_path.unlink()
+        return out
+
+    target_entries = sorted(used(embedded, target))
+    embedded = restricted(embedded, {n: target_entries for n in embedded if n != target})
+    entries = sorted(set.intersection(*(used(embedded, n) for n in embedded)))
+    return restricted(embedded, {n: entries for n in embedded}), entries
 
 
 def restrict_checkpoint(checkpoint: str | os.PathLike, masks: dict[str, list[int]],
