@@ -315,18 +315,20 @@ def assemble_bundle(out: str | os.PathLike, characters: dict[str, str], *,
         per_frame.controls_for(data, annotations[name])
     tmp = temporary_dir(out)
     try:
+        # ONNX against torch on real windows of every character built: a failed parity check
+        # stops the build before anything is published (the same windows for every export).
+        parity = ({name: raw_windows(data, 500) for name, data in datas.items()}
+                  if checkpoint is not None else None)
+        workers = threads or os.cpu_count() or 1
+
         def export_and_embed(model_checkpoint) -> dict:
             if model_checkpoint is not None:
-                # ONNX against torch on real windows of every character built: a failed
-                # parity check stops the build before anything is published.
-                parity = {name: raw_windows(data, 500) for name, data in datas.items()}
                 shutil.rmtree(tmp / "model", ignore_errors=True)
                 export_checkpoint(model_checkpoint, tmp / "model", log=log, parity_windows=parity,
                                   parity_sources={name: str(characters[name]) for name in datas})
             else:
                 shutil.copytree(Path(source_bundle) / "model", tmp / "model")
             export = LoadedExport(tmp / "model", threads=1)  # parallel batches instead
-            workers = threads or os.cpu_count() or 1
             return {name: embed_database(tmp, char_meta[name], export.encoder(name), data,
                                          progress=progress, workers=workers)
                     for name, data in datas.items()}
