@@ -2,7 +2,7 @@
 
     python benchmarks/bench_train.py throughput [--steps 200]
     python benchmarks/bench_train.py synthetic [--minutes 3]
-    python benchmarks/bench_train.py real [--minutes 30] [--out runs/real.pt]
+    python benchmarks/bench_train.py real [--minutes 30] [--out runs/real.pt] [--human DIR]
     python benchmarks/bench_train.py dog2000
 
 throughput: windows per second (paper configuration, CPU) for the dog alone and dog + human.
@@ -10,7 +10,8 @@ synthetic:  trains on `phasematch synth` data of both characters and checks freq
             (within 10% on steady gait), phase advance (f / fps per frame) and codes per gait.
 real:       trains on ../shared/data dog + human and prints the per-character table
             (validation reconstruction vs the per-window-mean baseline, codes, perplexity,
-            shared codes, dog frequency on moving frames).
+            shared codes, dog frequency on moving frames). --human DIR trains on those human
+            clips instead of all of them (a folder that holds the evaluation splits out).
 dog2000:    2,000 steps on the dog alone; training reconstruction error at the end.
 """
 
@@ -98,8 +99,8 @@ def synthetic(minutes: float, model_config: VQPAEConfig, out: str) -> None:
 
 
 def real(minutes: float, out: str, model_config: VQPAEConfig, seed: int = 0,
-         keep_every: int = 0) -> None:
-    cfg = TrainConfig(characters={"dog": str(SHARED / "dog"), "human": str(SHARED / "human")},
+         keep_every: int = 0, human: Path = SHARED / "human") -> None:
+    cfg = TrainConfig(characters={"dog": str(SHARED / "dog"), "human": str(human)},
                       out=out, epochs=1000, steps_per_epoch=1000, time_budget_min=minutes,
                       progress=False, model=model_config, seed=seed, keep_every=keep_every)
     ckpt = train(cfg)
@@ -146,6 +147,8 @@ def main() -> None:
                         help="override a VQPAEConfig field, e.g. --set share_weight=0")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--seed", type=int, default=0, help="real: training seed (init, batches, split)")
+    parser.add_argument("--human", type=Path, default=SHARED / "human", metavar="DIR",
+                        help="real: the human clips to train on (default: all of ../shared/data/human)")
     parser.add_argument("--keep-every", type=int, default=0, metavar="K",
                         help="real: also keep every K-th epoch's checkpoint (OUT_STEM.epochNNN.pt)")
     args = parser.parse_args()
@@ -160,7 +163,8 @@ def main() -> None:
     elif args.mode == "synthetic":
         synthetic(args.minutes, model_config, args.out or "/tmp/bench_synth/model.pt")
     elif args.mode == "real":
-        real(args.minutes, args.out or "runs/real.pt", model_config, args.seed, args.keep_every)
+        real(args.minutes, args.out or "runs/real.pt", model_config, args.seed, args.keep_every,
+             args.human)
     else:
         dog2000()
 
