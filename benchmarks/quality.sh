@@ -31,7 +31,12 @@ for clip in "$SHARED"/human/*.bvh; do
 done
 [ -f "$OUT/model.pt" ] || python3 benchmarks/bench_train.py real --minutes "$MINUTES" \
     --seed "$SEED" --keep-every 2 --human "$OUT/human-train" --out "$OUT/model.pt"
-for ckpt in "$OUT"/model.epoch*.pt "$OUT/model.pt"; do
+# The last checkpoint, unless it is also kept as its epoch's (the same weights).
+last=$(python3 -c "import json, sys; print(json.load(open(sys.argv[1]))[-1]['epoch'])" \
+    "$OUT/model.log.json")
+final="$OUT/model.pt"
+[ -f "$(printf '%s/model.epoch%03d.pt' "$OUT" "$last")" ] && final=
+for ckpt in "$OUT"/model.epoch*.pt $final; do
     name=$(basename "$ckpt" .pt)
     [ -f "$OUT/dev-$name.json" ] && continue
     phasematch build --model "$ckpt" --character dog="$SHARED/dog" \
