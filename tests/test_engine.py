@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -136,9 +137,12 @@ def test_a_bundle_without_footfalls_plays_at_one_rate_and_bad_footfalls_are_refu
         window = biped[end - 33:end]
         r = old.match("biped", "quad", window, 30.0).results[0]
         new = engine.match("biped", "quad", window, 30.0).results[0]
+        plain = engine.match("biped", "quad", window, 30.0, footfall_sync=False).results[0]
         assert r.footfalls_synced == 0
         np.testing.assert_allclose(np.diff(r.frames), r.playback_rate, rtol=1e-9)
-        assert (r.clip, r.frame) == (new.clip, new.frame)  # the match itself is the same
+        # unsynced, the footfalls change nothing of the match (synced, the phase shifts:
+        # Engine.phase_shift)
+        assert (r.clip, r.frame) == (plain.clip, plain.frame)
         synced += new.footfalls_synced
         warped += not np.allclose(np.diff(new.frames), new.playback_rate, rtol=1e-9)
     assert synced > 0 and warped > 0
@@ -234,3 +238,27 @@ def test_a_source_that_stands_or_changes_speed_is_asked_again_within_a_quarter_s
         assert 1 <= len(result.frames) <= cap
     steady = engine.match("biped", "quad", running, 30.0, footfall_sync=False).results[0]
     assert len(steady.frames) > cap
+
+
+def test_a_synced_match_searches_the_target_where_its_foot_strikes_with_the_sources(
+        tiny_bundle, biped):
+    # Each character's counting foot strikes at its own place on the shared cycle
+    # (Database.speed_offsets); a quadruped whose foot is a quarter stride further on than
+    # the biped's at every manifold phase must be matched a quarter cycle earlier, for its
+    # footfalls to land on the biped's, and its side term compares the feet as they are.
+    synced_engine = Engine(tiny_bundle)
+    own, quad = synced_engine.database("biped"), synced_engine.database("quad")
+    synced_engine.databases["quad"] = replace(quad, speed_offsets=own.speed_offsets + 0.25,
+                                              side_offset=own.side_offset + 0.25)
+    assert synced_engine.phase_shift("biped", "quad", 0.7) == pytest.approx((-0.25, 0.75))
+    assert synced_engine.phase_shift("biped", "biped", 0.7) == (0.0, 0.0)
+    turns = []
+    for end in range(130, len(biped), 6):  # the running part: a clear phase
+        window = biped[end - 33:end]
+        synced = synced_engine.match("biped", "quad", window, 30.0).results[0]
+        plain = synced_engine.match("biped", "quad", window, 30.0, footfall_sync=False).results[0]
+        at = [quad.clip_starts[r.clip_index] + int(r.frame) for r in (synced, plain)]
+        turns.append(np.exp(2j * np.pi * (quad.embedding["phase"][at[0]]
+                                          - quad.embedding["phase"][at[1]])))
+    moved = np.angle(np.mean(turns)) / (2 * np.pi)
+    assert moved == pytest.approx(-0.25, abs=0.08)

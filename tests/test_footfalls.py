@@ -195,3 +195,27 @@ def test_a_paw_lying_below_its_stance_for_a_moment_hides_no_steps(character):
     outside = np.abs(clean - (a + lying / 2) / fps) > 0.25  # the strikes away from the stretch
     assert outside.sum() >= 5
     assert all(np.min(np.abs(found - t)) < 1 / fps for t in clean[outside])
+
+
+def test_the_offset_by_speed_follows_a_gait_change_and_falls_back_where_frames_are_few():
+    from phasematch.motion.footfalls import OFFSET_SPEED_STEP, offsets_by_speed, side_offset
+
+    rng = np.random.default_rng(0)
+    phase = rng.uniform(0, 1, 4000)
+    # a walk (body speed near 0.6) strikes 0.1 cycles after the phase, a gallop (near 2.0)
+    # 0.4: the counting foot moves on the cycle as the gait changes
+    gallop = np.arange(4000) >= 3000
+    speed = np.where(gallop, 2.0, 0.6) + rng.normal(0, 0.03, 4000)
+    side = (phase + np.where(gallop, 0.4, 0.1) + rng.normal(0, 0.03, 4000)) % 1.0
+    side[::7] = np.nan  # frames outside a stride do not count
+    offsets = offsets_by_speed(side, phase, speed)
+
+    def at(s):
+        return offsets[round(s / OFFSET_SPEED_STEP)]
+
+    assert at(0.6) == pytest.approx(0.1, abs=0.02)
+    assert at(2.0) == pytest.approx(0.4, abs=0.02)
+    overall = side_offset(side, phase)
+    assert 0.15 < overall < 0.25  # (between the two, nearer the walk's)
+    for s in (1.3, 3.0):  # no frames near: the character's overall offset
+        assert at(s) == pytest.approx(overall)

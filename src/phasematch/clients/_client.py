@@ -239,7 +239,8 @@ class Client(_Base):
         or the previous answer's `continuation`.  `tags`: the segment starts on a frame
         carrying all of them, `exclude_tags`: none of them; `databases`: more target
         databases searched (the answer's `database` says which one it came from);
-        `footfall_sync=False`: frames at one uniform rate, not warped into step."""
+        `footfall_sync=False`: the manifold phase as it is, frames at one uniform rate,
+        not searched nor warped into step."""
         return self._send(self._match_call(
             positions, character=character, database=database, fps=fps, joints=joints,
             continuation=continuation, start=start, frequency_scaling=frequency_scaling, k=k,

@@ -112,8 +112,9 @@ def register(sub) -> None:
     p.add_argument("--source-character", help="the source's character (default: by skeleton)")
     p.add_argument("--no-frequency-scaling", action="store_true")
     p.add_argument("--no-footfall-sync", action="store_true",
-                   help="play each segment at one uniform rate (default: warped so that the "
-                   "target's footfalls land on the source's)")
+                   help="match the manifold phase as it is and play each segment at one "
+                   "uniform rate (default: matched where the target's feet strike with the "
+                   "source's, and warped so that its footfalls land on the source's)")
     p.add_argument("--tag", action="append", default=[], metavar="TAG",
                    help="segments start only on frames carrying this tag (repeat: all of them; "
                    "docs/annotations.md)")

@@ -105,13 +105,14 @@ class EngineMatcher:
                                        footfall_sync=self.footfall_sync)
             results = answer.results
         else:
-            query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
-                                              scaled=self.scaled)
             # (the posted frames' own footfalls: the offline query is the clip's, not a
             # completed history's)
             steps = self.engine.source_steps(self.source, window)
+            query = self.engine.offline_query(self.source, self.target, self.embedding, frame,
+                                              scaled=self.scaled, steps=steps,
+                                              footfall_sync=self.footfall_sync)
             results = self.engine.match_many(
-                self.db, [self.engine.with_side(query, steps)], [self.start], [1],
+                self.db, [query], [self.start], [1],
                 filters=[self.engine.tag_filter(self.tags, self.exclude_tags)],
                 source_steps=[steps if self.footfall_sync else None])[0]
         r = results[0]  # never empty: with none within the ratio, the widened answer

@@ -39,7 +39,7 @@ from phasematch.matching import (
 )
 from phasematch.motion import Normalizer, Skeleton, SkeletonInfo, compute_features
 from phasematch.motion.features import body_speed, root_speed
-from phasematch.motion.footfalls import counted_pair, database_sides
+from phasematch.motion.footfalls import OFFSET_SPEED_STEP, counted_pair, database_sides, offsets_by_speed
 from phasematch.motion.skeleton import leg_length
 from phasematch.runtime import ENCODER_OUTPUTS as EMBEDDING_KEYS
 from phasematch.runtime.loaded import LoadedExport
@@ -134,7 +134,7 @@ class Engine:
         starts = np.array([c.start for c in clips])
         ch = self.characters[name]
         speeds = body_speed(root_speed, ch.leg, ch.window, starts, [c.frames for c in clips])
-        footfalls, joints, offset = None, (), 0.0
+        footfalls, joints, offset, speed_offsets = None, (), 0.0, None
         if f"databases/{name}/motion/footfalls.npy" in self.manifest["files"]:
             steps = load_array(root / "motion" / "footfalls.npy", dtype=np.float64, shape=(None, 2))
             if len(steps) and not (np.isfinite(steps).all() and (steps[:, 0] >= 0).all()
@@ -147,11 +147,12 @@ class Engine:
                 # the side term's counting foot, the first of the pair, as recent_steps' is
                 joints = tuple(int(ch.info.feet[f]) for f in counted_pair(steps))
                 side, offset = database_sides(steps, starts, n, ch.fps, embedding["phase"])
+                speed_offsets = offsets_by_speed(side + offset, embedding["phase"], speeds)
                 if index.database.side_phase is None:  # (an index with side coordinates
                     # stores its own phases: the ones its vectors were built from)
                     index.database.with_sides(side, index.config.lambda_side)
         return Database(name, index, clips, starts, embedding, rotations, translations,
-                        root_speed, speeds, footfalls, joints, offset)
+                        root_speed, speeds, footfalls, joints, offset, speed_offsets)
 
     # ------------------------------------------------------------ embedding
 
@@ -398,15 +399,43 @@ class Engine:
             raise answer
         return answer
 
-    def query(self, request: MatchRequest, emb: Embedding) -> Query:
-        """The control of a request's embedded window, extrapolated from its last frame."""
+    def query(self, request: MatchRequest, emb: Embedding, database: str | None = None,
+              steps: SourceSteps | None = None) -> Query:
+        """The control of a request's embedded window searching a database (default its
+        own), extrapolated from its last frame; in the database's phase where the request
+        syncs footfalls (phase_shift), with its source's side where steps hold one."""
         if not (np.isfinite(emb.phase_now) and np.isfinite(emb.frequency)):
             raise MatchRequestError("unusable_window", "the window has no usable phase "
                                     "(non-finite embedding)")
-        return query_from_embedding(
-            emb.phase_now, emb.frequency, emb.amplitude, self.characters[request.character].fps,
-            self.databases[request.database].index.database.window_config,
+        name = request.database if database is None else database
+        shift, side_shift = (self.phase_shift(request.character, name, emb.speed)
+                             if request.footfall_sync else (0.0, 0.0))
+        query = query_from_embedding(
+            emb.phase_now + shift, emb.frequency, emb.amplitude,
+            self.characters[request.character].fps,
+            self.databases[name].index.database.window_config,
             scaled=request.frequency_scaling, speed=emb.speed)
+        return self.with_side(query, steps, side_shift)
+
+    def phase_shift(self, character: str, database: str, speed: float | None) -> tuple[float, float]:
+        """(cycles added to a source character's manifold phase to search a database, and
+        to its side): each character's counting foot strikes at its own place on the shared
+        cycle (a trained manifold may put the dog's left hind strike half a cycle from the
+        human's left foot, and a gallop's elsewhere than a walk's), so matching the phase
+        as it is starts every segment out of step.  The phase shifts by the source's offset
+        less the database's at the query's body speed (Database.speed_offsets; the speed
+        term plays a target at about that speed), and the side by the overall offsets', so
+        that the side term compares both feet's stride phases as they are.  (0, 0) for the
+        character's own database, or where either has no footfalls."""
+        own, target = self.databases.get(character), self.database(database)
+        if (own is None or own is target or own.speed_offsets is None
+                or target.speed_offsets is None):
+            return 0.0, 0.0
+        at = 0 if speed is None or not np.isfinite(speed) else round(float(speed) / OFFSET_SPEED_STEP)
+        at = min(max(at, 0), len(target.speed_offsets) - 1)
+        shift = own.speed_offsets[at] - target.speed_offsets[at]
+        side_shift = own.side_offset - target.side_offset
+        return float((shift + 0.5) % 1.0 - 0.5), float(side_shift % 1.0)
 
     def answer_many(self, requests: list[MatchRequest], *, fallback: bool = True
                     ) -> list[MatchAnswer | MatchRequestError]:
@@ -427,9 +456,11 @@ class Engine:
         queries: dict[int, Query] = {}
         reacting = {i: self.reacting(requests[i].character, requests[i].tail, requests[i].completed)
                     for i in embedded}
+        searched: dict[int, Embedding] = {}  # the embedding each query is built from
         for i, emb in embedded.items():
             if reacting[i] is not None:  # the window's mean speed lags the change
                 emb = replace(emb, speed=reacting[i])
+            searched[i] = emb
             try:
                 queries[i] = self.query(requests[i], emb)
             except MatchRequestError as exc:
@@ -443,8 +474,6 @@ class Engine:
                 out[i] = exc
                 del queries[i]
         steps = {i: self.source_steps(requests[i].character, requests[i].tail) for i in queries}
-        for i, found_steps in steps.items():
-            queries[i] = self.with_side(queries[i], found_steps)
         footfalls = {i: steps[i] for i in queries if requests[i].footfall_sync}
         found: dict[int, list[Result]] = {i: [] for i in queries}
         errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
@@ -454,10 +483,11 @@ class Engine:
             if not members:
                 continue
             own = [requests[i].database == name for i in members]
+            searching = {i: self.query(requests[i], searched[i], name, steps[i]) for i in members}
             t1 = time.perf_counter()
             try:
                 results = self.match_many(
-                    db, [queries[i] for i in members],
+                    db, [searching[i] for i in members],
                     [requests[i].start if o else None for i, o in zip(members, own)],
                     [requests[i].k for i in members], fallback=fallback,
                     filters=[_tag_filter(requests[i]) for i in members],
@@ -467,7 +497,7 @@ class Engine:
                 results = []
                 for i, o in zip(members, own):
                     try:
-                        results += self.match_many(db, [queries[i]],
+                        results += self.match_many(db, [searching[i]],
                                                    [requests[i].start if o else None],
                                                    [requests[i].k], fallback=fallback,
                                                    filters=[_tag_filter(requests[i])],
@@ -520,10 +550,13 @@ class Engine:
         return out
 
     @staticmethod
-    def with_side(query: Query, steps: SourceSteps | None) -> Query:
+    def with_side(query: Query, steps: SourceSteps | None, shift: float = 0.0) -> Query:
         """The query carrying its source's counting-foot stride phase (the cost's side
-        term), where its window holds one (steps: source_steps')."""
-        return query if steps is None or steps.side is None else replace(query, side=steps.side)
+        term, shifted as its phase: phase_shift), where its window holds one (steps:
+        source_steps')."""
+        if steps is None or steps.side is None:
+            return query
+        return replace(query, side=(steps.side + shift) % 1.0)
 
     def source_steps(self, character: str, tail: np.ndarray) -> SourceSteps | None:
         """The footfalls of a window (window_tail's, or any positions at the character's
@@ -556,11 +589,18 @@ class Engine:
         return float(np.log1p(window)) if completed else None
 
     def offline_query(self, character: str, database: str, emb: dict, frame: int,
-                      scaled: bool = True) -> Query:
+                      scaled: bool = True, *, steps: SourceSteps | None = None,
+                      footfall_sync: bool = True) -> Query:
+        """The control at a frame of a clip embedded whole (embed_clip_frames), over its
+        coming frames: query's, but from the clip's own phase sequence."""
         ch = self.character(character)
-        return query_from_sequence(emb["phase"], emb["frequency"], emb["amplitude"], ch.fps, frame,
-                                   self.database(database).index.database.window_config,
-                                   scaled=scaled, speed=float(emb["speed"][frame]))
+        speed = float(emb["speed"][frame])
+        shift, side_shift = (self.phase_shift(character, database, speed)
+                             if footfall_sync else (0.0, 0.0))
+        query = query_from_sequence(emb["phase"] + shift, emb["frequency"], emb["amplitude"],
+                                    ch.fps, frame, self.database(database).index.database.window_config,
+                                    scaled=scaled, speed=speed)
+        return self.with_side(query, steps, side_shift)
 
 
 def _grouped(items: list, key) -> dict:

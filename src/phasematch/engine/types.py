@@ -93,6 +93,9 @@ class Database:
     # manifold may put the dog's left hind strike half a cycle from the human's left foot);
     # the side term compares both characters' stride phases less their own offset
     side_offset: float = 0.0
+    # side_offset at each body speed (motion.footfalls.offsets_by_speed's grid): where the
+    # counting foot strikes as the gait changes; None without footfalls
+    speed_offsets: np.ndarray | None = None
 
     @property
     def fps(self) -> float:

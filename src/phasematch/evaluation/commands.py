@@ -88,8 +88,9 @@ def register(sub) -> None:
     p.add_argument("--online-only", action="store_true",
                    help="only the server's path (no offline replays)")
     p.add_argument("--no-footfall-sync", action="store_true",
-                   help="replay each segment at one uniform rate, not warped into step with "
-                        "the source's footfalls (the server's default)")
+                   help="match the manifold phase as it is and replay each segment at one "
+                        "uniform rate (default, as the server: matched and warped into step "
+                        "with the source's footfalls)")
     p.add_argument("--no-tables", action="store_true",
                    help="skip the paper's Table 1 (average-pose error) and Table 2 (overlap)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -15,8 +15,9 @@ import numpy as np
 
 from phasematch.motion.features import horizontal_axes
 
-__all__ = ["MAX_STEP_SECONDS", "counted_pair", "database_sides", "footfall_times", "side_offset",
-           "stepping_feet", "stride_phase", "strike_times"]
+__all__ = ["MAX_STEP_SECONDS", "OFFSET_SPEED_STEP", "counted_pair", "database_sides",
+           "footfall_times", "offsets_by_speed", "side_offset", "stepping_feet", "stride_phase",
+           "strike_times"]
 
 STRIKE_FRACTION = 0.2  # "coming down into its lowest fifth"
 SPEED_FRACTION = 0.35  # of the local top speed (cadence.foot_contacts' fraction)
@@ -119,6 +120,33 @@ def side_offset(side: np.ndarray, phase: np.ndarray) -> float:
         return 0.0
     turn = np.exp(2j * np.pi * (side[inside] - np.asarray(phase, dtype=np.float64)[inside])).mean()
     return float(np.angle(turn) / (2 * np.pi) % 1.0)
+
+
+# offsets_by_speed's grid: body speeds (log(1 + leg lengths/s)) 0, 0.05, ... up to 3 (the
+# fastest dog gallops near 2.4), each the frames within OFFSET_SPEED_REACH of it; fewer than
+# OFFSET_MIN_FRAMES there (about 5 s of motion) take the character's overall offset.
+OFFSET_SPEED_STEP = 0.05
+OFFSET_SPEED_REACH = 0.15
+OFFSET_MIN_FRAMES = 300
+
+
+def offsets_by_speed(side: np.ndarray, phase: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """side_offset at each body speed of the grid (OFFSET_SPEED_STEP apart, from 0): a
+    quadruped's counting foot strikes at another place of the cycle as its gait changes
+    (the real dog's left hind moves by up to half a cycle from its walk to its gallop),
+    a biped's hardly (side, phase, speed: per frame; side NaN outside a stride)."""
+    side, speed = np.asarray(side, dtype=np.float64), np.asarray(speed, dtype=np.float64)
+    inside = np.isfinite(side) & np.isfinite(speed)
+    overall = side_offset(side, phase)
+    turn = np.exp(2j * np.pi * (side[inside] - np.asarray(phase, dtype=np.float64)[inside]))
+    speed = speed[inside]
+    grid = np.arange(0.0, 3.0 + OFFSET_SPEED_STEP / 2, OFFSET_SPEED_STEP)
+    out = np.full(len(grid), overall)
+    for g, centre in enumerate(grid):
+        near = np.abs(speed - centre) <= OFFSET_SPEED_REACH
+        if near.sum() >= OFFSET_MIN_FRAMES:
+            out[g] = np.angle(turn[near].mean()) / (2 * np.pi) % 1.0
+    return out
 
 
 def database_sides(steps: np.ndarray, clip_starts: np.ndarray, n_frames: int, fps: float,

@@ -67,9 +67,12 @@ class MatchOptions(BaseModel):
         description="more target databases searched beside `database`: the best answer of "
                     "all; a start or continuation stays in `database` (an answer elsewhere "
                     "pays the bounded pose term's most)")
-    footfall_sync: bool = Field(True, description="warp each segment's frames so that the "
-                                "target's footfalls land on the source's predicted ones (from "
-                                "the window's last footfall); false: one uniform rate")
+    footfall_sync: bool = Field(True, description="search another character's database at "
+                                "the phase where its feet strike with the source's, and warp "
+                                "each segment's frames so that the target's footfalls land on "
+                                "the source's predicted ones (from the window's last "
+                                "footfall); false: the manifold phase as it is, one uniform "
+                                "rate")
     k: JsonInt = Field(1, ge=1, le=MAX_K,
                        description="number of results, best first (at most the server's "
                                    "PHASEMATCH_MAX_K, default 10)")
