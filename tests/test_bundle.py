@@ -210,11 +210,13 @@ def test_reindex_with_a_side_weight_adds_the_side_term_and_keeps_it(tiny_bundle,
     steps = engine.source_steps("biped", tail)
     assert steps is not None and steps.side is not None
     # the answer reports the side term, lambda_side circ(sigma_i - sigma_k)^2, with or without
-    # the footfall sync
+    # the footfall sync (with it, the source's side is its foot's stride phase less the
+    # target's offset, as the rows' are: Engine.phase_shift; without, less its own)
     for sync in (True, False):
         r = engine.match("biped", "quad", positions, clip.fps, footfall_sync=sync).results[0]
         k = quad.global_frame(r.clip_index, r.frame)
-        d = abs(steps.side - md.side_phase[int(k)]) % 1.0
+        side = steps.side + (engine.phase_shift("biped", "quad", None)[1] if sync else 0.0)
+        d = abs(side - md.side_phase[int(k)]) % 1.0
         d = min(d, 1 - d) if np.isfinite(d) else 0.25
         want = 40.0 / np.pi ** 2 * np.sin(np.pi * d) ** 2
         assert r.cost["side"] == pytest.approx(want, rel=1e-6, abs=1e-9)

@@ -2,12 +2,14 @@
 
 Phase matching starts a segment at the target frame whose phase is the source's, but the
 shared manifold's phase does not say where within a cycle each character's feet strike
-(the paper's own stated limitation: segment starts, left and right).  The playback closes
-that gap: it predicts the source's coming footfalls from the posted window (the last
-footfall of either foot, then one a step later, and so on: the step is the median interval
-between the window's footfalls, half the query cycle where it holds fewer than two) and
-time-warps the segment, piecewise linearly, so that each target footfall of the segment
-(the database's, found at build from its motion) lands on the nearest predicted source
+(the paper's own stated limitation: segment starts, left and right).  The search shifts
+the query's phase by where each character's foot strikes on the cycle (Engine.phase_shift),
+so a segment starts near the source's footfalls; the playback closes the rest: it
+predicts the source's coming footfalls from the posted window (the last footfall of either
+foot, then one a step later, and so on: the step is the median interval between the
+window's footfalls, half the query cycle where it holds fewer than two) and time-warps
+the segment, piecewise linearly, so that each target footfall of the segment (the
+database's, found at build from its motion) lands on the nearest predicted source
 footfall.  The segment's first frame stays (the match); no stretch plays faster or slower
 than MAX_WARP times the segment's rate, so a footfall half a step off moves part of the
 way in one segment and the rest in the next, as a phase-locked loop would.
