@@ -91,7 +91,7 @@ class Database:
     # the counting foot's stride phase less the manifold phase, circular mean over the frames
     # in a stride: where each character's foot strikes on the shared cycle (a trained
     # manifold may put the dog's left hind strike half a cycle from the human's left foot);
-    # the side term compares both characters' stride phases less their own offset
+    # the database's side phases are its stride phases less it (Engine.phase_shift)
     side_offset: float = 0.0
     # side_offset at each body speed (motion.footfalls.offsets_by_speed's grid): where the
     # counting foot strikes as the gait changes; None without footfalls
