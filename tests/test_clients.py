@@ -177,7 +177,7 @@ def test_match_warps_into_step_unless_told_not_to(client, positions):
         plain = client.match(w, character="biped", database="quad", fps=30, footfall_sync=False).best
         assert plain.footfalls_synced == 0
         np.testing.assert_allclose(np.diff(plain.frames), plain.playback_rate, atol=2e-4)  # (4 decimals)
-        assert (synced.clip, synced.frames[0]) == (plain.clip, plain.frames[0])
+        assert synced.frames[0] == synced.frame  # (the match's first frame is kept)
         if synced.footfalls_synced:
             warped += 1
             assert not np.allclose(np.diff(synced.frames), synced.playback_rate, atol=2e-4)

@@ -51,11 +51,14 @@ def test_replay_cli_writes_a_target_bvh_and_a_log(tiny_bundle, synth_dirs, tmp_p
 
 def test_segments_play_their_frames_at_the_reported_rate(engine, synth_dirs):
     """Without the footfall sync at one rate; with it warped, but from the same first frame
-    to the same end, never more than MAX_WARP off the rate, and some segments warped."""
+    to the same end, never more than MAX_WARP off the rate, and some segments warped (over
+    four source clips: where the search already starts a clip's segments in step, Engine.
+    phase_shift, its warp may find nothing to move)."""
     from phasematch.engine.footfall_sync import MAX_WARP
 
-    _, _, uniform = _replay(engine, _source(synth_dirs), footfall_sync=False)
-    _, _, synced = _replay(engine, _source(synth_dirs))
+    sources = sorted(synth_dirs["biped"].glob("*.bvh"))[:4]
+    uniform = [seg for path in sources for seg in _replay(engine, path, footfall_sync=False)[2]]
+    synced = [seg for path in sources for seg in _replay(engine, path)[2]]
     for seg in uniform:
         steps = np.diff(seg.frames)
         if len(steps):
