@@ -456,13 +456,14 @@ class Engine:
         queries: dict[int, Query] = {}
         reacting = {i: self.reacting(requests[i].character, requests[i].tail, requests[i].completed)
                     for i in embedded}
+        steps = {i: self.source_steps(requests[i].character, requests[i].tail) for i in embedded}
         searched: dict[int, Embedding] = {}  # the embedding each query is built from
         for i, emb in embedded.items():
             if reacting[i] is not None:  # the window's mean speed lags the change
                 emb = replace(emb, speed=reacting[i])
             searched[i] = emb
-            try:
-                queries[i] = self.query(requests[i], emb)
+            try:  # (the query of the request's own database; another's is shifted)
+                queries[i] = self.query(requests[i], emb, steps=steps[i])
             except MatchRequestError as exc:
                 out[i] = exc
         jobs: dict[str, list[int]] = {}  # target database -> the requests searching it
@@ -473,7 +474,6 @@ class Engine:
             except MatchRequestError as exc:
                 out[i] = exc
                 del queries[i]
-        steps = {i: self.source_steps(requests[i].character, requests[i].tail) for i in queries}
         footfalls = {i: steps[i] for i in queries if requests[i].footfall_sync}
         found: dict[int, list[Result]] = {i: [] for i in queries}
         errors: dict[int, MatchRequestError] = {}  # a database's refusal, kept for the request
@@ -483,7 +483,8 @@ class Engine:
             if not members:
                 continue
             own = [requests[i].database == name for i in members]
-            searching = {i: self.query(requests[i], searched[i], name, steps[i]) for i in members}
+            searching = {i: queries[i] if o else self.query(requests[i], searched[i], name, steps[i])
+                         for i, o in zip(members, own)}
             t1 = time.perf_counter()
             try:
                 results = self.match_many(
